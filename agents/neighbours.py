@@ -1,0 +1,224 @@
+"""Physical neighbour table N_i built from hello beacons (Definition 4, SPEC §7).
+
+A robot hears a beacon only from robots in range, so the live entries of the table
+are its physical neighbours N_i. Entries expire ``ttl`` seconds after the sender's
+timestamp; between beacons a neighbour is dead-reckoned at constant velocity.
+
+Conventions: times in s (the sender's clock for ``t``, the receiver's for
+``received_at`` and ``now``; both are the shared sim/wall clock of the run),
+positions in m and velocities in m/s in the navigation frame, arrays of shape (2,).
+Iteration is always in increasing id order so that runs are reproducible.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from numbers import Integral, Real
+
+import numpy as np
+
+__all__ = ["REJECT_REASONS", "NeighbourInfo", "NeighbourTable"]
+
+#: Counter keys of :attr:`NeighbourTable.counters` for rejected beacons.
+REJECT_REASONS = ("own_id", "duplicate", "out_of_order", "stale")
+
+
+def _vector2(value: object, name: str) -> np.ndarray:
+    try:
+        vec = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: not a numeric (2,) vector ({exc})") from exc
+    if vec.shape != (2,) or not np.isfinite(vec).all():
+        raise ValueError(f"{name}: expected 2 finite numbers, got {value!r}")
+    vec.setflags(write=False)
+    return vec
+
+
+def _number(value: object, name: str, *, positive: bool = False, nonneg: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise ValueError(f"{name}: expected a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise ValueError(f"{name}: must be finite, got {value!r}")
+    if positive and number <= 0.0:
+        raise ValueError(f"{name}: must be > 0, got {value!r}")
+    if nonneg and number < 0.0:
+        raise ValueError(f"{name}: must be >= 0, got {value!r}")
+    return number
+
+
+def _integer(value: object, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, Integral) or value < 0:
+        raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True, eq=False)
+class NeighbourInfo:
+    """What robot ``id`` announced in one hello beacon, and when it arrived.
+
+    Attributes:
+        id: sender id (>= 0).
+        seq: sender's beacon sequence number (>= 0; restarts at 0 after a restart).
+        t: sender's timestamp of the beacon, s.
+        pos: sender position at ``t``, m, navigation frame, shape (2,), read-only.
+        vel: sender velocity at ``t``, m/s, navigation frame, shape (2,), read-only.
+        comm_range: sender's maximum communication range l^R, m (> 0).
+        radius: sender's body radius s_j, m (>= 0).
+        v_max: sender's speed bound, m/s (> 0).
+        a_max: sender's acceleration bound, m/s² (> 0).
+        lmst: ids of the sender's logical neighbours LN_j (never its own id).
+        received_at: receiver's time of arrival, s.
+
+    Compared by identity (``eq=False``): it holds numpy arrays.
+    """
+
+    id: int
+    seq: int
+    t: float
+    pos: np.ndarray
+    vel: np.ndarray
+    comm_range: float
+    radius: float
+    v_max: float
+    a_max: float
+    lmst: frozenset[int]
+    received_at: float
+
+    def __post_init__(self) -> None:
+        sender = _integer(self.id, "id")
+        try:
+            logical = frozenset(self.lmst)
+        except TypeError as exc:
+            raise ValueError(f"lmst: expected a set of ids, got {self.lmst!r}") from exc
+        for j in logical:
+            _integer(j, "lmst")
+        if sender in logical:
+            raise ValueError(f"lmst: contains the sender's own id {sender}")
+        checked = {
+            "id": sender,
+            "seq": _integer(self.seq, "seq"),
+            "t": _number(self.t, "t"),
+            "pos": _vector2(self.pos, "pos"),
+            "vel": _vector2(self.vel, "vel"),
+            "comm_range": _number(self.comm_range, "comm_range", positive=True),
+            "radius": _number(self.radius, "radius", nonneg=True),
+            "v_max": _number(self.v_max, "v_max", positive=True),
+            "a_max": _number(self.a_max, "a_max", positive=True),
+            "lmst": frozenset(int(j) for j in logical),
+            "received_at": _number(self.received_at, "received_at"),
+        }
+        for name, value in checked.items():
+            object.__setattr__(self, name, value)
+
+    @property
+    def stamp(self) -> tuple[float, int]:
+        """Freshness key (t, seq), compared lexicographically."""
+        return (self.t, self.seq)
+
+
+class NeighbourTable:
+    """Live physical neighbours of robot ``own_id``, keyed by id.
+
+    Args:
+        own_id: id of the owning robot; its own beacons are rejected.
+        ttl: entry lifetime in s after the sender's timestamp (> 0); the agent uses
+            3 ΔT by default.
+
+    ``counters`` counts "accepted", "expired" and each rejection reason of
+    :data:`REJECT_REASONS`.
+    """
+
+    def __init__(self, own_id: int, ttl: float) -> None:
+        self.own_id = _integer(own_id, "own_id")
+        self.ttl = _number(ttl, "ttl", positive=True)
+        self.counters: dict[str, int] = dict.fromkeys(("accepted", "expired", *REJECT_REASONS), 0)
+        self._entries: dict[int, NeighbourInfo] = {}
+        # Newest (t, seq) ever accepted per sender. It outlives expiry, so that a
+        # delayed old beacon cannot resurrect a neighbour that has already timed out.
+        self._newest: dict[int, tuple[float, int]] = {}
+
+    def __repr__(self) -> str:
+        return f"NeighbourTable(own_id={self.own_id}, ttl={self.ttl}, ids={self.ids()})"
+
+    def update(self, info: NeighbourInfo) -> bool:
+        """Store ``info`` if it is newer than anything seen from its sender.
+
+        Accepted iff ``info.id != own_id``, the beacon is not already older than
+        ``ttl`` when it arrives (``received_at - t <= ttl``), and ``(t, seq)`` is
+        lexicographically greater than the newest ``(t, seq)`` accepted from that
+        sender. Equal stamps are duplicates, smaller ones out of order; a restarted
+        sender (seq back at 0, later t) is accepted.
+
+        Returns:
+            True if the entry was stored; otherwise the reason is counted.
+        """
+        if info.id == self.own_id:
+            return self._reject("own_id")
+        if info.received_at - info.t > self.ttl:
+            return self._reject("stale")
+        newest = self._newest.get(info.id)
+        if newest is not None:
+            if info.stamp == newest:
+                return self._reject("duplicate")
+            if info.stamp < newest:
+                return self._reject("out_of_order")
+        self._newest[info.id] = info.stamp
+        self._entries[info.id] = info
+        self.counters["accepted"] += 1
+        return True
+
+    def _reject(self, reason: str) -> bool:
+        self.counters[reason] += 1
+        return False
+
+    def expire(self, now: float) -> list[int]:
+        """Drop entries with ``now - t > ttl``; return their ids in increasing order."""
+        now = _number(now, "now")
+        dropped = [j for j in sorted(self._entries) if now - self._entries[j].t > self.ttl]
+        for j in dropped:
+            del self._entries[j]
+        self.counters["expired"] += len(dropped)
+        return dropped
+
+    def predicted(self, now: float) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Dead-reckoned state of the live entries at time ``now`` (s).
+
+        Returns:
+            id -> (pos + vel * age, vel), m and m/s, for entries with
+            ``now - t <= ttl``, in increasing id order. ``age = max(now - t, 0)``:
+            a timestamp ahead of ``now`` (clock skew) is not extrapolated backwards.
+            Does not remove anything; :meth:`expire` does.
+        """
+        now = _number(now, "now")
+        result: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for j in sorted(self._entries):
+            info = self._entries[j]
+            age = now - info.t
+            if age > self.ttl:
+                continue
+            result[j] = (info.pos + info.vel * max(age, 0.0), info.vel)
+        return result
+
+    def ids(self) -> list[int]:
+        """Ids of the stored entries, increasing."""
+        return sorted(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __contains__(self, neighbour_id: object) -> bool:
+        return neighbour_id in self._entries
+
+    def get(self, neighbour_id: int) -> NeighbourInfo | None:
+        """The stored entry of ``neighbour_id``, or None."""
+        return self._entries.get(neighbour_id)
+
+    def lmst_of(self, neighbour_id: int) -> frozenset[int]:
+        """LN_j announced by ``neighbour_id``; KeyError if it is not in the table."""
+        return self._entries[neighbour_id].lmst
+
+    def comm_ranges(self) -> dict[int, float]:
+        """id -> announced l^R (m) of the stored entries, in increasing id order."""
+        return {j: self._entries[j].comm_range for j in sorted(self._entries)}
