@@ -1,0 +1,196 @@
+"""world.events: parsing, blackouts (ids and regions), partitions, kill/restart, due()."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from world.channel import Bernoulli, ChannelConfig
+from world.events import (
+    Blackout,
+    ChannelChange,
+    EventSchedule,
+    Kill,
+    Partition,
+    Restart,
+    event_to_dict,
+    parse_events,
+)
+
+SCENARIO = """
+[[events]]
+type = "blackout"
+t_start = 5.0
+t_end = 8.0
+region = [0.0, 0.0, 2.0, 2.0]
+
+[[events]]
+type = "partition"
+t_start = 2.0
+t_end = 4.0
+groups = [[0, 1], [2]]
+
+[[events]]
+type = "kill"
+t = 3.0
+robot = 3
+
+[[events]]
+type = "restart"
+t = 6.0
+robot = 3
+
+[[events]]
+type = "channel_change"
+t = 3.0
+channel = { loss = "bernoulli", p = 0.25 }
+
+[[events]]
+type = "blackout"
+t_start = 1.0
+t_end = 2.0
+robots = [1]
+"""
+
+
+def _schedule() -> EventSchedule:
+    return parse_events(tomllib.loads(SCENARIO)["events"], n_robots=5)
+
+
+def test_parse_from_toml() -> None:
+    sched = _schedule()
+    assert len(sched) == 6
+    kinds = [type(e) for e in sched.events]
+    # Sorted by time; the kill (table 2) precedes the channel change (table 4) at t = 3.
+    assert kinds == [Blackout, Partition, Kill, ChannelChange, Blackout, Restart]
+    change = sched.events[3]
+    assert isinstance(change, ChannelChange)
+    assert change.config == ChannelConfig(loss=Bernoulli(0.25))
+    assert ChannelConfig.from_dict(change.channel) == change.config
+    assert change.channel == {"loss": "bernoulli", "p": 0.25, "delay_s": 0.0, "jitter_s": 0.0}
+    part = sched.events[1]
+    assert isinstance(part, Partition) and part.groups == ((0, 1), (2,))
+
+
+def test_due_is_half_open_and_ordered() -> None:
+    sched = _schedule()
+    assert sched.due(-math.inf, 0.0) == []
+    assert [e.time for e in sched.due(-math.inf, 3.0)] == [1.0, 2.0, 3.0, 3.0]
+    assert [e.time for e in sched.due(2.0, 3.0)] == [3.0, 3.0]  # 2.0 excluded, 3.0 included
+    assert sched.due(3.0, 4.9) == []
+    ticks = np.arange(0.0, 10.0, 0.1)
+    seen = [e for t0, t1 in itertools.pairwise(ticks) for e in sched.due(t0, t1)]
+    seen = sched.due(-math.inf, 0.0) + seen
+    assert seen == list(sched.events)  # every event exactly once over consecutive ticks
+
+
+def test_blackout_by_robot_and_region() -> None:
+    sched = _schedule()
+    pos = np.array([[1.0, 1.0], [2.0, 2.0], [2.1, 0.0], [9.0, 9.0], [0.0, 3.0]])
+    assert sched.blocked(0.5, pos).tolist() == [False] * 5
+    assert sched.blocked(1.0, pos).tolist() == [False, True, False, False, False]
+    assert sched.blocked(2.0, pos).tolist() == [False] * 5  # [t_start, t_end)
+    # At 5 s: region (inclusive bounds) covers robots 0 and 1; robot 3 is killed until 6 s.
+    assert sched.blocked(5.0, pos).tolist() == [True, True, False, True, False]
+    assert sched.blocked(6.0, pos).tolist() == [True, True, False, False, False]
+    moved = pos.copy()
+    moved[0] = [5.0, 5.0]  # membership follows the current positions
+    assert sched.blocked(7.0, moved).tolist() == [False, True, False, False, False]
+    assert not sched.blocked(8.0, pos).any()
+
+
+def test_killed_intervals() -> None:
+    sched = _schedule()
+    assert sched.killed(2.99) == set()
+    assert sched.killed(3.0) == {3}
+    assert sched.killed(5.99) == {3}
+    assert sched.killed(6.0) == set()
+
+
+def test_partition_filter() -> None:
+    sched = _schedule()
+    assert sched.link_filter(1.0) is None
+    assert sched.link_filter(4.0) is None
+    f = sched.link_filter(2.5)
+    assert f is not None
+    recv = np.array([0, 1, 2, 3, 4, 10])
+    # Groups {0, 1}, {2}; everyone else (3, 4, 10, ...) is the implicit rest group.
+    assert f(0, recv).tolist() == [True, True, False, False, False, False]
+    assert f(2, recv).tolist() == [False, False, True, False, False, False]
+    assert f(4, recv).tolist() == [False, False, False, True, True, True]
+    assert f(11, recv).tolist() == [False, False, False, True, True, True]
+
+
+def test_overlapping_partitions_intersect() -> None:
+    sched = EventSchedule(
+        [Partition(0.0, 10.0, ((0, 1, 2),)), Partition(5.0, 10.0, ((0,), (1, 2, 3)))]
+    )
+    f = sched.link_filter(6.0)
+    assert f is not None
+    assert f(1, np.array([0, 1, 2, 3])).tolist() == [False, True, True, False]
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ({"type": "explode", "t": 1.0}, r"events\[0\] \(explode\): type"),
+        ({"type": "kill", "robot": 1}, r"events\[0\] \(kill\): t: required"),
+        ({"type": "kill", "t": 1.0, "robot": -1}, "robot"),
+        ({"type": "kill", "t": 1.0, "robot": 1.5}, "robot"),
+        ({"type": "kill", "t": -1.0, "robot": 1}, "t: must be >= 0"),
+        ({"type": "kill", "t": 1.0, "robot": 1, "colour": "red"}, "colour"),
+        ({"type": "blackout", "t_start": 3.0, "t_end": 2.0, "robots": [1]}, "t_end"),
+        ({"type": "blackout", "t_start": 1.0, "t_end": 2.0}, "robots"),
+        ({"type": "blackout", "t_start": 1.0, "t_end": 2.0, "region": [0, 0, 1]}, "region"),
+        ({"type": "blackout", "t_start": 1.0, "t_end": 2.0, "region": [1, 0, 0, 1]}, "region"),
+        ({"type": "blackout", "t_start": 0, "t_end": 1, "robots": [1, 1]}, "robots"),
+        (
+            {"type": "partition", "t_start": 0, "t_end": 1, "groups": [[0, 1], [1, 2]]},
+            r"groups\[1\]",
+        ),
+        ({"type": "partition", "t_start": 0, "t_end": 1, "groups": []}, "groups"),
+        ({"type": "channel_change", "t": 1.0, "channel": {"loss": "bernoulli", "p": 2}}, "p"),
+        ({"type": "channel_change", "t": 1.0, "channel": {"loss": "nope"}}, "loss"),
+    ],
+)
+def test_parse_errors_name_table_and_field(table: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=message) as info:
+        parse_events([{"type": "kill", "t": 9.0, "robot": 4}, table][1:])
+    assert "events[0]" in str(info.value)
+
+
+def test_error_index_points_at_the_bad_table() -> None:
+    good = {"type": "kill", "t": 1.0, "robot": 0}
+    with pytest.raises(ValueError, match=r"events\[2\]"):
+        parse_events([good, {"type": "restart", "t": 2.0, "robot": 0}, {"type": "kill"}])
+
+
+def test_kill_restart_sequence_is_checked() -> None:
+    with pytest.raises(ValueError, match="restarted while alive"):
+        parse_events([{"type": "restart", "t": 1.0, "robot": 0}])
+    with pytest.raises(ValueError, match="killed again"):
+        parse_events(
+            [{"type": "kill", "t": 1.0, "robot": 0}, {"type": "kill", "t": 2.0, "robot": 0}]
+        )
+    with pytest.raises(ValueError, match="n_robots"):
+        parse_events([{"type": "kill", "t": 1.0, "robot": 7}], n_robots=5)
+    # Never restarted: dead until the end.
+    assert parse_events([{"type": "kill", "t": 1.0, "robot": 0}]).killed(1e9) == {0}
+
+
+def test_infinite_end_and_round_trip() -> None:
+    b = Blackout(t_start=1.0, t_end=math.inf, robots=(2,))
+    assert b.active(1e12)
+    events = _schedule().events
+    again = parse_events([event_to_dict(e) for e in events]).events
+    assert again == events
+    assert event_to_dict(events[1]) == {
+        "type": "partition",
+        "t_start": 2.0,
+        "t_end": 4.0,
+        "groups": [[0, 1], [2]],
+    }

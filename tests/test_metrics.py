@@ -1,0 +1,466 @@
+"""world.metrics: contact events, separation, safety region, spread/convergence, graphs, JSON."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import networkx as nx
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.safety import in_safety_region
+from world.metrics import EXTRA_KEYS, SPEC_KEYS, MetricsAccumulator
+
+
+def _acc(n: int, m: int = 0, **kw: object) -> MetricsAccumulator:
+    args: dict[str, object] = {
+        "radii": np.full(n, 0.1),
+        "comm_range": np.full(n, 5.0),
+        "sense_range": np.full(n, 3.0),
+        "a_max": np.full(n, 0.1),
+        "v_max": np.full(n, 2.0),
+        "obstacle_radius": np.full(m, 0.5),
+        "dt": 0.1,
+    }
+    args.update(kw)
+    return MetricsAccumulator(n, **args)  # type: ignore[arg-type]
+
+
+def _tick(
+    acc: MetricsAccumulator,
+    k: int,
+    pos,
+    vel=None,
+    logical=None,
+    opos=None,
+    ovel=None,
+    alive=None,
+    u=None,
+):  # type: ignore[no-untyped-def]
+    n = len(pos)
+    pos = np.asarray(pos, float)
+    vel = np.zeros((n, 2)) if vel is None else np.asarray(vel, float)
+    opos = np.zeros((0, 2)) if opos is None else np.asarray(opos, float)
+    ovel = np.zeros_like(opos) if ovel is None else np.asarray(ovel, float)
+    logical = [set() for _ in range(n)] if logical is None else logical
+    u = np.zeros((n, 2)) if u is None else u
+    acc.on_tick(k, 0.1 * k, pos, vel, u, logical, opos, ovel, alive)
+
+
+EXTRA = {
+    "robots": 2,
+    "duration_s": 1.0,
+    "wall_s": np.float64(0.5),
+    "beacons_sent": np.int64(10),
+    "beacons_delivered": 8,
+    "beacons_lost": 2,
+    "observed_loss_rate": 0.2,
+    "qp_solves": 20,
+    "qp_slack_active": 0,
+    "qp_solve_ms_p50": 0.2,
+    "qp_solve_ms_p99": float("nan"),
+    "deadline_misses": 0,
+    "bad_messages": 0,
+    "transmit_power_ratio": 0.4,
+}
+
+
+def test_contact_counted_once_per_contact() -> None:
+    acc = _acc(3, m=1)
+    # Robot 0 and 1 touch (gap < 0) over ticks 1-3, part at 4, touch again at 5.
+    xs = [0.5, 0.15, 0.1, 0.19, 0.3, 0.1]
+    for k, x in enumerate(xs):
+        _tick(acc, k, [[0.0, 0.0], [x, 0.0], [10.0, 10.0]], opos=[[10.0, 10.55 if k < 2 else 10.7]])
+    acc.finish(0.6)
+    out = acc.result(EXTRA)
+    # Contacts: robot pair (0, 1) twice; robot 2 with the obstacle once (ticks 0-1).
+    assert out["collisions"] == 3
+    pairs = [(c["kind"], c["i"], c["j"]) for c in out["collision_pairs"]]
+    assert sorted(pairs) == [("obstacle", 2, 0), ("robot", 0, 1), ("robot", 0, 1)]
+    times = sorted(c["t"] for c in out["collision_pairs"] if c["kind"] == "robot")
+    assert times == pytest.approx([0.1, 0.5])
+    assert out["min_separation_m"] == pytest.approx(0.1 - 0.2)  # x = 0.1 at radius 0.1 each
+
+
+def test_touching_exactly_is_not_contact() -> None:
+    acc = _acc(2)
+    _tick(acc, 0, [[0.0, 0.0], [0.2, 0.0]])  # ||r_ij|| = s_i + s_j: not < , so no contact
+    assert acc.computed()["collisions"] == 0
+    assert acc.computed()["min_separation_m"] == pytest.approx(0.0, abs=1e-15)
+
+
+def _brute_min_gap(pos, radii, opos, orad):  # type: ignore[no-untyped-def]
+    best = math.inf
+    for i, j in itertools.combinations(range(len(pos)), 2):
+        best = min(best, math.dist(pos[i], pos[j]) - radii[i] - radii[j])
+    for i in range(len(pos)):
+        for o in range(len(opos)):
+            best = min(best, math.dist(pos[i], opos[o]) - radii[i] - orad[o])
+    return best
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(2, 20),
+    m=st.integers(0, 4),
+    seed=st.integers(0, 2**32 - 1),
+    spread=st.sampled_from([1.0, 20.0, 500.0]),
+)
+def test_min_separation_matches_brute_force(n: int, m: int, seed: int, spread: float) -> None:
+    rng = np.random.default_rng(seed)
+    radii = rng.uniform(0.05, 0.8, n)
+    orad = rng.uniform(0.0, 2.0, m)
+    # Small ranges and sparse layouts exercise the nearest-neighbour fallback.
+    acc = _acc(
+        n,
+        m,
+        radii=radii,
+        obstacle_radius=orad,
+        sense_range=np.full(n, 0.5),
+        comm_range=np.full(n, 1.0),
+    )
+    expect = math.inf
+    for k in range(3):
+        pos = rng.uniform(0, spread, (n, 2))
+        opos = rng.uniform(0, spread, (m, 2))
+        _tick(acc, k, pos, opos=opos)
+        expect = min(expect, _brute_min_gap(pos, radii, opos, orad))
+    assert acc.computed()["min_separation_m"] == pytest.approx(expect, rel=1e-12, abs=1e-12)
+
+
+def test_safety_region_violation_cases() -> None:
+    acc = _acc(2, sense_range=np.full(2, 5.0))
+    # Head-on at 1 m, closing at 2 m/s: Δr^C = sqrt(l² + v²·2l/a_max) = 4.0 m > 1 m → unsafe.
+    _tick(acc, 0, [[0.0, 0.0], [1.0, 0.0]], vel=[[1.0, 0.0], [-1.0, 0.0]])
+    assert acc.computed()["safety_region_violations"] == 1
+    # Separating: θ = π ≥ θ^c → safe.
+    _tick(acc, 1, [[0.0, 0.0], [1.0, 0.0]], vel=[[-1.0, 0.0], [1.0, 0.0]])
+    # Head-on but beyond the sensing range (5 m): not counted.
+    _tick(acc, 2, [[0.0, 0.0], [6.0, 0.0]], vel=[[1.0, 0.0], [-1.0, 0.0]])
+    # Closing slowly from far enough: v = 0.02 m/s → Δr^C = sqrt(0.04 + 0.0004·4) ≈ 0.204 m.
+    _tick(acc, 3, [[0.0, 0.0], [1.0, 0.0]], vel=[[0.01, 0.0], [-0.01, 0.0]])
+    assert acc.computed()["safety_region_violations"] == 1
+
+
+def test_safety_region_obstacle_and_asymmetric_sensing() -> None:
+    # Robot 0 senses 1 but not vice versa: the pair is judged from robot 0's view alone.
+    acc = _acc(2, m=1, sense_range=np.array([3.0, 0.5]))
+    _tick(
+        acc,
+        0,
+        [[0.0, 0.0], [2.0, 0.0]],
+        vel=[[1.0, 0.0], [0.0, 0.0]],
+        opos=[[-2.0, 0.0]],
+        ovel=[[2.0, 0.0]],
+    )
+    # Pair (0, 1): head-on, Δr^C = sqrt(0.04 + 1·0.4/0.1) ≈ 2.01 m > 2 m → unsafe.
+    # Obstacle catching up from behind at 1 m/s relative: Δr^C = sqrt(0.36 + 1.2/0.1) > 2 m.
+    assert acc.computed()["safety_region_violations"] == 2
+    # Dead robots are not judged (and not sensed).
+    _tick(
+        acc,
+        1,
+        [[0.0, 0.0], [2.0, 0.0]],
+        vel=[[1.0, 0.0], [0.0, 0.0]],
+        opos=[[0.0, 20.0]],
+        alive=np.array([True, False]),
+    )
+    assert acc.computed()["safety_region_violations"] == 2
+
+
+def _view_unsafe(ri, vi, pj, vj, sense: float, l_pair: float, a_max: float, vrel: float) -> bool:  # type: ignore[no-untyped-def]
+    """Scalar reference: robot at ri, vi senses object at pj, vj and is outside X^S."""
+    rij = np.asarray(pj) - ri
+    d = float(np.hypot(*rij))
+    if d > sense:
+        return False
+    w = vi - np.asarray(vj)
+    speed = float(np.hypot(*w))
+    cos_t = float(w @ rij) / (d * speed) if speed > 0 else 0.0
+    theta = math.acos(max(-1.0, min(1.0, cos_t))) if speed > 0 else math.pi / 2
+    rate = -float(w @ rij) / d
+    return not in_safety_region(d, rate, theta, l_pair, a_max, vrel)
+
+
+def test_safety_violations_match_scalar_reference() -> None:
+    rng = np.random.default_rng(21)
+    n, m = 15, 3
+    ls = rng.uniform(1.0, 4.0, n)
+    a_max = rng.uniform(0.05, 1.0, n)
+    radii = rng.uniform(0.05, 0.2, n)
+    orad = rng.uniform(0.1, 0.5, m)
+    acc = _acc(n, m, sense_range=ls, a_max=a_max, radii=radii, obstacle_radius=orad)
+    expect = 0
+    for k in range(20):
+        pos = rng.uniform(0, 8, (n, 2))
+        vel = rng.uniform(-1.4, 1.4, (n, 2))
+        opos = rng.uniform(0, 8, (m, 2))
+        ovel = rng.uniform(-0.5, 0.5, (m, 2))
+        _tick(acc, k, pos, vel=vel, opos=opos, ovel=ovel)
+        for i, j in itertools.combinations(range(n), 2):
+            l_ij = radii[i] + radii[j]
+            expect += _view_unsafe(
+                pos[i], vel[i], pos[j], vel[j], ls[i], l_ij, a_max[i], 4.0
+            ) or _view_unsafe(pos[j], vel[j], pos[i], vel[i], ls[j], l_ij, a_max[j], 4.0)
+        for i in range(n):
+            for o in range(m):
+                vrel = 2.0 + float(np.hypot(*ovel[o]))
+                l_io = radii[i] + orad[o]
+                expect += _view_unsafe(
+                    pos[i], vel[i], opos[o], ovel[o], ls[i], l_io, a_max[i], vrel
+                )
+    got = acc.computed()["safety_region_violations"]
+    assert expect > 10  # the scenario is not trivially safe
+    assert got == expect
+
+
+def test_spread_and_convergence_on_synthetic_series() -> None:
+    n = 6
+    rng = np.random.default_rng(3)
+    offsets = rng.normal(size=(n, 2))
+    offsets -= offsets.mean(axis=0)
+    common = np.array([1.0, 0.5])
+    acc = _acc(n, spread_threshold=0.05)
+    spreads, times = [], []
+    for k in range(100):
+        t = 0.1 * k
+        vel = common + offsets * math.exp(-0.5 * t)
+        pos = np.column_stack([np.arange(n) * 1.0, np.zeros(n)])
+        _tick(acc, k, pos, vel=vel)
+        spreads.append(max(np.hypot(*(vel - vel.mean(axis=0)).T)))
+        times.append(t)
+    acc.finish(10.0)
+    out = acc.computed()
+    assert out["velocity_spread_initial"] == pytest.approx(spreads[0])
+    assert out["velocity_spread_final"] == pytest.approx(spreads[-1])
+    last_above = max(k for k, s in enumerate(spreads) if s >= 0.05)
+    assert out["convergence_time_s"] == pytest.approx(times[last_above + 1])
+    t_series, s_series = acc.spread_series()
+    np.testing.assert_allclose(s_series, spreads)
+    np.testing.assert_allclose(t_series, times)
+
+
+def test_convergence_resets_and_none_when_not_converged() -> None:
+    acc = _acc(2, spread_threshold=0.1)
+    pos = [[0.0, 0.0], [1.0, 0.0]]
+    for k, dv in enumerate([1.0, 0.01, 0.01, 0.5, 0.01, 0.01]):
+        _tick(acc, k, pos, vel=[[0.0, 0.0], [dv, 0.0]])
+    assert acc.computed()["convergence_time_s"] == pytest.approx(0.4)
+    acc.finish(0.6, pos=np.array(pos), vel=np.array([[0.0, 0.0], [0.9, 0.0]]))
+    out = acc.computed()
+    assert out["convergence_time_s"] is None  # the final state is spread out again
+    assert out["velocity_spread_final"] == pytest.approx(0.45)
+
+
+def test_spread_ignores_dead_robots() -> None:
+    acc = _acc(3)
+    _tick(
+        acc,
+        0,
+        [[0, 0], [1, 0], [2, 0]],
+        vel=[[1, 0], [1, 0], [-5, 0]],
+        alive=np.array([True, True, False]),
+    )
+    assert acc.computed()["velocity_spread_initial"] == 0.0
+
+
+def test_connectivity_fractions_on_hand_made_graphs() -> None:
+    acc = _acc(4, comm_range=np.array([1.5, 1.5, 1.5, 1.0]))
+    line = [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]
+    chain = [{1}, {2}, {3}, set()]  # directed edges, undirected chain 0-1-2-3
+    broken = [{1}, {0}, {3}, {2}]  # {0,1} and {2,3}
+    # tick 0: physical connected, logical connected
+    _tick(acc, 0, line, logical=chain)
+    # tick 1: physical connected, logical broken
+    _tick(acc, 1, line, logical=broken)
+    # tick 2: robot 3 is 1.2 m from 2, beyond min(l_2, l_3) = 1.0 → physical broken
+    _tick(acc, 2, [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.2, 0.0]], logical=chain)
+    # tick 3: robot 3 dead → the live robots {0,1,2} are connected in both graphs
+    _tick(
+        acc,
+        3,
+        [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.2, 0.0]],
+        logical=[*broken[:2], {1}, set()],
+        alive=np.array([True, True, True, False]),
+    )
+    out = acc.computed()
+    assert out["physical_connected_fraction"] == pytest.approx(3 / 4)
+    assert out["lmst_connected_fraction"] == pytest.approx(3 / 4)
+    assert out["lmst_connected_when_physical"] == pytest.approx(2 / 3)
+    # Physical degrees: ticks 0,1: 1+2+2+1; tick 2: 1+2+1+0; tick 3 (live only): 1+2+1.
+    assert out["mean_physical_degree"] == pytest.approx((6 + 6 + 4 + 4) / (4 + 4 + 4 + 3))
+    # Logical out-degree |LN_i| of live robots: 3, 4, 3, 3 (robot 3 dead at tick 3).
+    assert out["mean_logical_degree"] == pytest.approx((3 + 4 + 3 + 3) / 15)
+    assert out["max_logical_degree"] == 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(2, 15), seed=st.integers(0, 2**32 - 1))
+def test_graph_metrics_match_networkx(n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    comm = rng.uniform(1.0, 4.0, n)
+    acc = _acc(n, comm_range=comm)
+    phys_conn = lmst_conn = both = 0
+    deg_sum = ldeg_sum = alive_sum = 0
+    max_deg = 0
+    ticks = 4
+    for k in range(ticks):
+        pos = rng.uniform(0, 6, (n, 2))
+        alive = rng.random(n) > 0.2
+        logical = [
+            set(map(int, rng.choice(n, size=rng.integers(0, 3), replace=False))) - {i}
+            for i in range(n)
+        ]
+        _tick(acc, k, pos, logical=logical, alive=alive)
+        live = [i for i in range(n) if alive[i]]
+        g = nx.Graph()
+        g.add_nodes_from(live)
+        for i, j in itertools.combinations(live, 2):
+            if math.dist(pos[i], pos[j]) <= min(comm[i], comm[j]):
+                g.add_edge(i, j)
+        h = nx.Graph()
+        h.add_nodes_from(live)
+        h.add_edges_from((i, j) for i in live for j in logical[i] if alive[j])
+        pc = len(live) <= 1 or nx.is_connected(g)
+        lc = len(live) <= 1 or nx.is_connected(h)
+        phys_conn += pc
+        lmst_conn += lc
+        both += pc and lc
+        deg_sum += sum(d for _, d in g.degree())
+        ldeg_sum += sum(len(logical[i]) for i in live)
+        alive_sum += len(live)
+        max_deg = max([max_deg] + [len(logical[i]) for i in live])
+    out = acc.computed()
+    assert out["physical_connected_fraction"] == pytest.approx(phys_conn / ticks)
+    assert out["lmst_connected_fraction"] == pytest.approx(lmst_conn / ticks)
+    expect_when = both / phys_conn if phys_conn else None
+    assert out["lmst_connected_when_physical"] == pytest.approx(expect_when)
+    if alive_sum:
+        assert out["mean_physical_degree"] == pytest.approx(deg_sum / alive_sum)
+        assert out["mean_logical_degree"] == pytest.approx(ldeg_sum / alive_sum)
+    assert out["max_logical_degree"] == max_deg
+
+
+def test_speed_and_accel_maxima() -> None:
+    acc = _acc(2)
+    _tick(
+        acc, 0, [[0, 0], [5, 0]], vel=[[1.0, 1.0], [0.0, 0.5]], u=np.array([[0.06, 0.08], [0, 0]])
+    )
+    _tick(acc, 1, [[0, 0], [5, 0]], vel=[[0.0, 0.0], [1.5, 0.0]])
+    acc.finish(0.2, pos=np.array([[0, 0], [5, 0]]), vel=np.array([[0.0, 1.9], [0, 0]]))
+    out = acc.computed()
+    assert out["max_speed"] == pytest.approx(1.9)
+    assert out["max_accel"] == pytest.approx(0.1)
+
+
+def test_result_has_all_spec_keys_and_is_json() -> None:
+    acc = _acc(2)
+    _tick(acc, 0, [[0, 0], [1, 0]], vel=[[1.0, 0.0], [1.0, 0.2]], logical=[{1}, {0}])
+    acc.finish(0.1)
+    out = acc.result(EXTRA)
+    assert set(SPEC_KEYS) <= set(out)
+    text = json.dumps(out, allow_nan=False)  # raises on NaN/inf or numpy scalars
+    back = json.loads(text)
+    assert back["qp_solve_ms_p99"] is None  # NaN became null
+    assert back["wall_s"] == 0.5 and type(back["beacons_sent"]) is int
+    assert back["lmst_connected_fraction"] == 1.0
+
+
+def test_result_rejects_missing_or_clashing_extra() -> None:
+    acc = _acc(2)
+    _tick(acc, 0, [[0, 0], [1, 0]])
+    for key in EXTRA_KEYS:
+        partial = {k: v for k, v in EXTRA.items() if k != key}
+        with pytest.raises(ValueError, match=key):
+            acc.result(partial)
+    with pytest.raises(ValueError, match="collisions"):
+        acc.result({**EXTRA, "collisions": 0})
+
+
+def test_empty_run_is_json_with_nulls() -> None:
+    acc = _acc(3)
+    acc.finish(0.0)
+    out = acc.result(EXTRA)
+    json.dumps(out, allow_nan=False)
+    assert out["min_separation_m"] is None and out["physical_connected_fraction"] is None
+
+
+def test_bad_inputs() -> None:
+    acc = _acc(2)
+    with pytest.raises(ValueError, match="pos"):
+        _tick(acc, 0, [[0, 0], [1, 0], [2, 0]])
+    with pytest.raises(ValueError, match="logical"):
+        _tick(acc, 0, [[0, 0], [1, 0]], logical=[{5}, set()])
+    with pytest.raises(ValueError, match="pos"):
+        _tick(acc, 0, [[0, 0], [np.nan, 0]])
+    with pytest.raises(ValueError, match="radii"):
+        _acc(2, radii=np.array([0.1, -0.1]))
+    _tick(acc, 1, [[0, 0], [1, 0]])
+    with pytest.raises(ValueError, match="t"):
+        _tick(acc, 0, [[0, 0], [1, 0]])  # time went backwards
+
+
+# -- world.recorder: trajectory.npz and the event log, the run's other outputs ------------
+
+
+def test_recorder_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from world.recorder import Recorder, load_trajectory
+
+    n, m, samples = 4, 2, 37  # more samples than the capacity hint: buffers must grow
+    rng = np.random.default_rng(5)
+    rec = Recorder(n, m, capacity_hint=4, radius=np.full(n, 0.1), comm_range=5.0)
+    states, logicals = [], []
+    for k in range(samples):
+        pos, vel, u = rng.normal(size=(n, 2)), rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+        opos = rng.normal(size=(m, 2))
+        alive = rng.random(n) > 0.25
+        logical = [
+            set(map(int, rng.choice(n, size=rng.integers(0, 3), replace=False))) - {i}
+            for i in range(n)
+        ]
+        rec.record(2 * k, 0.05 * k, pos, vel, u, logical, opos, alive, k, k // 2, k - k // 2)
+        states.append((pos, vel, u, opos, alive))
+        logicals.append(logical)
+    with pytest.raises(ValueError, match="sense_range"):
+        rec.save(tmp_path / "x.npz")
+    path = rec.save(
+        tmp_path / "trajectory.npz", sense_range=np.full(n, 3.0), obstacle_radius=[0.5, 0.7]
+    )
+    traj = load_trajectory(path)
+    assert traj.pos.shape == (samples, n, 2) and traj.obstacle_pos.shape == (samples, m, 2)
+    assert traj.alive.dtype == np.bool_ and traj.logical_edges.dtype == np.int32
+    assert traj.beacons_in_range.dtype == np.int64
+    np.testing.assert_array_equal(traj.t, 0.05 * np.arange(samples))
+    np.testing.assert_array_equal(traj.k, 2 * np.arange(samples))
+    for k, (pos, vel, u, opos, alive) in enumerate(states):
+        np.testing.assert_array_equal(traj.pos[k], pos)
+        np.testing.assert_array_equal(traj.vel[k], vel)
+        np.testing.assert_array_equal(traj.u[k], u)
+        np.testing.assert_array_equal(traj.obstacle_pos[k], opos)
+        np.testing.assert_array_equal(traj.alive[k], alive)
+        assert traj.logical_at(k) == logicals[k]
+    assert traj.logical_at(-1) == logicals[-1]
+    np.testing.assert_array_equal(traj.beacons_delivered, np.arange(samples) // 2)
+    assert traj.comm_range.tolist() == [5.0] * n and traj.obstacle_radius.tolist() == [0.5, 0.7]
+    assert sum(len(s) for lg in logicals for s in lg) == traj.logical_edges.shape[0]
+
+
+def test_event_log_lines_are_flushed_json(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from world.recorder import EventLog
+
+    path = tmp_path / "events.jsonl"
+    log = EventLog(path)
+    log.log(1.5, "kill", robot=np.int64(3), groups={2, 1}, value=float("nan"))
+    # Readable before close: nothing is lost if the process dies here.
+    first = json.loads(path.read_text().splitlines()[0])
+    assert first == {"t": 1.5, "kind": "kill", "robot": 3, "groups": [1, 2], "value": None}
+    with log:
+        log.log(2.0, "channel_change", channel={"loss": "bernoulli", "p": 0.3})
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    assert [x["kind"] for x in lines] == ["kill", "channel_change"]
+    with pytest.raises(ValueError, match="closed"):
+        log.log(3.0, "late")

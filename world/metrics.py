@@ -1,0 +1,575 @@
+"""Run metrics (SPEC §8), accumulated tick by tick so that memory stays flat.
+
+Positions are in m, velocities in m/s, accelerations in m/s² (navigation frame). Every
+definition is written out in docs/world.md; the short form is in each docstring below.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse import coo_array
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from agents.safety import in_safety_region, pair_geometry
+
+__all__ = [
+    "COMPUTED_KEYS",
+    "EXTRA_KEYS",
+    "MAX_COLLISION_RECORDS",
+    "SPEC_KEYS",
+    "MetricsAccumulator",
+    "json_ready",
+]
+
+#: Every key SPEC §8 requires in metrics.json.
+SPEC_KEYS: tuple[str, ...] = (
+    "robots",
+    "duration_s",
+    "wall_s",
+    "collisions",
+    "min_separation_m",
+    "safety_region_violations",
+    "max_speed",
+    "max_accel",
+    "velocity_spread_initial",
+    "velocity_spread_final",
+    "convergence_time_s",
+    "physical_connected_fraction",
+    "lmst_connected_fraction",
+    "mean_physical_degree",
+    "mean_logical_degree",
+    "max_logical_degree",
+    "beacons_sent",
+    "beacons_delivered",
+    "beacons_lost",
+    "observed_loss_rate",
+    "qp_solves",
+    "qp_slack_active",
+    "qp_solve_ms_p50",
+    "qp_solve_ms_p99",
+    "deadline_misses",
+    "bad_messages",
+    "transmit_power_ratio",
+)
+
+#: Keys this module computes.
+COMPUTED_KEYS: tuple[str, ...] = (
+    "ticks",
+    "collisions",
+    "collision_pairs",
+    "collision_pairs_truncated",
+    "min_separation_m",
+    "safety_region_violations",
+    "max_speed",
+    "max_accel",
+    "velocity_spread_initial",
+    "velocity_spread_final",
+    "velocity_spread_threshold",
+    "convergence_time_s",
+    "physical_connected_fraction",
+    "lmst_connected_fraction",
+    "lmst_connected_when_physical",
+    "mean_physical_degree",
+    "mean_logical_degree",
+    "max_logical_degree",
+)
+
+#: SPEC keys the caller must pass to :meth:`MetricsAccumulator.result` in `extra`.
+EXTRA_KEYS: tuple[str, ...] = tuple(k for k in SPEC_KEYS if k not in COMPUTED_KEYS)
+
+#: At most this many contact events are listed in collision_pairs (all are counted).
+MAX_COLLISION_RECORDS = 1000
+
+
+def json_ready(value: Any) -> Any:
+    """Plain JSON data: numpy scalars/arrays to Python, tuples to lists, NaN/±inf to None."""
+    if isinstance(value, Mapping):
+        return {str(k): json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return [json_ready(v) for v in value.tolist()]
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if isinstance(value, int | np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if value is None or isinstance(value, str):
+        return value
+    raise ValueError(f"metrics: value {value!r} of type {type(value).__name__} is not JSON data")
+
+
+def _per_robot(name: str, value: ArrayLike, n: int, positive: bool) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or (positive and np.any(arr == 0.0)):
+        raise ValueError(f"{name}: must be finite and {'> 0' if positive else '>= 0'}")
+    return arr
+
+
+def _vectors(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.size == 0:
+        arr = arr.reshape(0, 2)
+    if arr.shape != (n, 2):
+        raise ValueError(f"{name}: expected shape ({n}, 2), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return arr
+
+
+def _norms(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.hypot(v[:, 0], v[:, 1])
+
+
+#: Below this many edges a Python union-find beats building a scipy sparse matrix.
+_UNION_FIND_MAX_EDGES = 1500
+
+
+def _is_connected(n: int, alive: NDArray[np.bool_], a: NDArray[Any], b: NDArray[Any]) -> bool:
+    """Whether the undirected graph on the live nodes with edges (a, b) (live ends) is connected."""
+    n_alive = int(alive.sum())
+    if n_alive <= 1:
+        return True
+    if a.size < n_alive - 1:
+        return False
+    degree = np.bincount(a, minlength=n) + np.bincount(b, minlength=n)
+    if np.any(degree[alive] == 0):
+        return False
+    if a.size > _UNION_FIND_MAX_EDGES:
+        graph = coo_array((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n)).tocsr()
+        _, labels = connected_components(graph, directed=False)
+        return bool(np.unique(labels[alive]).size == 1)
+    parent = list(range(n))
+    components = n_alive
+    for x, y in zip(a.tolist(), b.tolist(), strict=True):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        while parent[y] != y:
+            parent[y] = parent[parent[y]]
+            y = parent[y]
+        if x != y:
+            parent[max(x, y)] = min(x, y)
+            components -= 1
+            if components == 1:
+                return True
+    return components == 1
+
+
+class _Growable:
+    """Amortised-growth float64 buffer (for the per-tick spread series)."""
+
+    def __init__(self, capacity: int = 256) -> None:
+        self._data = np.empty(max(1, capacity), dtype=np.float64)
+        self._n = 0
+
+    def append(self, x: float) -> None:
+        if self._n == self._data.size:
+            self._data = np.concatenate([self._data, np.empty_like(self._data)])
+        self._data[self._n] = x
+        self._n += 1
+
+    def view(self) -> NDArray[np.float64]:
+        return self._data[: self._n].copy()
+
+
+class MetricsAccumulator:
+    """Streams the state of every tick into the SPEC §8 metrics.
+
+    n_robots N; radii, comm_range (l^R), sense_range (l^s) in m, a_max (m/s²), v_max (m/s)
+    as (N,) arrays or scalars; obstacle_radius (M,) m; dt the control period ΔT_c (s);
+    spread_threshold (m/s) for convergence_time_s. Call :meth:`on_tick` once per tick with the
+    state at that tick, :meth:`finish` once with the final state, then :meth:`result`.
+    """
+
+    def __init__(
+        self,
+        n_robots: int,
+        radii: ArrayLike,
+        comm_range: ArrayLike,
+        sense_range: ArrayLike,
+        a_max: ArrayLike,
+        v_max: ArrayLike,
+        obstacle_radius: ArrayLike,
+        dt: float,
+        spread_threshold: float = 0.05,
+        obstacle_ids: ArrayLike | None = None,
+    ) -> None:
+        if isinstance(n_robots, bool) or not isinstance(n_robots, int | np.integer):
+            raise ValueError(f"n_robots: expected an int, got {n_robots!r}")
+        if n_robots < 1:
+            raise ValueError(f"n_robots: must be >= 1, got {n_robots}")
+        n = self._n = int(n_robots)
+        self._radii = _per_robot("radii", radii, n, positive=True)
+        self._comm = _per_robot("comm_range", comm_range, n, positive=True)
+        self._sense = _per_robot("sense_range", sense_range, n, positive=True)
+        self._a_max = _per_robot("a_max", a_max, n, positive=True)
+        self._v_max = _per_robot("v_max", v_max, n, positive=True)
+        orad = np.asarray(obstacle_radius, dtype=np.float64).reshape(-1)
+        self._m = orad.size
+        self._orad = _per_robot("obstacle_radius", orad, self._m, positive=False)
+        if obstacle_ids is None:
+            self._oids = np.arange(self._m, dtype=np.int64)
+        else:
+            self._oids = np.asarray(obstacle_ids, dtype=np.int64).reshape(-1)
+            if self._oids.shape != (self._m,):
+                raise ValueError(f"obstacle_ids: expected shape ({self._m},)")
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt: must be finite and > 0, got {dt}")
+        if not (math.isfinite(spread_threshold) and spread_threshold > 0.0):
+            raise ValueError(f"spread_threshold: must be finite and > 0, got {spread_threshold}")
+        self._dt = float(dt)
+        self._threshold = float(spread_threshold)
+        s_max = float(self._radii.max())
+        o_max = float(self._orad.max()) if self._m else 0.0
+        self._s_max, self._o_max = s_max, o_max
+        # One pair query per tick serves contacts, sensing pairs and the physical graph.
+        self._r_pairs = max(float(self._sense.max()), float(self._comm.max()), 2.0 * s_max)
+        self._r_obst = max(float(self._sense.max()), s_max + o_max)
+
+        self._ticks = 0
+        self._t_last: float | None = None
+        self._finished = False
+        self._contacts_rr: set[int] = set()
+        self._contacts_ro: set[int] = set()
+        self._collisions = 0
+        self._collision_pairs: list[dict[str, Any]] = []
+        self._min_gap = math.inf
+        self._violations = 0
+        self._max_speed = 0.0
+        self._max_accel = 0.0
+        self._spread_initial: float | None = None
+        self._spread_last: float | None = None
+        self._converged_since: float | None = None
+        self._t_series = _Growable()
+        self._spread_series = _Growable()
+        self._phys_connected = 0
+        self._lmst_connected = 0
+        self._both_connected = 0
+        self._phys_degree_sum = 0
+        self._logical_degree_sum = 0
+        self._alive_sum = 0
+        self._max_logical_degree = 0
+
+    # -- per tick ------------------------------------------------------------------------
+
+    def on_tick(
+        self,
+        k: int,
+        t: float,
+        pos: ArrayLike,
+        vel: ArrayLike,
+        u_applied: ArrayLike,
+        logical: Sequence[set[int]],
+        obstacles_pos: ArrayLike,
+        obstacles_vel: ArrayLike,
+        alive: ArrayLike | None = None,
+    ) -> None:
+        """Account for tick k at time t (s): state before the step, u_applied of the step.
+
+        logical[i] is LN_i as reported by robot i's agent (ids of its logical neighbours).
+        """
+        if self._finished:
+            raise RuntimeError("metrics: on_tick after finish")
+        t = float(t)
+        if not math.isfinite(t) or (self._t_last is not None and t < self._t_last):
+            raise ValueError(f"t: must be finite and non-decreasing, got {t}")
+        n = self._n
+        p = _vectors("pos", pos, n)
+        v = _vectors("vel", vel, n)
+        u = _vectors("u_applied", u_applied, n)
+        live = self._alive(alive)
+        if len(logical) != n:
+            raise ValueError(f"logical: expected {n} sets, got {len(logical)}")
+
+        near = self._geometry(t, p, v, live, obstacles_pos, obstacles_vel)
+        self._max_accel = max(self._max_accel, float(_norms(u).max()))
+        self._record_spread(t, v, live)
+
+        # Physical graph: edge iff d <= min(l_a, l_b), between live robots.
+        a, b, d = near
+        ok = (d <= np.minimum(self._comm[a], self._comm[b])) & live[a] & live[b]
+        pa, pb = a[ok], b[ok]
+        phys = _is_connected(n, live, pa, pb)
+
+        # Logical graph: j in LN_i as an undirected edge, between live robots.
+        sizes = np.fromiter((len(s) for s in logical), dtype=np.int64, count=n)
+        la = np.repeat(np.arange(n, dtype=np.int64), sizes)
+        lb = np.fromiter(itertools.chain.from_iterable(logical), dtype=np.int64, count=la.size)
+        if lb.size and (lb.min() < 0 or lb.max() >= n):
+            raise ValueError(f"logical: neighbour ids must be in [0, {n})")
+        keep = live[la] & live[lb] & (la != lb)
+        lmst = _is_connected(n, live, la[keep], lb[keep])
+
+        self._ticks += 1
+        self._t_last = t
+        self._phys_connected += phys
+        self._lmst_connected += lmst
+        self._both_connected += phys and lmst
+        self._alive_sum += int(live.sum())
+        self._phys_degree_sum += 2 * int(pa.size)
+        live_sizes = sizes[live]
+        self._logical_degree_sum += int(live_sizes.sum())
+        if live_sizes.size:
+            self._max_logical_degree = max(self._max_logical_degree, int(live_sizes.max()))
+
+    def finish(
+        self,
+        t_final: float,
+        pos: ArrayLike | None = None,
+        vel: ArrayLike | None = None,
+        obstacles_pos: ArrayLike | None = None,
+        obstacles_vel: ArrayLike | None = None,
+        alive: ArrayLike | None = None,
+    ) -> None:
+        """Account for the final state at t_final (after the last step), if given.
+
+        The final state counts for the geometric metrics (contacts, separation, safety
+        region, speed) and the velocity spread, not for the graph metrics (there are no
+        reported LN_i for it).
+        """
+        if self._finished:
+            raise RuntimeError("metrics: finish called twice")
+        t = float(t_final)
+        if pos is not None:
+            if vel is None:
+                raise ValueError("vel: required with pos")
+            if not math.isfinite(t) or (self._t_last is not None and t < self._t_last):
+                raise ValueError(f"t_final: must be finite and >= the last tick, got {t}")
+            p = _vectors("pos", pos, self._n)
+            v = _vectors("vel", vel, self._n)
+            live = self._alive(alive)
+            opos = np.zeros((0, 2)) if obstacles_pos is None else obstacles_pos
+            ovel = (
+                np.zeros_like(np.asarray(opos, float)) if obstacles_vel is None else obstacles_vel
+            )
+            self._geometry(t, p, v, live, opos, ovel)
+            self._record_spread(t, v, live)
+        self._finished = True
+
+    # -- pieces --------------------------------------------------------------------------
+
+    def _alive(self, alive: ArrayLike | None) -> NDArray[np.bool_]:
+        if alive is None:
+            return np.ones(self._n, dtype=np.bool_)
+        live = np.asarray(alive, dtype=np.bool_)
+        if live.shape != (self._n,):
+            raise ValueError(f"alive: expected shape ({self._n},), got {live.shape}")
+        return live
+
+    def _record_spread(self, t: float, v: NDArray[np.float64], live: NDArray[np.bool_]) -> None:
+        vl = v[live]
+        spread = float(_norms(vl - vl.mean(axis=0)).max()) if vl.shape[0] else 0.0
+        if self._spread_initial is None:
+            self._spread_initial = spread
+        self._spread_last = spread
+        if spread >= self._threshold:
+            self._converged_since = None
+        elif self._converged_since is None:
+            self._converged_since = t
+        self._t_series.append(t)
+        self._spread_series.append(spread)
+
+    def _geometry(
+        self,
+        t: float,
+        p: NDArray[np.float64],
+        v: NDArray[np.float64],
+        live: NDArray[np.bool_],
+        obstacles_pos: ArrayLike,
+        obstacles_vel: ArrayLike,
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+        """Contacts, separation, safety region and speed; returns the near robot pairs."""
+        n, m = self._n, self._m
+        op = _vectors("obstacles_pos", obstacles_pos, m)
+        ov = _vectors("obstacles_vel", obstacles_vel, m)
+        self._max_speed = max(self._max_speed, float(_norms(v).max()))
+        s, ls = self._radii, self._sense
+
+        tree = cKDTree(p)
+        pairs = tree.query_pairs(self._r_pairs, output_type="ndarray").astype(np.int64)
+        a, b = pairs[:, 0], pairs[:, 1]
+        d = _norms(p[b] - p[a])
+        gap = d - s[a] - s[b]
+        self._min_gap = min(self._min_gap, self._min_robot_gap(tree, p, gap))
+        self._count_contacts(t, self._contacts_rr, a * n + b, gap < 0.0, a, b, "robot")
+
+        # Safety region (eq. 10) per view "robot i senses object j". A robot pair counts once
+        # if either robot, sensing the other, finds it outside X^S (the views differ only in
+        # a_max and in who senses whom); all views are evaluated in one vectorised call.
+        both = live[a] & live[b]
+        view_a = np.flatnonzero(both & (d <= ls[a]))
+        view_b = np.flatnonzero(both & (d <= ls[b]))
+        obs_i = [a[view_a], b[view_b]]
+        tgt_p = [p[b[view_a]], p[a[view_b]]]
+        tgt_v = [v[b[view_a]], v[a[view_b]]]
+        l_pair = [s[a[view_a]] + s[b[view_a]], s[a[view_b]] + s[b[view_b]]]
+        v_tgt = [self._v_max[b[view_a]], self._v_max[a[view_b]]]
+        group = [view_a, view_b]  # robot pairs are groups 0..P-1, obstacle views P, P+1, ...
+
+        if m:
+            otree = cKDTree(op)
+            sdm = tree.sparse_distance_matrix(otree, self._r_obst, output_type="ndarray")
+            ri, oj = sdm["i"].astype(np.int64), sdm["j"].astype(np.int64)
+            od = _norms(op[oj] - p[ri])
+            ogap = od - s[ri] - self._orad[oj]
+            self._min_gap = min(self._min_gap, self._min_obstacle_gap(tree, otree, p, ogap))
+            self._count_contacts(t, self._contacts_ro, ri * m + oj, ogap < 0.0, ri, oj, "obstacle")
+            view_o = np.flatnonzero(live[ri] & (od <= ls[ri]))
+            obs_i.append(ri[view_o])
+            tgt_p.append(op[oj[view_o]])
+            tgt_v.append(ov[oj[view_o]])
+            l_pair.append(s[ri[view_o]] + self._orad[oj[view_o]])
+            v_tgt.append(_norms(ov[oj[view_o]]))  # obstacles: their actual speed
+            group.append(a.size + np.arange(view_o.size))
+
+        obs = np.concatenate(obs_i)
+        if obs.size:
+            dist, rate, theta, _ = pair_geometry(
+                p[obs], v[obs], np.concatenate(tgt_p), np.concatenate(tgt_v)
+            )
+            safe = in_safety_region(
+                dist,
+                rate,
+                theta,
+                np.concatenate(l_pair),
+                self._a_max[obs],
+                self._v_max[obs] + np.concatenate(v_tgt),
+            )
+            unsafe_groups = np.concatenate(group)[~np.asarray(safe, dtype=np.bool_)]
+            self._violations += int(np.unique(unsafe_groups).size)
+        return a, b, d
+
+    def _min_robot_gap(
+        self, tree: cKDTree, p: NDArray[np.float64], gap: NDArray[np.float64]
+    ) -> float:
+        """Exact min over all robot pairs of ||r_ij|| − s_i − s_j, from the near pairs if enough."""
+        if self._n < 2:
+            return math.inf
+        s = self._radii
+        best = float(gap.min()) if gap.size else math.inf
+        if best <= self._r_pairs - 2.0 * self._s_max:
+            return best  # any pair farther than r_pairs has a larger gap
+        dist, idx = tree.query(p, k=2)
+        bound = float(np.min(dist[:, 1] - s - s[idx[:, 1]]))
+        far = tree.query_pairs(bound + 2.0 * self._s_max, output_type="ndarray")
+        if far.size:
+            fa, fb = far[:, 0], far[:, 1]
+            bound = min(bound, float(np.min(_norms(p[fb] - p[fa]) - s[fa] - s[fb])))
+        return bound
+
+    def _min_obstacle_gap(
+        self, tree: cKDTree, otree: cKDTree, p: NDArray[np.float64], gap: NDArray[np.float64]
+    ) -> float:
+        """Exact min over robot–obstacle pairs of ||r_io|| − s_i − s_o."""
+        best = float(gap.min()) if gap.size else math.inf
+        if best <= self._r_obst - self._s_max - self._o_max:
+            return best  # any pair farther than r_obst has a larger gap
+        dist, idx = otree.query(p, k=1)
+        bound = float(np.min(dist - self._radii - self._orad[idx]))
+        sdm = tree.sparse_distance_matrix(
+            otree, bound + self._s_max + self._o_max, output_type="ndarray"
+        )
+        if sdm.size:
+            ri, oj = sdm["i"].astype(np.int64), sdm["j"].astype(np.int64)
+            od = _norms(otree.data[oj] - p[ri])
+            bound = min(bound, float(np.min(od - self._radii[ri] - self._orad[oj])))
+        return bound
+
+    def _count_contacts(
+        self,
+        t: float,
+        current: set[int],
+        keys: NDArray[np.int64],
+        touching: NDArray[np.bool_],
+        first: NDArray[np.int64],
+        second: NDArray[np.int64],
+        kind: str,
+    ) -> None:
+        """A contact event is a pair whose gap becomes negative; it counts once while it lasts."""
+        now = set(keys[touching].tolist())
+        new = sorted(now - current)
+        if new:
+            self._collisions += len(new)
+            lookup = dict(
+                zip(
+                    keys[touching].tolist(),
+                    zip(first[touching].tolist(), second[touching].tolist(), strict=True),
+                    strict=True,
+                )
+            )
+            for key in new:
+                if len(self._collision_pairs) >= MAX_COLLISION_RECORDS:
+                    break
+                i, j = lookup[key]
+                other = int(self._oids[j]) if kind == "obstacle" else j
+                self._collision_pairs.append({"t": t, "kind": kind, "i": i, "j": other})
+        current.clear()
+        current.update(now)
+
+    # -- results -------------------------------------------------------------------------
+
+    @property
+    def ticks(self) -> int:
+        return self._ticks
+
+    def spread_series(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(t (K,) s, velocity spread (K,) m/s) over ticks, plus the final state if given."""
+        return self._t_series.view(), self._spread_series.view()
+
+    def computed(self) -> dict[str, Any]:
+        """The metrics this accumulator computes (JSON-ready)."""
+        ticks = self._ticks
+        alive_sum = self._alive_sum
+        out = {
+            "ticks": ticks,
+            "collisions": self._collisions,
+            "collision_pairs": self._collision_pairs,
+            "collision_pairs_truncated": self._collisions > len(self._collision_pairs),
+            "min_separation_m": self._min_gap,
+            "safety_region_violations": self._violations,
+            "max_speed": self._max_speed,
+            "max_accel": self._max_accel,
+            "velocity_spread_initial": self._spread_initial,
+            "velocity_spread_final": self._spread_last,
+            "velocity_spread_threshold": self._threshold,
+            "convergence_time_s": self._converged_since,
+            "physical_connected_fraction": self._phys_connected / ticks if ticks else None,
+            "lmst_connected_fraction": self._lmst_connected / ticks if ticks else None,
+            "lmst_connected_when_physical": (
+                self._both_connected / self._phys_connected if self._phys_connected else None
+            ),
+            "mean_physical_degree": self._phys_degree_sum / alive_sum if alive_sum else None,
+            "mean_logical_degree": self._logical_degree_sum / alive_sum if alive_sum else None,
+            "max_logical_degree": self._max_logical_degree,
+        }
+        return json_ready(out)
+
+    def result(self, extra: Mapping[str, Any]) -> dict[str, Any]:
+        """metrics.json content: the computed metrics plus `extra` from the caller.
+
+        extra must hold every key of EXTRA_KEYS (robots, duration_s, wall_s, beacons_*,
+        observed_loss_rate, qp_*, deadline_misses, bad_messages, transmit_power_ratio) and
+        may add more; it may not redefine a computed key. Raises ValueError otherwise.
+        """
+        missing = [k for k in EXTRA_KEYS if k not in extra]
+        if missing:
+            raise ValueError(f"extra: missing metrics {missing}")
+        clash = sorted(k for k in extra if k in COMPUTED_KEYS)
+        if clash:
+            raise ValueError(f"extra: keys {clash} are computed by MetricsAccumulator")
+        out = {**self.computed(), **json_ready(dict(extra))}
+        return dict(sorted(out.items()))

@@ -1,0 +1,164 @@
+"""On-board sensing (paper Definition 3): what each robot sees within its sensing range l^s_i.
+
+Robot i senses every other live robot and every obstacle whose centre is within l^s_i of its
+own centre (||r_j − r_i|| <= l^s_i, navigation frame, m). Spatial queries use cKDTree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+__all__ = ["KIND_OBSTACLE", "KIND_ROBOT", "SensedSet", "sense"]
+
+KIND_ROBOT = "robot"
+KIND_OBSTACLE = "obstacle"
+_KIND_DTYPE = "<U8"
+
+
+@dataclass(frozen=True)
+class SensedSet:
+    """What one robot senses: K objects sorted by (kind, id), i.e. obstacles first.
+
+    ids (K,) int64 (robot id, or obstacle id as given); kinds (K,) str ("robot"/"obstacle");
+    pos (K, 2) m; vel (K, 2) m/s; radius (K,) m.
+    """
+
+    ids: NDArray[np.int64]
+    kinds: NDArray[np.str_]
+    pos: NDArray[np.float64]
+    vel: NDArray[np.float64]
+    radius: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.ids.size)
+
+
+def _vectors(name: str, value: ArrayLike, n: int | None) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.size == 0:
+        arr = arr.reshape(0, 2)
+    if arr.ndim != 2 or arr.shape[1] != 2 or (n is not None and arr.shape[0] != n):
+        want = "(N, 2)" if n is None else f"({n}, 2)"
+        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return arr
+
+
+def _scalars(name: str, value: ArrayLike, n: int, positive: bool) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or (positive and np.any(arr == 0.0)):
+        raise ValueError(f"{name}: must be finite and {'> 0' if positive else '>= 0'}")
+    return arr
+
+
+def _pair_distance(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    diff = b - a
+    return np.hypot(diff[:, 0], diff[:, 1])
+
+
+def _margin(r: float) -> float:
+    """Query radius slightly above r; the exact `<=` test is applied afterwards."""
+    return r * (1.0 + 1e-9) + 1e-12
+
+
+def sense(
+    positions: ArrayLike,
+    velocities: ArrayLike,
+    radii: ArrayLike,
+    sense_range: ArrayLike,
+    obstacles_pos: ArrayLike,
+    obstacles_vel: ArrayLike,
+    obstacles_radius: ArrayLike,
+    alive: ArrayLike | None = None,
+    obstacle_ids: ArrayLike | None = None,
+) -> list[SensedSet]:
+    """Sensed sets of all N robots (list index = robot id).
+
+    positions, velocities (N, 2) m, m/s; radii, sense_range (N,) m; obstacles_pos,
+    obstacles_vel (M, 2); obstacles_radius (M,) m; alive (N,) bool or None (all alive);
+    obstacle_ids (M,) int or None (0..M-1). Dead robots are sensed by nobody and sense
+    nothing (their set is empty). A robot never senses itself.
+    """
+    pos = _vectors("positions", positions, None)
+    n = pos.shape[0]
+    vel = _vectors("velocities", velocities, n)
+    rad = _scalars("radii", radii, n, positive=False)
+    rng_s = _scalars("sense_range", sense_range, n, positive=True)
+    opos = _vectors("obstacles_pos", obstacles_pos, None)
+    m = opos.shape[0]
+    ovel = _vectors("obstacles_vel", obstacles_vel, m)
+    orad = _scalars("obstacles_radius", obstacles_radius, m, positive=False)
+    live = np.ones(n, dtype=np.bool_) if alive is None else np.asarray(alive, dtype=np.bool_)
+    if live.shape != (n,):
+        raise ValueError(f"alive: expected shape ({n},), got {live.shape}")
+    if obstacle_ids is None:
+        oids = np.arange(m, dtype=np.int64)
+    else:
+        oids = np.asarray(obstacle_ids, dtype=np.int64).reshape(-1)
+        if oids.shape != (m,):
+            raise ValueError(f"obstacle_ids: expected shape ({m},), got {oids.shape}")
+        if np.unique(oids).size != m:
+            raise ValueError("obstacle_ids: ids must be unique")
+    if n == 0:
+        return []
+
+    # Robot-robot: unordered candidate pairs, both directions, exact per-observer range.
+    tree = cKDTree(pos)
+    r_max = float(rng_s.max())
+    pairs = tree.query_pairs(_margin(r_max), output_type="ndarray").astype(np.int64)
+    obs_i = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    tgt_j = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    d = _pair_distance(pos[obs_i], pos[tgt_j])
+    ok = (d <= rng_s[obs_i]) & live[obs_i] & live[tgt_j]
+    obs_i, tgt_j = obs_i[ok], tgt_j[ok]
+
+    # Robot-obstacle.
+    if m > 0:
+        otree = cKDTree(opos)
+        sdm = tree.sparse_distance_matrix(otree, _margin(r_max), output_type="ndarray")
+        oi = sdm["i"].astype(np.int64)
+        oj = sdm["j"].astype(np.int64)
+        od = _pair_distance(pos[oi], opos[oj])
+        ok_o = (od <= rng_s[oi]) & live[oi]
+        oi, oj = oi[ok_o], oj[ok_o]
+    else:
+        oi = oj = np.zeros(0, dtype=np.int64)
+
+    # Sort every observer's hits by (kind, id): "obstacle" < "robot".
+    observer = np.concatenate([oi, obs_i])
+    is_robot = np.concatenate([np.zeros(oi.size, np.bool_), np.ones(obs_i.size, np.bool_)])
+    index = np.concatenate([oj, tgt_j])  # obstacle row or robot id
+    ident = np.concatenate([oids[oj], tgt_j])
+    order = np.lexsort((ident, is_robot, observer))
+    observer, is_robot, index, ident = observer[order], is_robot[order], index[order], ident[order]
+
+    # One lookup table: rows 0..M-1 are obstacles, rows M..M+N-1 robots.
+    row = np.where(is_robot, m + index, index)
+    all_pos = np.concatenate([opos, pos])[row]
+    all_vel = np.concatenate([ovel, vel])[row]
+    all_rad = np.concatenate([orad, rad])[row]
+    kinds = np.where(is_robot, KIND_ROBOT, KIND_OBSTACLE).astype(_KIND_DTYPE)
+
+    bounds = np.searchsorted(observer, np.arange(n + 1))
+    out: list[SensedSet] = []
+    for i in range(n):
+        lo, hi = int(bounds[i]), int(bounds[i + 1])
+        out.append(
+            SensedSet(
+                ids=ident[lo:hi].copy(),
+                kinds=kinds[lo:hi].copy(),
+                pos=all_pos[lo:hi].copy(),
+                vel=all_vel[lo:hi].copy(),
+                radius=all_rad[lo:hi].copy(),
+            )
+        )
+    return out
