@@ -1,0 +1,761 @@
+"""Zenoh sessions for lmst-swarm: configs, an embedded router, and the asyncio bridge.
+
+The only module of the project that imports zenoh. Everything is explicit: endpoints
+are named (``tcp/127.0.0.1:7447``), multicast scouting and gossip are off, and a
+client that cannot reach its router within the timeout fails with
+:class:`TransportError`.
+
+:class:`Transport` wraps one client session for asyncio code. Zenoh delivers samples
+on its own threads; the bridge there only appends ``(key, payload)`` to a lock-guarded
+deque and, if no wake-up is pending, schedules one ``loop.call_soon_threadsafe``
+(one wake-up per burst, not per sample). Handlers then run on the event loop thread,
+in arrival order across all subscriptions of the session. Nothing asyncio is touched
+from a zenoh thread.
+
+Callbacks are declared with ``indirect=False`` (run on the zenoh receive thread, not
+on one Python thread per subscriber): zenoh-python's default indirect callbacks give
+every subscriber its own thread, which reorders samples of different keys (measured:
+9 866 of 10 000 alternating a/b samples out of order), while direct callbacks keep the
+per-session FIFO order the world and the agents rely on (see docs/protocol.md).
+
+:class:`SyncTransport` is the same without asyncio (launcher, tests): its handlers run
+on a zenoh thread and must be short and thread-safe.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import json
+import logging
+import math
+import re
+import socket
+import threading
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Final, Self, TypeVar
+
+import zenoh
+
+__all__ = [
+    "DEFAULT_CLOSE_TIMEOUT_S",
+    "DEFAULT_CONNECT_TIMEOUT_S",
+    "AliveToken",
+    "EmbeddedRouter",
+    "Subscription",
+    "SyncTransport",
+    "Transport",
+    "TransportClosed",
+    "TransportError",
+    "TransportStats",
+    "client_config",
+    "free_loopback_port",
+    "router_config",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONNECT_TIMEOUT_S: Final = 5.0
+DEFAULT_CLOSE_TIMEOUT_S: Final = 5.0
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
+
+DataHandler = Callable[[str, bytes], None]
+AliveHandler = Callable[[str, bool], None]
+T = TypeVar("T")
+
+
+class TransportError(RuntimeError):
+    """A zenoh session could not be opened, used or closed as asked."""
+
+
+class TransportClosed(TransportError):
+    """The transport was used after :meth:`Transport.close`."""
+
+
+# --------------------------------------------------------------------------- config
+
+
+def _check_endpoints(endpoints: Sequence[str], name: str) -> list[str]:
+    if isinstance(endpoints, str) or not isinstance(endpoints, Sequence):
+        raise ValueError(f"{name} must be a list of endpoints, got {endpoints!r}")
+    checked = list(endpoints)
+    for endpoint in checked:
+        if not isinstance(endpoint, str) or _ENDPOINT.fullmatch(endpoint) is None:
+            raise ValueError(f"{name}: bad endpoint {endpoint!r} (expected e.g. tcp/HOST:PORT)")
+    return checked
+
+
+def _config(document: dict[str, Any]) -> zenoh.Config:
+    try:
+        return zenoh.Config.from_json5(json.dumps(document))
+    except zenoh.ZError as exc:
+        raise ValueError(f"invalid zenoh config: {exc}") from exc
+
+
+def _no_discovery() -> dict[str, Any]:
+    # delay 0: without it, opening waits 500 ms for scouting that is disabled anyway.
+    return {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0}
+
+
+def router_config(listen: Sequence[str], connect: Sequence[str] = ()) -> zenoh.Config:
+    """Router-mode config listening on ``listen`` (and linked to routers ``connect``).
+
+    Fails at open if a listen endpoint cannot be bound.
+    """
+    listen_eps = _check_endpoints(listen, "listen")
+    if not listen_eps:
+        raise ValueError("listen: a router needs at least one endpoint")
+    return _config(
+        {
+            "mode": "router",
+            "listen": {"endpoints": listen_eps, "exit_on_failure": True},
+            "connect": {"endpoints": _check_endpoints(connect, "connect")},
+            "scouting": _no_discovery(),
+        }
+    )
+
+
+def client_config(
+    connect: Sequence[str], timeout_ms: int = int(DEFAULT_CONNECT_TIMEOUT_S * 1000)
+) -> zenoh.Config:
+    """Client-mode config connecting only to ``connect``; open fails after ``timeout_ms``."""
+    endpoints = _check_endpoints(connect, "connect")
+    if not endpoints:
+        raise ValueError("connect: a client needs at least one router endpoint")
+    if type(timeout_ms) is not int or timeout_ms <= 0:
+        raise ValueError(f"timeout_ms must be an int > 0, got {timeout_ms!r}")
+    return _config(
+        {
+            "mode": "client",
+            "connect": {"endpoints": endpoints, "timeout_ms": timeout_ms, "exit_on_failure": True},
+            "listen": {"endpoints": []},
+            "scouting": _no_discovery(),
+        }
+    )
+
+
+def _check_timeout(timeout_s: float, name: str) -> float:
+    if not (isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s > 0):
+        raise ValueError(f"{name} must be a finite number of seconds > 0, got {timeout_s!r}")
+    return float(timeout_s)
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (the OS picked it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+# --------------------------------------------------------------------------- threads
+
+
+def _in_daemon_thread(fn: Callable[[], T], name: str) -> concurrent.futures.Future[T]:
+    """Run ``fn`` in a fresh daemon thread: a hung zenoh call can never block exit."""
+    future: concurrent.futures.Future[T] = concurrent.futures.Future()
+
+    def run() -> None:
+        if not future.set_running_or_notify_cancel():
+            return
+        try:
+            future.set_result(fn())
+        except BaseException as exc:  # handed to the waiting caller, not swallowed
+            future.set_exception(exc)
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    return future
+
+
+def _close_quietly(session: zenoh.Session) -> None:
+    try:
+        session.close()
+    except zenoh.ZError as exc:
+        log.warning("closing an abandoned zenoh session failed: %s", exc)
+
+
+def _is_matching(publisher: zenoh.Publisher) -> bool:
+    # zenoh-python 1.10 returns a MatchingStatus object (always truthy), not the bool its
+    # stub declares; accept both.
+    status: Any = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
+def _undeclare_quietly(entity: Any) -> None:
+    if entity is not None:
+        with contextlib.suppress(zenoh.ZError):  # already gone with its session
+            entity.undeclare()
+
+
+def _open_client(endpoints: list[str], timeout_s: float) -> zenoh.Session:
+    config = client_config(endpoints, timeout_ms=max(1, round(timeout_s * 1000)))
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise TransportError(
+            f"could not connect to {', '.join(endpoints)} within {timeout_s:g} s"
+        ) from exc
+
+
+def _open_client_bounded(endpoints: list[str], timeout_s: float) -> zenoh.Session:
+    """Blocking open, bounded even if zenoh overruns its own connect timeout."""
+    future = _in_daemon_thread(lambda: _open_client(endpoints, timeout_s), "zenoh-open")
+    try:
+        return future.result(timeout=timeout_s + 2.0)
+    except concurrent.futures.TimeoutError:
+        future.add_done_callback(_close_if_opened)
+        raise TransportError(
+            f"could not connect to {', '.join(endpoints)} within {timeout_s:g} s (open hung)"
+        ) from None
+
+
+def _close_if_opened(future: concurrent.futures.Future[zenoh.Session]) -> None:
+    if not future.cancelled() and future.exception() is None:
+        _close_quietly(future.result())
+
+
+# --------------------------------------------------------------------------- router
+
+
+class EmbeddedRouter:
+    """A zenoh router inside this process, listening on ``tcp/<host>:<port>``.
+
+    With ``port=None`` a free port is chosen, and another one tried if binding fails
+    (another process took it meanwhile), up to ``attempts`` times. Use as a context
+    manager or call :meth:`open` / :meth:`close`; close is bounded by ``close_timeout_s``.
+    """
+
+    def __init__(
+        self,
+        port: int | None = None,
+        *,
+        host: str = "127.0.0.1",
+        connect: Sequence[str] = (),
+        attempts: int = 8,
+        close_timeout_s: float = DEFAULT_CLOSE_TIMEOUT_S,
+    ) -> None:
+        if port is not None and (type(port) is not int or not 0 < port < 65536):
+            raise ValueError(f"port must be an int in 1..65535 or None, got {port!r}")
+        if type(attempts) is not int or attempts < 1:
+            raise ValueError(f"attempts must be an int >= 1, got {attempts!r}")
+        self._port = port
+        self._host = host
+        self._connect = _check_endpoints(connect, "connect")
+        self._attempts = attempts if port is None else 1
+        self._close_timeout_s = _check_timeout(close_timeout_s, "close_timeout_s")
+        self._session: zenoh.Session | None = None
+        self._endpoint: str | None = None
+
+    @property
+    def endpoint(self) -> str:
+        """``tcp/<host>:<port>`` of the open router."""
+        if self._endpoint is None:
+            raise TransportError("router is not open")
+        return self._endpoint
+
+    def open(self) -> Self:
+        """Open the router session; raises TransportError if no port could be bound."""
+        if self._session is not None:
+            return self
+        last_error: zenoh.ZError | None = None
+        for _ in range(self._attempts):
+            port = self._port if self._port is not None else free_loopback_port()
+            endpoint = f"tcp/{self._host}:{port}"
+            try:
+                self._session = zenoh.open(router_config([endpoint], self._connect))
+            except zenoh.ZError as exc:
+                last_error = exc
+                log.debug("router could not listen on %s: %s", endpoint, exc)
+                continue
+            self._endpoint = endpoint
+            log.info("embedded zenoh router listening on %s", endpoint)
+            return self
+        raise TransportError(
+            f"router could not listen on tcp/{self._host} after {self._attempts} attempt(s)"
+        ) from last_error
+
+    def close(self) -> None:
+        """Close the router session within ``close_timeout_s`` (TransportError if not)."""
+        session, self._session, self._endpoint = self._session, None, None
+        if session is None:
+            return
+        future = _in_daemon_thread(session.close, "zenoh-router-close")
+        try:
+            future.result(timeout=self._close_timeout_s)
+        except concurrent.futures.TimeoutError:
+            raise TransportError(
+                f"router close did not complete within {self._close_timeout_s:g} s"
+            ) from None
+
+    def __enter__(self) -> Self:
+        return self.open()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- handles
+
+
+@dataclass
+class TransportStats:
+    """Counters of one transport (for metrics and for measuring the bridge)."""
+
+    published: int = 0
+    received: int = 0
+    wakeups: int = 0  # event-loop wake-ups (coalesced: <= received)
+    handler_errors: int = 0
+    dropped_after_close: int = 0
+
+
+class Subscription:
+    """A data or liveliness subscription; :meth:`undeclare` stops its handler at once."""
+
+    def __init__(self, key_expr: str, handler: Callable[[str, Any], None]) -> None:
+        self.key_expr = key_expr
+        self.handler = handler
+        self.active = True
+        self._zenoh: zenoh.Subscriber[None] | None = None
+
+    def undeclare(self) -> None:
+        """Stop delivering (immediately, even samples already queued) and undeclare."""
+        self.active = False
+        entity, self._zenoh = self._zenoh, None
+        _undeclare_quietly(entity)
+
+
+class AliveToken:
+    """A liveliness token; present for watchers until :meth:`undeclare` or close."""
+
+    def __init__(self, key: str, token: zenoh.LivelinessToken) -> None:
+        self.key = key
+        self._token: zenoh.LivelinessToken | None = token
+
+    def undeclare(self) -> None:
+        """Withdraw the token (watchers see ``alive=False``)."""
+        token, self._token = self._token, None
+        _undeclare_quietly(token)
+
+
+# ----------------------------------------------------------------------- session core
+
+
+class _Session:
+    """One zenoh session with cached publishers and every entity it declared."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.closed = False
+        self.stats = TransportStats()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscriptions: list[Subscription] = []
+        self._tokens: list[AliveToken] = []
+        self._declare_lock = threading.Lock()
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise TransportClosed("transport is closed")
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            with self._declare_lock:
+                self._check_open()
+                publisher = self._publishers.get(key)
+                if publisher is None:
+                    publisher = self._declare_publisher(key)
+                    self._publishers[key] = publisher
+        return publisher
+
+    def _declare_publisher(self, key: str) -> zenoh.Publisher:
+        try:
+            return self.session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.DATA,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot publish on {key!r}: {exc}") from exc
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._check_open()
+        if not isinstance(payload, bytes | bytearray | memoryview):
+            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        publisher = self.publisher(key)
+        try:
+            publisher.put(bytes(payload) if type(payload) is not bytes else payload)
+        except zenoh.ZError as exc:
+            self._check_open()
+            raise TransportError(f"publish on {key!r} failed: {exc}") from exc
+        self.stats.published += 1
+
+    def subscribe(
+        self, key_expr: str, handler: DataHandler, deliver: Callable[[Subscription, str, Any], None]
+    ) -> Subscription:
+        subscription = Subscription(key_expr, handler)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if subscription.active and sample.kind == zenoh.SampleKind.PUT:
+                deliver(subscription, str(sample.key_expr), sample.payload.to_bytes())
+
+        with self._declare_lock:
+            self._check_open()
+            try:
+                subscription._zenoh = self.session.declare_subscriber(
+                    key_expr, zenoh.handlers.Callback(on_sample, indirect=False)
+                )
+            except zenoh.ZError as exc:
+                raise TransportError(f"cannot subscribe to {key_expr!r}: {exc}") from exc
+            self._subscriptions.append(subscription)
+        return subscription
+
+    def watch_alive(
+        self,
+        key_expr: str,
+        on_change: AliveHandler,
+        deliver: Callable[[Subscription, str, Any], None],
+    ) -> Subscription:
+        subscription = Subscription(key_expr, on_change)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if subscription.active:
+                alive = sample.kind == zenoh.SampleKind.PUT
+                deliver(subscription, str(sample.key_expr), alive)
+
+        with self._declare_lock:
+            self._check_open()
+            try:
+                subscription._zenoh = self.session.liveliness().declare_subscriber(
+                    key_expr, zenoh.handlers.Callback(on_sample, indirect=False), history=True
+                )
+            except zenoh.ZError as exc:
+                raise TransportError(f"cannot watch liveliness {key_expr!r}: {exc}") from exc
+            self._subscriptions.append(subscription)
+        return subscription
+
+    def watch_matching(self, key: str, on_match: Callable[[], None]) -> Any:
+        """A matching listener calling ``on_match`` once subscribers match ``key``.
+
+        Returns None (and never calls ``on_match``) if they match already.
+        """
+        publisher = self.publisher(key)
+        if _is_matching(publisher):
+            return None
+
+        def on_status(status: zenoh.MatchingStatus) -> None:
+            if status.matching:
+                on_match()
+
+        listener = publisher.declare_matching_listener(
+            zenoh.handlers.Callback(on_status, indirect=False)
+        )
+        if _is_matching(publisher):  # matched between the check and the declaration
+            on_match()
+        return listener
+
+    def declare_alive(self, key: str) -> AliveToken:
+        with self._declare_lock:
+            self._check_open()
+            try:
+                token = AliveToken(key, self.session.liveliness().declare_token(key))
+            except zenoh.ZError as exc:
+                raise TransportError(f"cannot declare liveliness {key!r}: {exc}") from exc
+            self._tokens.append(token)
+        return token
+
+    def mark_closed(self) -> None:
+        with self._declare_lock:
+            self.closed = True
+            for subscription in self._subscriptions:
+                subscription.active = False
+
+    def close_blocking(self) -> None:
+        """Undeclare everything, then close the session (call after mark_closed)."""
+        for subscription in self._subscriptions:
+            subscription.undeclare()
+        for token in self._tokens:
+            token.undeclare()
+        for publisher in self._publishers.values():
+            _undeclare_quietly(publisher)
+        self._subscriptions.clear()
+        self._tokens.clear()
+        self._publishers.clear()
+        self.session.close()
+
+
+# -------------------------------------------------------------------------- asyncio
+
+
+class Transport:
+    """A zenoh client session for asyncio code; handlers run on the event loop.
+
+    Open with ``await Transport.open([endpoint])`` (or ``async with``). Publishing is
+    reliable, priority Data, congestion control BLOCK (never dropped; ``publish`` may
+    block briefly if the link's queue is full) and keeps the session's FIFO order
+    across keys.
+    """
+
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
+        """Wrap an open session; prefer :meth:`open`."""
+        self._core = _Session(session)
+        self._loop = loop
+        self._inbox: deque[tuple[Subscription, str, Any]] = deque()
+        self._inbox_lock = threading.Lock()
+        self._wake_pending = False
+        self._close_future: asyncio.Future[None] | None = None
+
+    @classmethod
+    async def open(
+        cls,
+        connect: Sequence[str],
+        loop: asyncio.AbstractEventLoop | None = None,
+        *,
+        timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
+    ) -> Transport:
+        """Connect a client session to the routers ``connect``.
+
+        ``loop`` is where handlers run (default: the running loop). Raises
+        TransportError if no router answers within ``timeout_s``.
+        """
+        endpoints = _check_endpoints(connect, "connect")
+        if not endpoints:
+            raise ValueError("connect: a client needs at least one router endpoint")
+        timeout_s = _check_timeout(timeout_s, "timeout_s")
+        loop = loop if loop is not None else asyncio.get_running_loop()
+        future = _in_daemon_thread(lambda: _open_client(endpoints, timeout_s), "zenoh-open")
+        try:
+            session = await asyncio.wait_for(asyncio.wrap_future(future), timeout_s + 2.0)
+        except TimeoutError:
+            future.add_done_callback(_close_if_opened)
+            raise TransportError(
+                f"could not connect to {', '.join(endpoints)} within {timeout_s:g} s (open hung)"
+            ) from None
+        return cls(session, loop)
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` started."""
+        return self._core.closed
+
+    @property
+    def stats(self) -> TransportStats:
+        """Counters: published, received, wake-ups, handler errors."""
+        return self._core.stats
+
+    @property
+    def zid(self) -> str:
+        """Zenoh id of this session."""
+        return str(self._core.session.zid())
+
+    def publish(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key`` (publisher declared once per key, then cached)."""
+        self._core.publish(key, payload)
+
+    def subscribe(self, key_expr: str, handler: DataHandler) -> Subscription:
+        """Call ``handler(key, payload)`` on the loop for every sample on ``key_expr``."""
+        return self._core.subscribe(key_expr, handler, self._enqueue)
+
+    def declare_alive(self, key: str) -> AliveToken:
+        """Declare a liveliness token on ``key`` for as long as this session lives."""
+        return self._core.declare_alive(key)
+
+    def watch_alive(self, key_expr: str, on_change: AliveHandler) -> Subscription:
+        """Call ``on_change(key, alive)`` on the loop when tokens on ``key_expr`` come or go.
+
+        Tokens present at declaration are reported too (``alive=True``).
+        """
+        return self._core.watch_alive(key_expr, on_change, self._enqueue)
+
+    @property
+    def pending(self) -> int:
+        """Samples received by zenoh and queued for the loop, not yet handled."""
+        return len(self._inbox)
+
+    async def wait_matching(self, key: str, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S) -> None:
+        """Wait until some subscriber matches ``key`` (TransportError after ``timeout_s``).
+
+        Declares (and caches) the publisher for ``key``.
+        """
+        timeout_s = _check_timeout(timeout_s, "timeout_s")
+        matched = asyncio.Event()
+
+        def on_match() -> None:
+            with contextlib.suppress(RuntimeError):  # loop already closed
+                self._loop.call_soon_threadsafe(matched.set)
+
+        listener = self._core.watch_matching(key, on_match)
+        try:
+            if listener is not None:
+                await asyncio.wait_for(matched.wait(), timeout_s)
+        except TimeoutError:
+            raise TransportError(f"no subscriber matched {key!r} within {timeout_s:g} s") from None
+        finally:
+            _undeclare_quietly(listener)
+
+    # -- bridge: zenoh thread side
+    def _enqueue(self, subscription: Subscription, key: str, value: Any) -> None:
+        with self._inbox_lock:
+            self._inbox.append((subscription, key, value))
+            if self._wake_pending:
+                return
+            self._wake_pending = True
+        try:
+            self._loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed: nobody is left to deliver to
+            self._core.stats.dropped_after_close += 1
+
+    # -- bridge: event loop side
+    def _drain(self) -> None:
+        with self._inbox_lock:
+            batch, self._inbox = self._inbox, deque()
+            self._wake_pending = False
+        stats = self._core.stats
+        stats.wakeups += 1
+        for subscription, key, value in batch:
+            if not subscription.active:
+                continue
+            stats.received += 1
+            try:
+                subscription.handler(key, value)
+            except Exception as exc:
+                # A handler bug must not stop delivery to the others: report it through
+                # the loop's exception handler (logged by default) and carry on.
+                stats.handler_errors += 1
+                self._loop.call_exception_handler(
+                    {
+                        "message": f"handler for {subscription.key_expr!r} failed on {key!r}",
+                        "exception": exc,
+                    }
+                )
+
+    async def close(self, timeout: float = DEFAULT_CLOSE_TIMEOUT_S) -> None:
+        """Undeclare everything and close the session, in a thread, within ``timeout`` s.
+
+        No handler runs after close starts. Raises TransportError on timeout (the
+        closing thread is a daemon: it cannot block interpreter exit). Idempotent.
+        """
+        timeout = _check_timeout(timeout, "timeout")
+        if self._close_future is None:
+            self._core.mark_closed()
+            self._close_future = asyncio.wrap_future(
+                _in_daemon_thread(self._core.close_blocking, "zenoh-close")
+            )
+        try:
+            await asyncio.wait_for(asyncio.shield(self._close_future), timeout)
+        except TimeoutError:
+            raise TransportError(f"close did not complete within {timeout:g} s") from None
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+
+# --------------------------------------------------------------------------- sync
+
+
+class SyncTransport:
+    """A zenoh client session without asyncio (launcher, scripts, tests).
+
+    Handlers run directly on a zenoh receive thread, in arrival order: keep them short
+    and thread-safe (e.g. put into a ``queue.Queue``) and never call back into this
+    transport's close from them.
+    """
+
+    def __init__(self, session: zenoh.Session) -> None:
+        """Wrap an open session; prefer :meth:`open`."""
+        self._core = _Session(session)
+
+    @classmethod
+    def open(
+        cls, connect: Sequence[str], *, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S
+    ) -> SyncTransport:
+        """Connect to the routers ``connect``; TransportError after ``timeout_s``."""
+        endpoints = _check_endpoints(connect, "connect")
+        if not endpoints:
+            raise ValueError("connect: a client needs at least one router endpoint")
+        return cls(_open_client_bounded(endpoints, _check_timeout(timeout_s, "timeout_s")))
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` started."""
+        return self._core.closed
+
+    @property
+    def stats(self) -> TransportStats:
+        """Counters: published, received, handler errors."""
+        return self._core.stats
+
+    def publish(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key`` (reliable, BLOCK, FIFO per session)."""
+        self._core.publish(key, payload)
+
+    def subscribe(self, key_expr: str, handler: DataHandler) -> Subscription:
+        """Call ``handler(key, payload)`` on a zenoh thread for every sample."""
+        return self._core.subscribe(key_expr, handler, self._deliver)
+
+    def declare_alive(self, key: str) -> AliveToken:
+        """Declare a liveliness token on ``key``."""
+        return self._core.declare_alive(key)
+
+    def watch_alive(self, key_expr: str, on_change: AliveHandler) -> Subscription:
+        """Call ``on_change(key, alive)`` on a zenoh thread; present tokens reported."""
+        return self._core.watch_alive(key_expr, on_change, self._deliver)
+
+    def wait_matching(self, key: str, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S) -> None:
+        """Block until some subscriber matches ``key`` (TransportError after ``timeout_s``)."""
+        timeout_s = _check_timeout(timeout_s, "timeout_s")
+        matched = threading.Event()
+        listener = self._core.watch_matching(key, matched.set)
+        try:
+            if listener is not None and not matched.wait(timeout_s):
+                raise TransportError(f"no subscriber matched {key!r} within {timeout_s:g} s")
+        finally:
+            _undeclare_quietly(listener)
+
+    def _deliver(self, subscription: Subscription, key: str, value: Any) -> None:
+        self._core.stats.received += 1
+        try:
+            subscription.handler(key, value)
+        except Exception:
+            self._core.stats.handler_errors += 1
+            log.exception("handler for %r failed on %r", subscription.key_expr, key)
+
+    def close(self, timeout: float = DEFAULT_CLOSE_TIMEOUT_S) -> None:
+        """Undeclare everything and close within ``timeout`` s (TransportError if not)."""
+        timeout = _check_timeout(timeout, "timeout")
+        if self._core.closed:
+            return
+        self._core.mark_closed()
+        future = _in_daemon_thread(self._core.close_blocking, "zenoh-close")
+        try:
+            future.result(timeout=timeout)
+        except concurrent.futures.TimeoutError:
+            raise TransportError(f"close did not complete within {timeout:g} s") from None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

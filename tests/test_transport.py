@@ -1,0 +1,485 @@
+"""protocol.transport over a real zenoh router on loopback (explicit endpoints, no scouting).
+
+Waiting is always on asyncio events/futures or queues with timeouts, never fixed
+sleeps; every close is wrapped in a timeout so a hang fails instead of stalling.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import queue
+import socket
+import sys
+import threading
+import time
+from collections.abc import AsyncIterator, Iterator
+from typing import Any
+
+import pytest
+import pytest_asyncio
+
+from protocol import keys
+from protocol.messages import Beacon, Clock, State, decode, encode
+from protocol.transport import (
+    EmbeddedRouter,
+    SyncTransport,
+    Transport,
+    TransportClosed,
+    TransportError,
+    client_config,
+    free_loopback_port,
+    router_config,
+)
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
+
+WAIT_S = 5.0  # generous upper bound for any single wait; never a sleep
+RUN = "test-run"
+
+
+@pytest.fixture
+def router() -> Iterator[EmbeddedRouter]:
+    with EmbeddedRouter() as embedded:
+        yield embedded
+
+
+async def close_all(*transports: Transport) -> None:
+    for transport in transports:
+        await asyncio.wait_for(transport.close(timeout=WAIT_S), WAIT_S + 1.0)
+
+
+@pytest_asyncio.fixture
+async def pair(router: EmbeddedRouter) -> AsyncIterator[tuple[Transport, Transport]]:
+    a = await Transport.open([router.endpoint])
+    b = await Transport.open([router.endpoint])
+    try:
+        yield a, b
+    finally:
+        await close_all(a, b)
+
+
+def poll_until(condition: Any, timeout_s: float = WAIT_S) -> bool:
+    """Block this thread until ``condition()`` holds (for tests that must hold the loop)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.0005)
+    return True
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_free_loopback_port_is_bindable() -> None:
+    port = free_loopback_port()
+    assert 0 < port < 65536
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", port))
+
+
+@pytest.mark.parametrize(
+    "endpoints", [[], ["bogus"], ["127.0.0.1:7447"], "tcp/127.0.0.1:7447", [7447]], ids=repr
+)
+def test_client_config_rejects_bad_endpoints(endpoints: Any) -> None:
+    with pytest.raises(ValueError, match="connect"):
+        client_config(endpoints)
+
+
+def test_configs_turn_discovery_off_and_set_the_timeout() -> None:
+    config = client_config(["tcp/127.0.0.1:7447"], timeout_ms=1234)
+    assert config.get_json("mode") == '"client"'
+    assert config.get_json("scouting/multicast/enabled") == "false"
+    assert config.get_json("scouting/gossip/enabled") == "false"
+    assert config.get_json("scouting/delay") == "0"
+    assert config.get_json("connect/timeout_ms") == "1234"
+    assert config.get_json("connect/endpoints") == '["tcp/127.0.0.1:7447"]'
+    router_conf = router_config(["tcp/127.0.0.1:7447"])
+    assert router_conf.get_json("mode") == '"router"'
+    assert router_conf.get_json("scouting/multicast/enabled") == "false"
+    with pytest.raises(ValueError, match="timeout_ms"):
+        client_config(["tcp/127.0.0.1:7447"], timeout_ms=0)
+    with pytest.raises(ValueError, match="listen"):
+        router_config([])
+
+
+def test_embedded_router_endpoint_and_busy_port() -> None:
+    with EmbeddedRouter() as embedded:
+        host, port = embedded.endpoint.removeprefix("tcp/").split(":")
+        assert host == "127.0.0.1"
+        # the port is really taken by the router now
+        with socket.socket() as sock, pytest.raises(OSError):
+            sock.bind(("127.0.0.1", int(port)))
+        with pytest.raises(TransportError, match="could not listen"):
+            EmbeddedRouter(int(port)).open()
+    with pytest.raises(TransportError, match="not open"):
+        _ = embedded.endpoint
+
+
+# ----------------------------------------------------------------------- pub / sub
+
+
+@pytest.mark.asyncio
+async def test_publish_subscribe_through_router_on_loop_thread(
+    pair: tuple[Transport, Transport],
+) -> None:
+    a, b = pair
+    loop_thread = threading.get_ident()
+    got: list[tuple[str, bytes, int]] = []
+    done = asyncio.Event()
+    count = 200
+
+    def on_message(key: str, payload: bytes) -> None:
+        got.append((key, payload, threading.get_ident()))
+        if len(got) == count:
+            done.set()
+
+    b.subscribe(keys.tx_all(RUN), on_message)
+    await a.wait_matching(keys.tx(RUN, 0), WAIT_S)
+    beacons = [
+        Beacon(i % 7, i, 0.1 * i, (float(i), -1.0), (1.0, 2.0), 5.0, 0.1, 2.0, 0.1)
+        for i in range(count)
+    ]
+    for beacon in beacons:
+        a.publish(keys.tx(RUN, beacon.id), encode(beacon))
+    await asyncio.wait_for(done.wait(), WAIT_S)
+    assert [decode(payload, Beacon) for _, payload, _ in got] == beacons
+    assert [key for key, _, _ in got] == [keys.tx(RUN, beacon.id) for beacon in beacons]
+    assert {ident for _, _, ident in got} == {loop_thread}
+    assert a.stats.published == count
+    assert b.stats.received == count
+    assert 1 <= b.stats.wakeups <= count
+
+
+@pytest.mark.asyncio
+async def test_order_is_preserved_across_two_keys(pair: tuple[Transport, Transport]) -> None:
+    """World pattern: state/<id> then clock, many times; the agent sees exactly that order."""
+    world, agent = pair
+    seen: list[tuple[str, int]] = []
+    done = asyncio.Event()
+    ticks = 1500
+
+    def on_state(key: str, payload: bytes) -> None:
+        seen.append(("state", decode(payload, State).k))
+        if len(seen) == 2 * ticks:
+            done.set()
+
+    def on_clock(key: str, payload: bytes) -> None:
+        seen.append(("clock", decode(payload, Clock).k))
+        if len(seen) == 2 * ticks:
+            done.set()
+
+    agent.subscribe(keys.state(RUN, 1), on_state)
+    agent.subscribe(keys.clock(RUN), on_clock)
+    await world.wait_matching(keys.state(RUN, 1), WAIT_S)
+    await world.wait_matching(keys.clock(RUN), WAIT_S)
+    for k in range(ticks):
+        world.publish(keys.state(RUN, 1), encode(State(1, k, 0.1 * k, (0.0, 0.0), (1.0, 1.0))))
+        world.publish(keys.clock(RUN), encode(Clock(k, 0.1 * k, 0.1)))
+        if k % 100 == 0:
+            await asyncio.sleep(0)  # let deliveries interleave with publishing
+    await asyncio.wait_for(done.wait(), WAIT_S)
+    assert seen == [(kind, k) for k in range(ticks) for kind in ("state", "clock")]
+
+
+@pytest.mark.asyncio
+async def test_a_burst_costs_one_loop_wakeup(pair: tuple[Transport, Transport]) -> None:
+    a, b = pair
+    got: list[bytes] = []
+    done = asyncio.Event()
+    count = 500
+
+    def on_message(key: str, payload: bytes) -> None:
+        got.append(payload)
+        if len(got) == count:
+            done.set()
+
+    b.subscribe("burst/*", on_message)
+    await a.wait_matching("burst/x", WAIT_S)
+    wakeups_before = b.stats.wakeups
+    for i in range(count):
+        a.publish(f"burst/{'xy'[i % 2]}", i.to_bytes(4, "big"))
+    # Hold the loop thread until zenoh has queued the whole burst: one wake-up drains it.
+    assert poll_until(lambda: b.pending == count)
+    await asyncio.wait_for(done.wait(), WAIT_S)
+    assert b.stats.wakeups == wakeups_before + 1
+    assert [int.from_bytes(p, "big") for p in got] == list(range(count))
+
+
+@pytest.mark.asyncio
+async def test_undeclared_subscription_gets_nothing_more(
+    pair: tuple[Transport, Transport],
+) -> None:
+    a, b = pair
+    first: list[bytes] = []
+    sentinel = asyncio.Event()
+    subscription = b.subscribe("undeclare/data", lambda key, payload: first.append(payload))
+    b.subscribe("undeclare/sentinel", lambda key, payload: sentinel.set())
+    await a.wait_matching("undeclare/data", WAIT_S)
+    await a.wait_matching("undeclare/sentinel", WAIT_S)
+    a.publish("undeclare/data", b"before")
+    a.publish("undeclare/data", b"queued")
+    assert poll_until(lambda: b.pending == 2)
+    subscription.undeclare()  # also drops what is already queued
+    a.publish("undeclare/data", b"after")
+    a.publish("undeclare/sentinel", b"")
+    await asyncio.wait_for(sentinel.wait(), WAIT_S)
+    assert first == []
+    assert not subscription.active
+
+
+@pytest.mark.asyncio
+async def test_handler_error_is_reported_and_delivery_continues(
+    pair: tuple[Transport, Transport],
+) -> None:
+    a, b = pair
+    loop = asyncio.get_running_loop()
+    reported: list[dict[str, Any]] = []
+    loop.set_exception_handler(lambda _loop, context: reported.append(context))
+    good: list[bytes] = []
+    done = asyncio.Event()
+
+    def bad_handler(key: str, payload: bytes) -> None:
+        raise RuntimeError(f"boom on {payload!r}")
+
+    def good_handler(key: str, payload: bytes) -> None:
+        good.append(payload)
+        if len(good) == 3:
+            done.set()
+
+    try:
+        b.subscribe("errors/bad", bad_handler)
+        b.subscribe("errors/good", good_handler)
+        await a.wait_matching("errors/bad", WAIT_S)
+        await a.wait_matching("errors/good", WAIT_S)
+        for i in range(3):
+            a.publish("errors/bad", b"x")
+            a.publish("errors/good", bytes([i]))
+        await asyncio.wait_for(done.wait(), WAIT_S)
+    finally:
+        loop.set_exception_handler(None)
+    assert good == [b"\x00", b"\x01", b"\x02"]
+    assert b.stats.handler_errors == 3
+    assert len(reported) == 3
+    assert all(isinstance(context["exception"], RuntimeError) for context in reported)
+    assert "errors/bad" in reported[0]["message"]
+
+
+@pytest.mark.asyncio
+async def test_wait_matching_times_out(pair: tuple[Transport, Transport]) -> None:
+    a, _ = pair
+    started = time.monotonic()
+    with pytest.raises(TransportError, match="no subscriber matched"):
+        await a.wait_matching("nobody/listens", timeout_s=0.3)
+    assert time.monotonic() - started < 0.3 + 2.0
+
+
+# ------------------------------------------------------------------------ liveliness
+
+
+@pytest.mark.asyncio
+async def test_liveliness_appear_and_disappear(router: EmbeddedRouter) -> None:
+    watcher = await Transport.open([router.endpoint])
+    early = await Transport.open([router.endpoint])
+    late = await Transport.open([router.endpoint])
+    try:
+        changes: asyncio.Queue[tuple[str, bool, int]] = asyncio.Queue()
+
+        def on_change(key: str, alive: bool) -> None:
+            changes.put_nowait((key, alive, threading.get_ident()))
+
+        async def next_change() -> tuple[str, bool]:
+            key, alive, ident = await asyncio.wait_for(changes.get(), WAIT_S)
+            assert ident == threading.get_ident()
+            return key, alive
+
+        early_key = keys.alive(RUN, "world", 0)
+        early.declare_alive(early_key)
+        # the early token exists before the watcher: history reports it
+        watcher.watch_alive(keys.alive_all(RUN), on_change)
+        assert await next_change() == (early_key, True)
+
+        late_key = keys.alive(RUN, "agent", 3)
+        token = late.declare_alive(late_key)
+        assert await next_change() == (late_key, True)
+        token.undeclare()
+        assert await next_change() == (late_key, False)
+        late.declare_alive(late_key)
+        assert await next_change() == (late_key, True)
+        await close_all(late)  # closing the session withdraws its tokens
+        assert await next_change() == (late_key, False)
+        await close_all(early)
+        assert await next_change() == (early_key, False)
+        assert changes.empty()
+    finally:
+        await close_all(watcher, early, late)
+
+
+@pytest.mark.asyncio
+async def test_seeing_a_token_means_its_subscriptions_are_routed(
+    pair: tuple[Transport, Transport],
+) -> None:
+    """An agent subscribes, then declares its token; the world publishes the moment it
+    sees the token, and the first message must arrive (declarations keep their order)."""
+    world, agent = pair
+    rounds = 40
+    received: set[int] = set()
+    all_received = asyncio.Event()
+
+    def on_state(key: str, payload: bytes) -> None:
+        received.add(keys.id_from_key(key))
+        if len(received) == rounds:
+            all_received.set()
+
+    def on_alive(key: str, alive: bool) -> None:
+        if alive:
+            robot = keys.id_from_key(key)
+            world.publish(keys.state(RUN, robot), encode(State(robot, 0, 0.0, (0, 0), (0, 0))))
+
+    world.watch_alive(keys.alive_all(RUN), on_alive)
+    for robot in range(rounds):
+        agent.subscribe(keys.state(RUN, robot), on_state)
+        agent.declare_alive(keys.alive(RUN, "agent", robot))
+    await asyncio.wait_for(all_received.wait(), WAIT_S)
+    assert received == set(range(rounds))
+
+
+AGENT_PROCESS = """
+import asyncio, sys
+from protocol import keys
+from protocol.transport import Transport
+
+async def main(endpoint, run, robots):
+    async with await Transport.open([endpoint]) as transport:
+        done = asyncio.Event()
+        answered = set()
+        def on_state(key, payload):
+            robot = keys.id_from_key(key)
+            transport.publish(keys.cmd(run, robot), payload)
+            answered.add(robot)
+            if len(answered) == robots:
+                done.set()
+        for robot in range(robots):
+            transport.subscribe(keys.state(run, robot), on_state)
+            transport.declare_alive(keys.alive(run, "agent", robot))
+        await asyncio.wait_for(done.wait(), 10)
+        await transport.wait_matching(keys.ctl(run, "bye"), 10)
+        transport.publish(keys.ctl(run, "bye"), b"")
+
+asyncio.run(main(sys.argv[1], sys.argv[2], int(sys.argv[3])))
+"""
+
+
+@pytest.mark.asyncio
+async def test_agent_process_handshake_through_liveliness(router: EmbeddedRouter) -> None:
+    """A real child process: it subscribes, declares tokens; the world answers each token
+    at once and gets every reply back on cmd/<id>; the child exits 0."""
+    robots = 12
+    world = await Transport.open([router.endpoint])
+    replies: set[int] = set()
+    all_replied = asyncio.Event()
+    bye = asyncio.Event()
+
+    def on_alive(key: str, alive: bool) -> None:
+        if alive:
+            robot = keys.id_from_key(key)
+            world.publish(keys.state(RUN, robot), encode(State(robot, 0, 0.0, (0, 0), (0, 0))))
+
+    def on_cmd(key: str, payload: bytes) -> None:
+        replies.add(decode(payload, State).id)
+        if len(replies) == robots:
+            all_replied.set()
+
+    world.subscribe(keys.cmd_all(RUN), on_cmd)
+    world.subscribe(keys.ctl(RUN, "bye"), lambda key, payload: bye.set())
+    world.watch_alive(keys.alive_all(RUN), on_alive)
+    child = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", AGENT_PROCESS, router.endpoint, RUN, str(robots),
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        await asyncio.wait_for(all_replied.wait(), 15)
+        await asyncio.wait_for(bye.wait(), WAIT_S)
+        assert await asyncio.wait_for(child.wait(), WAIT_S) == 0
+    finally:
+        if child.returncode is None:
+            child.kill()
+            await child.wait()
+        await close_all(world)
+    assert replies == set(range(robots))
+
+
+# --------------------------------------------------------------- failures and close
+
+
+@pytest.mark.asyncio
+async def test_connecting_to_a_port_without_router_fails_fast() -> None:
+    port = free_loopback_port()
+    started = time.monotonic()
+    with pytest.raises(TransportError, match=rf"could not connect to tcp/127\.0\.0\.1:{port}"):
+        await Transport.open([f"tcp/127.0.0.1:{port}"], timeout_s=0.5)
+    assert time.monotonic() - started < 0.5 + 1.5
+
+
+@pytest.mark.asyncio
+async def test_close_is_bounded_idempotent_and_final(router: EmbeddedRouter) -> None:
+    transport = await Transport.open([router.endpoint])
+    observer = await Transport.open([router.endpoint])
+    gone = asyncio.Event()
+    observer.watch_alive("close/alive", lambda key, alive: None if alive else gone.set())
+    transport.subscribe("close/data", lambda key, payload: None)
+    transport.declare_alive("close/alive")
+    transport.publish("close/data", b"x")
+    started = time.monotonic()
+    await asyncio.wait_for(transport.close(timeout=WAIT_S), WAIT_S + 1.0)
+    assert time.monotonic() - started < WAIT_S
+    assert transport.closed
+    await asyncio.wait_for(gone.wait(), WAIT_S)  # its token went away with it
+    with pytest.raises(TransportClosed):
+        transport.publish("close/data", b"y")
+    with pytest.raises(TransportClosed):
+        transport.subscribe("close/data", lambda key, payload: None)
+    await asyncio.wait_for(transport.close(timeout=WAIT_S), WAIT_S)  # second close: no-op
+    await close_all(observer)
+
+
+@pytest.mark.asyncio
+async def test_async_context_manager_closes(router: EmbeddedRouter) -> None:
+    async with await Transport.open([router.endpoint]) as transport:
+        transport.publish("ctx/x", b"1")
+    assert transport.closed
+
+
+# ----------------------------------------------------------------------------- sync
+
+
+def test_sync_transport_round_trip(router: EmbeddedRouter) -> None:
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    presence: queue.Queue[tuple[str, bool]] = queue.Queue()
+    with (
+        SyncTransport.open([router.endpoint]) as launcher,
+        SyncTransport.open([router.endpoint]) as world,
+    ):
+        launcher.subscribe(keys.ctl(RUN, "done"), lambda key, payload: inbox.put((key, payload)))
+        launcher.watch_alive(keys.alive_all(RUN), lambda key, alive: presence.put((key, alive)))
+        world.declare_alive(keys.alive(RUN, "world", 0))
+        assert presence.get(timeout=WAIT_S) == (keys.alive(RUN, "world", 0), True)
+        world.wait_matching(keys.ctl(RUN, "done"), WAIT_S)
+        for i in range(50):
+            world.publish(keys.ctl(RUN, "done"), bytes([i]))
+        received = [inbox.get(timeout=WAIT_S) for _ in range(50)]
+        assert received == [(keys.ctl(RUN, "done"), bytes([i])) for i in range(50)]
+        assert inbox.empty()
+        with pytest.raises(TransportError, match="no subscriber matched"):
+            world.wait_matching("nobody/listens", timeout_s=0.2)
+    assert launcher.closed and world.closed
+    with pytest.raises(TransportClosed):
+        world.publish(keys.ctl(RUN, "done"), b"late")
+
+
+def test_sync_open_fails_fast_without_router() -> None:
+    port = free_loopback_port()
+    started = time.monotonic()
+    with pytest.raises(TransportError, match="could not connect"):
+        SyncTransport.open([f"tcp/127.0.0.1:{port}"], timeout_s=0.3)
+    assert time.monotonic() - started < 0.3 + 1.5
