@@ -1,0 +1,1318 @@
+"""Figures for a run directory (the paper's Figs. 7, 8, 9 plus degree, loss and
+separation plots) and for a study table.
+
+Units throughout: positions in m in the navigation frame (x east, y north),
+velocities in m/s, times in s. Robot ids are row indices of the recorded arrays.
+
+matplotlib and scipy are imported lazily inside the functions so that importing
+this module costs an agent nothing; figures are drawn on ``matplotlib.figure.Figure``
+with the Agg canvas, so no global pyplot state is touched.
+
+Public API: :func:`make_run_figures`, :func:`make_study_figures`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+__all__ = [
+    "CONVERGENCE_THRESHOLD_MPS",
+    "LMST_DEGREE_BOUND",
+    "STUDY_METRICS",
+    "make_run_figures",
+    "make_study_figures",
+]
+
+CONVERGENCE_THRESHOLD_MPS = 0.05
+"""Velocity spread max_i ||v_i - v_bar|| (m/s) below which the swarm counts as converged."""
+
+LMST_DEGREE_BOUND = 6
+"""Proposition 1 of the paper: deg(R_i) <= 6 in the LMST topology G_0."""
+
+STUDY_METRICS: dict[str, str] = {
+    "convergence_time_s": "convergence time (s)",
+    "collisions": "collisions (contacts)",
+    "physical_connected_fraction": "physical graph connected (fraction of time)",
+    "lmst_connected_fraction": "LMST connected (fraction of time)",
+    "mean_logical_degree": "mean logical degree |LN_i|",
+    "mean_physical_degree": "mean physical degree |N_i|",
+    "beacons_delivered": "beacons delivered (count)",
+    "observed_loss_rate": "observed loss rate (lost / in range)",
+}
+"""Study metric column -> axis label with unit, in plotting order."""
+
+_ARRAYS = (
+    "t",
+    "pos",
+    "vel",
+    "u",
+    "alive",
+    "logical_edges",
+    "obstacle_pos",
+    "radius",
+    "comm_range",
+    "sense_range",
+    "obstacle_radius",
+    "beacons_in_range",
+    "beacons_delivered",
+    "beacons_lost",
+)
+_DPI = 110
+_MAX_PLOTTED_SAMPLES = 2000  # trajectories / velocity lines are decimated beyond this
+_MAX_DEGREE_SAMPLES = 800  # physical degree is evaluated on at most this many samples
+_MAX_LABELLED_ROBOTS = 60  # beyond this, robot ids are not written on the plots
+_MISSING = {"", "none", "null", "nan", "na"}
+
+
+# --------------------------------------------------------------------------- loading
+
+
+@dataclass(frozen=True)
+class _Run:
+    """A validated run: K samples, N robots, M obstacles, E logical edges."""
+
+    t: np.ndarray  # (K,) s, strictly increasing
+    pos: np.ndarray  # (K, N, 2) m
+    vel: np.ndarray  # (K, N, 2) m/s
+    u: np.ndarray  # (K, N, 2) m/s^2
+    alive: np.ndarray  # (K, N) bool
+    edges: np.ndarray  # (E, 3) int64 rows (k, i, j), sorted by k: j in LN_i at sample k
+    edge_start: np.ndarray  # (K + 1,) edges of sample k are edges[edge_start[k]:edge_start[k+1]]
+    obstacle_pos: np.ndarray  # (K, M, 2) m
+    radius: np.ndarray  # (N,) m
+    comm_range: np.ndarray  # (N,) m
+    sense_range: np.ndarray  # (N,) m
+    obstacle_radius: np.ndarray  # (M,) m
+    in_range: np.ndarray  # (K,) beacons in range during sample k
+    delivered: np.ndarray  # (K,)
+    lost: np.ndarray  # (K,)
+    metrics: dict[str, Any]  # metrics.json, {} if absent
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def n_robots(self) -> int:
+        return int(self.pos.shape[1])
+
+    @property
+    def n_obstacles(self) -> int:
+        return int(self.obstacle_radius.shape[0])
+
+    def edges_at(self, k: int) -> np.ndarray:
+        """Logical edges (i, j) of sample k between robots alive at k, shape (e, 2)."""
+        e = self.edges[self.edge_start[k] : self.edge_start[k + 1], 1:]
+        keep = self.alive[k, e[:, 0]] & self.alive[k, e[:, 1]]
+        return e[keep]
+
+
+def _require_shape(name: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> None:
+    ok = arr.ndim == len(shape) and all(
+        want is None or got == want for got, want in zip(arr.shape, shape, strict=True)
+    )
+    if not ok:
+        want_txt = "(" + ", ".join("?" if w is None else str(w) for w in shape) + ")"
+        raise ValueError(
+            f"trajectory.npz: array {name!r} has shape {arr.shape}, expected {want_txt}"
+        )
+
+
+def _require_kind(name: str, arr: np.ndarray, kinds: str) -> None:
+    if arr.dtype.kind not in kinds:
+        raise ValueError(
+            f"trajectory.npz: array {name!r} has dtype {arr.dtype}, expected kind {kinds!r}"
+        )
+
+
+def _require_finite(name: str, arr: np.ndarray, mask: np.ndarray | None = None) -> None:
+    bad = ~np.isfinite(arr)
+    if mask is not None:
+        bad &= mask
+    if bad.any():
+        first = tuple(int(v) for v in np.argwhere(bad)[0])
+        raise ValueError(f"trajectory.npz: array {name!r} is not finite at index {first}")
+
+
+def _require_positive(name: str, arr: np.ndarray, allow_zero: bool = False) -> None:
+    _require_finite(name, arr)
+    bad = arr < 0 if allow_zero else arr <= 0
+    if bad.any():
+        relation = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"trajectory.npz: array {name!r} must be {relation}, got {arr[bad][0]!r}")
+
+
+def _load(run_dir: Path) -> _Run:
+    """Read and validate ``trajectory.npz`` and ``metrics.json`` of a run directory.
+
+    Raises FileNotFoundError if there is no trajectory.npz and ValueError, naming the
+    offending array, field or file, for anything malformed. Positions and velocities
+    of robots that are not alive may be NaN; they are never drawn.
+    """
+    run_dir = Path(run_dir)
+    npz_path = run_dir / "trajectory.npz"
+    if not npz_path.is_file():
+        raise FileNotFoundError(f"no trajectory.npz in run directory {run_dir}")
+    try:
+        npz = np.load(npz_path, allow_pickle=False)
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{npz_path}: cannot read as .npz ({exc})") from exc
+    with npz:
+        if not hasattr(npz, "files"):
+            raise ValueError(f"{npz_path}: is a single .npy array, not an .npz archive")
+        missing = [name for name in _ARRAYS if name not in npz.files]
+        if missing:
+            raise ValueError(
+                f"{npz_path}: missing array(s) {', '.join(missing)}; expected {', '.join(_ARRAYS)}"
+            )
+        raw = {}
+        for name in _ARRAYS:
+            try:
+                raw[name] = np.asarray(npz[name])
+            except (OSError, ValueError, zipfile.BadZipFile) as exc:
+                raise ValueError(f"{npz_path}: cannot read array {name!r} ({exc})") from exc
+
+    t = raw["t"]
+    _require_kind("t", t, "fiu")
+    if t.ndim != 1 or t.shape[0] < 1:
+        raise ValueError(
+            f"trajectory.npz: array 't' must have shape (K,) with K >= 1, got {t.shape}"
+        )
+    t = t.astype(np.float64)
+    _require_finite("t", t)
+    if t.shape[0] > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("trajectory.npz: array 't' must be strictly increasing")
+    k_n = t.shape[0]
+
+    pos = raw["pos"]
+    _require_kind("pos", pos, "fiu")
+    if pos.ndim != 3 or pos.shape[0] != k_n or pos.shape[2] != 2 or pos.shape[1] < 1:
+        raise ValueError(
+            f"trajectory.npz: array 'pos' has shape {pos.shape}, expected ({k_n}, N, 2), N >= 1"
+        )
+    n = pos.shape[1]
+    alive = raw["alive"]
+    _require_shape("alive", alive, (k_n, n))
+    if alive.dtype.kind == "b" or (alive.dtype.kind in "iu" and np.isin(alive, (0, 1)).all()):
+        alive = alive.astype(bool)
+    else:
+        raise ValueError(
+            f"trajectory.npz: array 'alive' must be bool (or 0/1), got dtype {alive.dtype}"
+        )
+    if not alive.any():
+        raise ValueError("trajectory.npz: array 'alive' is all False: no robot to plot")
+    mask3 = np.repeat(alive[:, :, None], 2, axis=2)
+    arrays3 = {}
+    for name in ("pos", "vel", "u"):
+        arr = raw[name]
+        _require_kind(name, arr, "fiu")
+        _require_shape(name, arr, (k_n, n, 2))
+        arr = arr.astype(np.float64)
+        _require_finite(name, arr, mask3)
+        arrays3[name] = arr
+
+    per_robot = {}
+    for name in ("radius", "comm_range", "sense_range"):
+        arr = raw[name]
+        _require_kind(name, arr, "fiu")
+        _require_shape(name, arr, (n,))
+        arr = arr.astype(np.float64)
+        _require_positive(name, arr)
+        per_robot[name] = arr
+
+    obstacle_radius = raw["obstacle_radius"]
+    _require_kind("obstacle_radius", obstacle_radius, "fiu")
+    if obstacle_radius.ndim != 1:
+        raise ValueError(
+            f"trajectory.npz: array 'obstacle_radius' has shape {obstacle_radius.shape}, "
+            "expected (M,)"
+        )
+    obstacle_radius = obstacle_radius.astype(np.float64)
+    _require_positive("obstacle_radius", obstacle_radius)
+    m = obstacle_radius.shape[0]
+    obstacle_pos = raw["obstacle_pos"]
+    _require_kind("obstacle_pos", obstacle_pos, "fiu")
+    if obstacle_pos.size == 0 and m == 0:
+        obstacle_pos = np.zeros((k_n, 0, 2))
+    _require_shape("obstacle_pos", obstacle_pos, (k_n, m, 2))
+    obstacle_pos = obstacle_pos.astype(np.float64)
+    _require_finite("obstacle_pos", obstacle_pos)
+
+    edges = raw["logical_edges"]
+    _require_kind("logical_edges", edges, "iu")
+    if edges.size == 0:
+        edges = np.zeros((0, 3), dtype=np.int64)
+    _require_shape("logical_edges", edges, (None, 3))
+    edges = edges.astype(np.int64)
+    if edges.shape[0]:
+        k_col, i_col, j_col = edges.T
+        if k_col.min() < 0 or k_col.max() >= k_n:
+            raise ValueError(
+                f"trajectory.npz: array 'logical_edges' has a sample index outside [0, {k_n})"
+            )
+        if min(i_col.min(), j_col.min()) < 0 or max(i_col.max(), j_col.max()) >= n:
+            raise ValueError(
+                f"trajectory.npz: array 'logical_edges' has a robot id outside [0, {n})"
+            )
+        if np.any(i_col == j_col):
+            raise ValueError("trajectory.npz: array 'logical_edges' has a self-loop (i == j)")
+        edges = edges[np.argsort(k_col, kind="stable")]
+    edge_start = np.searchsorted(edges[:, 0], np.arange(k_n + 1), side="left")
+
+    counters = {}
+    for name in ("beacons_in_range", "beacons_delivered", "beacons_lost"):
+        arr = raw[name]
+        _require_kind(name, arr, "iu")
+        _require_shape(name, arr, (k_n,))
+        arr = arr.astype(np.int64)
+        _require_positive(name, arr, allow_zero=True)
+        counters[name] = arr
+
+    return _Run(
+        t=t,
+        pos=arrays3["pos"],
+        vel=arrays3["vel"],
+        u=arrays3["u"],
+        alive=alive,
+        edges=edges,
+        edge_start=edge_start,
+        obstacle_pos=obstacle_pos,
+        radius=per_robot["radius"],
+        comm_range=per_robot["comm_range"],
+        sense_range=per_robot["sense_range"],
+        obstacle_radius=obstacle_radius,
+        in_range=counters["beacons_in_range"],
+        delivered=counters["beacons_delivered"],
+        lost=counters["beacons_lost"],
+        metrics=_load_metrics(run_dir / "metrics.json"),
+    )
+
+
+def _load_metrics(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    return data
+
+
+# --------------------------------------------------------------------------- analysis
+
+
+def _physical_pairs(p: np.ndarray, comm_range: np.ndarray) -> np.ndarray:
+    """Pairs (a, b), a < b, with ||p_a - p_b|| <= min(l_a, l_b); p (n, 2) m -> (e, 2)."""
+    from scipy.spatial import cKDTree
+
+    if p.shape[0] < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    pairs = cKDTree(p).query_pairs(float(comm_range.max()), output_type="ndarray")
+    if pairs.shape[0] == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    d = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=1)
+    return pairs[d <= np.minimum(comm_range[pairs[:, 0]], comm_range[pairs[:, 1]])]
+
+
+def _min_gap_within(p: np.ndarray, s: np.ndarray) -> float:
+    """Exact min over pairs of ||p_a - p_b|| - s_a - s_b (m); p (n, 2), n >= 2.
+
+    The nearest-centre pairs give an upper bound g_ub; any pair attaining the minimum
+    lies within g_ub + 2 max(s) of each other, so only those pairs are examined.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(p)
+    d, j = tree.query(p, k=2)
+    # With coincident points the query may list a point as its own second neighbour.
+    nearest = np.where(j[:, 1] == np.arange(p.shape[0]), j[:, 0], j[:, 1])
+    upper = float(np.min(d[:, 1] - s - s[nearest]))
+    r = upper + 2.0 * float(s.max())
+    pairs = tree.query_pairs(r + 1e-9 * (1.0 + abs(r)), output_type="ndarray")
+    if pairs.shape[0] == 0:
+        return upper
+    a, b = pairs[:, 0], pairs[:, 1]
+    gaps = np.linalg.norm(p[a] - p[b], axis=1) - s[a] - s[b]
+    return min(upper, float(gaps.min()))
+
+
+def _min_gap_between(p: np.ndarray, s: np.ndarray, q: np.ndarray, big_s: np.ndarray) -> float:
+    """Exact min over (robot a, obstacle b) of ||p_a - q_b|| - s_a - S_b (m)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(q)
+    d, j = tree.query(p, k=1)
+    upper = float(np.min(d - s - big_s[j]))
+    r = upper + float(s.max()) + float(big_s.max())
+    hits = tree.query_ball_point(p, r + 1e-9 * (1.0 + abs(r)), return_sorted=False)
+    counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
+    if counts.sum() == 0:
+        return upper
+    a = np.repeat(np.arange(p.shape[0]), counts)
+    b = np.fromiter((x for h in hits for x in h), dtype=np.int64, count=int(counts.sum()))
+    gaps = np.linalg.norm(p[a] - q[b], axis=1) - s[a] - big_s[b]
+    return min(upper, float(gaps.min()))
+
+
+def _separation(run: _Run) -> tuple[np.ndarray, np.ndarray]:
+    """Min gap robot-robot and robot-obstacle per sample, (K,) each, m; NaN = no pair."""
+    rr = np.full(run.n_samples, np.nan)
+    ro = np.full(run.n_samples, np.nan)
+    for k in range(run.n_samples):
+        idx = np.flatnonzero(run.alive[k])
+        if idx.size >= 2:
+            rr[k] = _min_gap_within(run.pos[k, idx], run.radius[idx])
+        if idx.size and run.n_obstacles:
+            ro[k] = _min_gap_between(
+                run.pos[k, idx], run.radius[idx], run.obstacle_pos[k], run.obstacle_radius
+            )
+    return rr, ro
+
+
+def _spread(run: _Run) -> np.ndarray:
+    """max_i ||v_i - v_bar|| over alive robots per sample, (K,) m/s; NaN if none alive."""
+    out = np.full(run.n_samples, np.nan)
+    for k in range(run.n_samples):
+        v = run.vel[k, run.alive[k]]
+        if v.shape[0]:
+            out[k] = float(np.max(np.linalg.norm(v - v.mean(axis=0), axis=1)))
+    return out
+
+
+def _convergence_time(
+    t: np.ndarray, spread: np.ndarray, threshold: float = CONVERGENCE_THRESHOLD_MPS
+) -> float | None:
+    """First time after which the spread stays below threshold (m/s); None if never."""
+    below = spread < threshold  # NaN compares False
+    if not below[-1]:
+        return None
+    above = np.flatnonzero(~below)
+    return float(t[0]) if above.size == 0 else float(t[above[-1] + 1])
+
+
+def _logical_degree(run: _Run) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and max out-degree |LN_i| over alive robots per sample, (K,) each."""
+    k_n, n = run.n_samples, run.n_robots
+    k_col, i_col, j_col = run.edges.T
+    keep = run.alive[k_col, i_col] & run.alive[k_col, j_col]
+    deg = np.bincount(k_col[keep] * n + i_col[keep], minlength=k_n * n).reshape(k_n, n)
+    n_alive = run.alive.sum(axis=1)
+    mean = np.where(n_alive > 0, deg.sum(axis=1) / np.maximum(n_alive, 1), np.nan)
+    return mean, deg.max(axis=1).astype(np.float64)
+
+
+def _physical_degree(run: _Run) -> tuple[np.ndarray, np.ndarray]:
+    """Sample indices used (decimated) and mean physical degree there."""
+    ks = _decimate(run.n_samples, _MAX_DEGREE_SAMPLES)
+    mean = np.full(ks.shape[0], np.nan)
+    for out_i, k in enumerate(ks):
+        idx = np.flatnonzero(run.alive[k])
+        if idx.size:
+            pairs = _physical_pairs(run.pos[k, idx], run.comm_range[idx])
+            mean[out_i] = 2.0 * pairs.shape[0] / idx.size
+    return ks, mean
+
+
+def _components(n: int, alive: np.ndarray, edges: np.ndarray) -> int:
+    """Connected components of the undirected graph on the alive robots."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    idx = np.flatnonzero(alive)
+    if idx.size == 0:
+        return 0
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[idx] = np.arange(idx.size)
+    a, b = remap[edges[:, 0]], remap[edges[:, 1]]
+    graph = coo_matrix((np.ones(a.size), (a, b)), shape=(idx.size, idx.size))
+    count, _ = connected_components(graph, directed=False)
+    return int(count)
+
+
+def _decimate(k_n: int, max_samples: int) -> np.ndarray:
+    """At most ~max_samples evenly strided sample indices, always keeping the last."""
+    stride = max(1, math.ceil(k_n / max_samples))
+    ks = np.arange(0, k_n, stride)
+    if ks[-1] != k_n - 1:
+        ks = np.append(ks, k_n - 1)
+    return ks
+
+
+def _nearest_samples(t: np.ndarray, times: Sequence[float]) -> list[int]:
+    """Distinct sample indices nearest to the given times (clipped to the run), in order."""
+    out: list[int] = []
+    for time in times:
+        k = int(np.argmin(np.abs(t - float(np.clip(time, t[0], t[-1])))))
+        if k not in out:
+            out.append(k)
+    return out
+
+
+# --------------------------------------------------------------------------- drawing
+
+
+def _new_figure(width_in: float, height_in: float) -> Figure:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=_DPI, format="png")
+    fig.clear()
+    return path
+
+
+def _robot_colours(n: int) -> np.ndarray:
+    from matplotlib import colormaps
+
+    return colormaps["turbo"](np.linspace(0.05, 0.95, max(n, 1)))[:n]
+
+
+def _time_axis(ax: Axes, t: np.ndarray) -> None:
+    """x limits = the run's time span (s); a one-sample run gets a 1 s window."""
+    lo, hi = float(t[0]), float(t[-1])
+    ax.set_xlim(lo, hi) if hi > lo else ax.set_xlim(lo - 0.5, lo + 0.5)
+
+
+def _set_limits(ax: Axes, points: np.ndarray, pad: float) -> None:
+    """Equal-aspect limits around points (n, 2) m with a margin of pad m."""
+    lo, hi = points.min(axis=0) - pad, points.max(axis=0) + pad
+    # Autoscale to exactly [lo, hi] and let the equal aspect widen one axis as needed
+    # (fixed set_xlim/set_ylim would fight the aspect and get overridden anyway).
+    ax.dataLim.set_points(np.array([lo, hi]))
+    ax.ignore_existing_data_limits = False
+    ax.set_xmargin(0.0)
+    ax.set_ymargin(0.0)
+    ax.autoscale(enable=True)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(True, alpha=0.25)
+
+
+def _draw_robots(ax: Axes, run: _Run, k: int, filled: bool = True) -> None:
+    idx = np.flatnonzero(run.alive[k])
+    p = run.pos[k, idx]
+    colours = _robot_colours(run.n_robots)[idx].tolist()
+    ax.scatter(
+        p[:, 0],
+        p[:, 1],
+        s=float(np.clip(28.0 * math.sqrt(30.0 / max(idx.size, 1)), 8.0, 28.0)),
+        facecolors=colours if filled else "white",
+        edgecolors="black" if filled else colours,
+        linewidths=0.6 if filled else 1.4,
+        zorder=3,
+    )
+    dead = np.flatnonzero(~run.alive[k] & np.isfinite(run.pos[k]).all(axis=1))
+    if dead.size:
+        ax.scatter(run.pos[k, dead, 0], run.pos[k, dead, 1], marker="x", c="0.5", s=24, zorder=3)
+    if run.n_robots <= _MAX_LABELLED_ROBOTS:
+        for i, (x, y) in zip(idx, p, strict=True):
+            ax.annotate(
+                str(i), (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6, zorder=4
+            )
+
+
+def _draw_obstacles(ax: Axes, run: _Run, k: int, alpha: float = 0.8) -> None:
+    from matplotlib.collections import EllipseCollection
+
+    if not run.n_obstacles:
+        return
+    d = 2.0 * run.obstacle_radius
+    ax.add_collection(
+        EllipseCollection(
+            d,
+            d,
+            np.zeros_like(d),
+            units="xy",
+            offsets=run.obstacle_pos[k],
+            offset_transform=ax.transData,
+            facecolors="0.35",
+            edgecolors="black",
+            alpha=alpha,
+            zorder=2,
+        )
+    )
+
+
+def _draw_links(ax: Axes, p: np.ndarray, pairs: np.ndarray, **style: Any) -> None:
+    from matplotlib.collections import LineCollection
+
+    if pairs.shape[0]:
+        ax.add_collection(LineCollection(p[pairs], **style))
+
+
+def _draw_lmst(ax: Axes, run: _Run, k: int) -> tuple[int, int, int]:
+    """Draw the logical edges of sample k: solid i<->j, dashed one-way i->j.
+
+    Returns (undirected links, one-way links, connected components).
+    """
+    edges = run.edges_at(k)
+    n = run.n_robots
+    code = np.minimum(edges[:, 0], edges[:, 1]) * n + np.maximum(edges[:, 0], edges[:, 1])
+    uniq, counts = np.unique(code, return_counts=True)
+    links = np.stack([uniq // n, uniq % n], axis=1) if uniq.size else np.zeros((0, 2), np.int64)
+    mutual, one_way = links[counts >= 2], links[counts == 1]
+    _draw_links(ax, run.pos[k], mutual, colors="tab:blue", linewidths=1.6, zorder=1)
+    _draw_links(
+        ax, run.pos[k], one_way, colors="tab:orange", linewidths=1.3, linestyles="--", zorder=1
+    )
+    return int(links.shape[0]), int(one_way.shape[0]), _components(n, run.alive[k], links)
+
+
+def _lmst_handles() -> list[Any]:
+    from matplotlib.lines import Line2D
+
+    return [
+        Line2D(
+            [],
+            [],
+            color="tab:blue",
+            lw=1.6,
+            label=r"$i \leftrightarrow j$: $j \in LN_i$ and $i \in LN_j$",
+        ),
+        Line2D(
+            [],
+            [],
+            color="tab:orange",
+            lw=1.3,
+            ls="--",
+            label=r"one-way: $j \in LN_i$, $i \notin LN_j$",
+        ),
+    ]
+
+
+def _connectivity_text(components: int) -> str:
+    return "connected" if components == 1 else f"{components} components"
+
+
+def _fig7(run: _Run, path: Path) -> Path:
+    fig = _new_figure(11.0, 10.5)
+    axes = fig.subplots(2, 2)
+    alive0 = np.flatnonzero(run.alive[0])
+    p0 = run.pos[0, alive0] if alive0.size else np.zeros((1, 2))
+    pad = 0.05 * float(np.ptp(p0, axis=0).max()) + 0.5
+    fig.suptitle(f"Run overview: {run.n_robots} robots, {run.t[-1] - run.t[0]:.1f} s", fontsize=13)
+
+    ax = axes[0, 0]
+    _draw_robots(ax, run, 0, filled=False)
+    _draw_obstacles(ax, run, 0)
+    _set_limits(ax, p0, pad)
+    ax.set_title(f"(a) Initial positions, t = {run.t[0]:.2f} s ({alive0.size} robots)")
+
+    ax = axes[0, 1]
+    pairs = alive0[_physical_pairs(p0, run.comm_range[alive0])]
+    _draw_links(ax, run.pos[0], pairs, colors="0.55", linewidths=0.6, zorder=1)
+    _draw_robots(ax, run, 0)
+    _draw_obstacles(ax, run, 0)
+    _set_limits(ax, p0, pad)
+    comps = _connectivity_text(_components(run.n_robots, run.alive[0], pairs))
+    mean_deg = 2.0 * pairs.shape[0] / max(alive0.size, 1)
+    ax.set_title(
+        f"(b) Initial flooding topology: {pairs.shape[0]} links\n"
+        rf"$\|r_i - r_j\| \leq \min(l^R_i, l^R_j)$, mean degree {mean_deg:.1f}, {comps}"
+    )
+
+    ax = axes[1, 0]
+    has_edges = np.flatnonzero(np.diff(run.edge_start) > 0)
+    if has_edges.size:
+        k_l = int(has_edges[0])
+        n_links, n_one_way, comps_l = _draw_lmst(ax, run, k_l)
+        _draw_robots(ax, run, k_l)
+        _draw_obstacles(ax, run, k_l)
+        _set_limits(ax, np.vstack([p0, run.pos[k_l, run.alive[k_l]]]), pad)
+        ax.legend(
+            handles=_lmst_handles(),
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.1),
+            ncols=2,
+            fontsize=8,
+            frameon=False,
+        )
+        ax.set_title(
+            f"(c) Initial LMST topology (first beacons, t = {run.t[k_l]:.2f} s)\n"
+            f"{n_links} links ({n_one_way} one-way), {_connectivity_text(comps_l)}"
+        )
+    else:
+        _draw_robots(ax, run, 0)
+        _set_limits(ax, p0, pad)
+        ax.set_title("(c) Initial LMST topology: no logical edges recorded in the run")
+        ax.text(0.5, 0.5, "no logical edges", transform=ax.transAxes, ha="center", color="red")
+
+    _draw_trajectories(axes[1, 1], run)
+    return _save(fig, path)
+
+
+def _draw_trajectories(ax: Axes, run: _Run) -> None:
+    from matplotlib.collections import LineCollection
+    from matplotlib.lines import Line2D
+
+    ks = _decimate(run.n_samples, _MAX_PLOTTED_SAMPLES)
+    colours = _robot_colours(run.n_robots)
+    segments, seg_colours = [], []
+    for i in range(run.n_robots):
+        p = np.where(run.alive[ks, i, None], run.pos[ks, i], np.nan)
+        segments.append(p)
+        seg_colours.append(colours[i])
+    ax.add_collection(LineCollection(segments, colors=seg_colours, linewidths=0.9, zorder=1))
+    first = np.argmax(run.alive, axis=0)  # first alive sample per robot
+    last = run.n_samples - 1 - np.argmax(run.alive[::-1], axis=0)
+    ever = run.alive.any(axis=0)
+    ids = np.flatnonzero(ever)
+    start = run.pos[first[ids], ids]
+    end = run.pos[last[ids], ids]
+    ax.scatter(
+        start[:, 0],
+        start[:, 1],
+        s=18,
+        facecolors="white",
+        edgecolors=colours[ids].tolist(),
+        zorder=3,
+    )
+    ax.scatter(
+        end[:, 0],
+        end[:, 1],
+        s=26,
+        marker="s",
+        c=colours[ids],
+        edgecolors="black",
+        linewidths=0.5,
+        zorder=3,
+    )
+    pts = [start, end]
+    if run.n_obstacles:
+        _draw_obstacles(ax, run, run.n_samples - 1)
+        moved = np.linalg.norm(run.obstacle_pos[-1] - run.obstacle_pos[0], axis=1) > 1e-9
+        if moved.any():
+            _draw_obstacles(ax, run, 0, alpha=0.25)
+            for b in np.flatnonzero(moved):
+                path = run.obstacle_pos[ks, b]
+                ax.plot(path[:, 0], path[:, 1], color="0.35", ls=":", lw=1.0, zorder=1)
+        margin = run.obstacle_radius[:, None]
+        pts += [run.obstacle_pos[0] - margin, run.obstacle_pos[-1] + margin]
+        pts += [run.obstacle_pos[0] + margin, run.obstacle_pos[-1] - margin]
+    finite = run.pos[ks][run.alive[ks]]
+    all_pts = np.vstack([*pts, finite])
+    _set_limits(ax, all_pts, 0.03 * float(np.ptp(all_pts, axis=0).max()) + 0.5)
+    handles = [
+        Line2D([], [], marker="o", ls="", mfc="white", mec="black", label="start"),
+        Line2D([], [], marker="s", ls="", mfc="0.6", mec="black", label="end"),
+    ]
+    if run.n_obstacles:
+        handles.append(
+            Line2D([], [], marker="o", ls="", mfc="0.35", mec="black", ms=9, label="obstacle")
+        )
+    ax.legend(handles=handles, loc="best", fontsize=7, framealpha=0.85)
+    ax.set_title(f"(d) Trajectories, t = {run.t[0]:.1f}–{run.t[-1]:.1f} s")
+
+
+def _fig8(run: _Run, spread: np.ndarray, path: Path) -> Path:
+    from matplotlib.collections import LineCollection
+
+    fig = _new_figure(10.0, 9.5)
+    axes = fig.subplots(3, 1, sharex=True, height_ratios=[3, 3, 2])
+    ks = _decimate(run.n_samples, _MAX_PLOTTED_SAMPLES)
+    t = run.t[ks]
+    colours = _robot_colours(run.n_robots)
+    for axis, (ax, label) in enumerate(zip(axes[:2], ("$v_x$", "$v_y$"), strict=True)):
+        v = np.where(run.alive[ks], run.vel[ks, :, axis], np.nan)  # (k, N)
+        lines = [np.column_stack([t, v[:, i]]) for i in range(run.n_robots)]
+        ax.add_collection(LineCollection(lines, colors=colours, linewidths=0.9))
+        finite = v[np.isfinite(v)]
+        lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (-1.0, 1.0)
+        margin = 0.05 * (hi - lo) + 0.02
+        ax.set_ylim(lo - margin, hi + margin)
+        ax.set_ylabel(f"{label} (m/s)")
+        ax.grid(True, alpha=0.25)
+        final = v[-1][np.isfinite(v[-1])]
+        final_txt = (
+            f"final {final.min():.3f} to {final.max():.3f} m/s"
+            if final.size
+            else "none alive at end"
+        )
+        ax.set_title(f"({'ab'[axis]}) {label} of every robot ({final_txt})", fontsize=10)
+    _time_axis(axes[0], run.t)
+
+    ax = axes[2]
+    positive = spread[np.isfinite(spread)]
+    if positive.size and positive.min() > 0:
+        ax.set_yscale("log")
+    else:
+        ax.set_yscale("symlog", linthresh=1e-3)
+    ax.plot(run.t, spread, color="black", lw=1.2, label=r"$\max_i \|v_i - \bar v\|$")
+    threshold = _spread_threshold(run)
+    ax.axhline(threshold, color="tab:red", ls="--", lw=1.0, label=f"threshold {threshold:g} m/s")
+    t_conv, source = _reported_convergence(run, spread)
+    if t_conv is not None:
+        ax.axvline(t_conv, color="tab:green", ls=":", lw=1.2, label=f"converged ({source})")
+    ax.set_ylabel("spread (m/s)")
+    ax.set_xlabel("t (s)")
+    ax.grid(True, which="both", alpha=0.25)
+    ax.legend(fontsize=7, loc="best")
+    conv_txt = f"converged at t = {t_conv:.1f} s" if t_conv is not None else "NOT converged"
+    ax.set_title(
+        f"(c) velocity spread: {_fmt(spread[0])} → {_fmt(spread[-1])} m/s, {conv_txt}", fontsize=10
+    )
+    fig.suptitle("Velocity profiles of each robot (navigation frame)", fontsize=13)
+    return _save(fig, path)
+
+
+def _reported_convergence(run: _Run, spread: np.ndarray) -> tuple[float | None, str]:
+    """Convergence time from metrics.json if it reports one, else from the spread."""
+    if "convergence_time_s" in run.metrics:
+        value = run.metrics["convergence_time_s"]
+        if value is None:
+            return None, "metrics.json"
+        if isinstance(value, int | float) and math.isfinite(value):
+            return float(value), "metrics.json"
+        raise ValueError(f"metrics.json: 'convergence_time_s' must be a number or null: {value!r}")
+    return (
+        _convergence_time(run.t, spread, _spread_threshold(run)),
+        "spread < threshold thereafter",
+    )
+
+
+def _spread_threshold(run: _Run) -> float:
+    """metrics.json's velocity_spread_threshold (m/s) if given, else the default 0.05."""
+    value = run.metrics.get("velocity_spread_threshold")
+    if value is None:
+        return CONVERGENCE_THRESHOLD_MPS
+    if isinstance(value, int | float) and math.isfinite(value) and value > 0:
+        return float(value)
+    raise ValueError(f"metrics.json: 'velocity_spread_threshold' must be > 0: {value!r}")
+
+
+def _fmt(value: float) -> str:
+    return "n/a" if not math.isfinite(value) else f"{value:.3g}"
+
+
+def _fig9(run: _Run, samples: list[int], path: Path) -> Path:
+    cols = {1: 1, 2: 2, 3: 3, 4: 2}[len(samples)]
+    rows = 2 if len(samples) == 4 else 1
+    fig = _new_figure(5.2 * cols, 5.0 * rows + 0.6)
+    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False).ravel())
+    for panel, (ax, k) in enumerate(zip(axes, samples, strict=True)):
+        n_links, n_one_way, comps = _draw_lmst(ax, run, k)
+        _draw_robots(ax, run, k)
+        _draw_obstacles(ax, run, k)
+        pts = run.pos[k, run.alive[k]]  # frame the swarm; obstacles far away are cut off
+        if pts.shape[0] == 0:
+            pts = np.zeros((1, 2))
+        _set_limits(ax, pts, 0.05 * float(np.ptp(pts, axis=0).max()) + 0.5)
+        degree = np.bincount(run.edges_at(k)[:, 0], minlength=run.n_robots)
+        if n_links == 0:
+            ax.text(
+                0.5,
+                0.5,
+                "no logical edges at this sample",
+                transform=ax.transAxes,
+                ha="center",
+                color="red",
+            )
+        ax.set_title(
+            f"({'abcd'[panel]}) t = {run.t[k]:.1f} s: {n_links} links ({n_one_way} one-way)\n"
+            f"{_connectivity_text(comps)}, max $|LN_i|$ = {degree.max()}",
+            fontsize=10,
+        )
+    fig.legend(
+        handles=_lmst_handles(), loc="outside lower center", ncols=2, fontsize=9, frameon=False
+    )
+    fig.suptitle("Snapshots of the LMST topology", fontsize=13)
+    return _save(fig, path)
+
+
+def _degree_fig(run: _Run, path: Path) -> Path:
+    fig = _new_figure(10.0, 4.8)
+    ax = fig.subplots()
+    mean_l, max_l = _logical_degree(run)
+    ks, mean_p = _physical_degree(run)
+    ax.plot(run.t[ks], mean_p, color="0.4", lw=1.5, label=r"mean physical degree $|N_i|$")
+    ax.plot(run.t, mean_l, color="tab:blue", lw=1.5, label=r"mean logical degree $|LN_i|$")
+    ax.plot(
+        run.t, max_l, color="tab:orange", lw=1.0, drawstyle="steps-post", label="max logical degree"
+    )
+    ax.axhline(
+        LMST_DEGREE_BOUND,
+        color="tab:red",
+        ls="--",
+        lw=1.0,
+        label=f"LMST bound {LMST_DEGREE_BOUND} (Prop. 1)",
+    )
+    _time_axis(ax, run.t)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("degree (neighbours per robot)")
+    ax.grid(True, alpha=0.25)
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(
+        f"Node degree: mean physical {np.nanmean(mean_p):.2f}, mean logical "
+        f"{np.nanmean(mean_l):.2f}, max logical {int(np.max(max_l))} (bound {LMST_DEGREE_BOUND})"
+    )
+    return _save(fig, path)
+
+
+def _loss_fig(run: _Run, path: Path) -> Path:
+    fig = _new_figure(10.0, 7.0)
+    ax_rate, ax_loss = fig.subplots(2, 1, sharex=True)
+    duration = float(run.t[-1] - run.t[0])
+    width = max(1.0, duration / 200.0)
+    edges = run.t[0] + width * np.arange(math.floor(duration / width) + 2)
+    bin_of = np.minimum(np.searchsorted(edges, run.t, side="right") - 1, edges.size - 2)
+    n_bins = edges.size - 1
+    sums = {
+        name: np.bincount(bin_of, weights=arr, minlength=n_bins)
+        for name, arr in (("in", run.in_range), ("del", run.delivered), ("lost", run.lost))
+    }
+    # Per-sample counters cover the interval since the previous sample: divide each bin by
+    # the time its samples stand for (the last bin may be short).
+    covered = np.bincount(bin_of, weights=_sample_durations(run.t), minlength=n_bins)
+    keep = covered > 0
+    covered, centres = covered[keep], (edges[:-1] + width / 2.0)[keep]
+    sums = {name: arr[keep] for name, arr in sums.items()}
+    for name, label, colour in (
+        ("in", "in range", "0.3"),
+        ("del", "delivered", "tab:green"),
+        ("lost", "lost", "tab:red"),
+    ):
+        ax_rate.plot(centres, sums[name] / covered, color=colour, lw=1.3, label=label)
+    ax_rate.set_ylabel("beacons per second")
+    ax_rate.set_ylim(bottom=0)
+    ax_rate.grid(True, alpha=0.25)
+    ax_rate.legend(fontsize=8, loc="best")
+    total_in, total_del, total_lost = (
+        int(a.sum()) for a in (run.in_range, run.delivered, run.lost)
+    )
+    ax_rate.set_title(
+        f"Beacons: {total_in} in range, {total_del} delivered, {total_lost} lost "
+        f"(bins of {width:.3g} s)",
+        fontsize=10,
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rate = np.where(sums["in"] > 0, sums["lost"] / np.maximum(sums["in"], 1), np.nan)
+    ax_loss.plot(
+        centres,
+        rate,
+        color="tab:red",
+        lw=1.3,
+        marker=".",
+        ms=3,
+        label=f"lost / in range per {width:.3g} s bin",
+    )
+    overall = total_lost / total_in if total_in else float("nan")
+    if math.isfinite(overall):
+        ax_loss.axhline(overall, color="black", ls="--", lw=1.0, label=f"whole run {overall:.3f}")
+    reported = run.metrics.get("observed_loss_rate")
+    if isinstance(reported, int | float) and math.isfinite(reported):
+        ax_loss.axhline(
+            float(reported),
+            color="tab:purple",
+            ls=":",
+            lw=1.2,
+            label=f"metrics.json {float(reported):.3f}",
+        )
+    if not np.isfinite(rate).any():
+        ax_loss.text(
+            0.5,
+            0.5,
+            "no beacon was in range",
+            transform=ax_loss.transAxes,
+            ha="center",
+            color="red",
+        )
+    finite = rate[np.isfinite(rate)]
+    top = max([0.05, overall if math.isfinite(overall) else 0.0, *finite.tolist()])
+    ax_loss.set_ylim(0.0, min(1.02, 1.25 * top))
+    _time_axis(ax_loss, run.t)
+    ax_loss.set_xlabel("t (s)")
+    ax_loss.set_ylabel("observed loss rate")
+    ax_loss.grid(True, alpha=0.25)
+    ax_loss.legend(fontsize=8, loc="best")
+    ax_loss.set_title(f"Observed loss rate: {_fmt(overall)} over the run", fontsize=10)
+    return _save(fig, path)
+
+
+def _separation_fig(run: _Run, path: Path) -> Path:
+    fig = _new_figure(10.0, 4.8)
+    ax = fig.subplots()
+    rr, ro = _separation(run)
+    both = np.fmin(rr, ro)
+    # Symlog: linear near contact (where it matters), logarithmic for large gaps.
+    linthresh = 4.0 * float(run.radius.max())
+    ax.set_yscale("symlog", linthresh=linthresh, linscale=2.0)
+    ax.plot(run.t, rr, color="tab:blue", lw=1.3, label="robot–robot")
+    if run.n_obstacles:
+        ax.plot(run.t, ro, color="0.35", lw=1.3, label="robot–obstacle")
+    ax.axhline(0.0, color="tab:red", lw=1.2, label="contact (gap 0)")
+    contact = both < 0
+    if contact.any():
+        ax.fill_between(
+            run.t,
+            both,
+            0.0,
+            where=contact,
+            color="tab:red",
+            alpha=0.35,
+            label="bodies overlap",
+            interpolate=True,
+        )
+    _time_axis(ax, run.t)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(r"min gap $\|r_i - r_j\| - s_i - s_j$ (m)")
+    ax.grid(True, which="both", alpha=0.25)
+    ax.legend(fontsize=8, loc="best")
+    ax.annotate(
+        f"symlog axis: linear for |gap| < {linthresh:.2g} m",
+        (0.01, 0.02),
+        xycoords="axes fraction",
+        fontsize=7,
+        color="0.4",
+    )
+    if np.isfinite(both).any():
+        k = int(np.nanargmin(both))
+        headline = f"min gap {both[k]:.3f} m at t = {run.t[k]:.1f} s"
+        _symlog_ticks(ax, float(both[k]), float(np.nanmax(np.fmax(rr, ro))), linthresh)
+    else:
+        headline = "no pair of bodies to measure"
+    in_contact = float(_sample_durations(run.t)[contact].sum())
+    ax.set_title(
+        f"Separation between bodies: {headline}\n"
+        f"in contact for {in_contact:.2f} s ({int(contact.sum())} samples)",
+        fontsize=11,
+    )
+    return _save(fig, path)
+
+
+def _symlog_ticks(ax: Axes, lo: float, hi: float, linthresh: float) -> None:
+    """Readable ticks on a symlog axis: a few linear ones near 0, decades beyond."""
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
+
+    step = linthresh / 4.0
+    bottom = min(lo, 0.0) - 0.1 * linthresh
+    ticks = [v for v in step * np.arange(math.floor(bottom / step), 5) if v >= bottom]
+    decade = 10.0 ** math.ceil(math.log10(linthresh * 2.0))
+    while decade <= max(hi, linthresh) * 10.0:
+        ticks.append(decade)
+        decade *= 10.0
+    ax.yaxis.set_major_locator(FixedLocator(ticks))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    ax.set_ylim(bottom, max(hi, linthresh) * 1.3)
+
+
+def _sample_durations(t: np.ndarray) -> np.ndarray:
+    """Time each sample stands for, (K,) s: t_k - t_(k-1); the first gets the second's."""
+    if t.shape[0] == 1:
+        return np.ones(1)
+    dt = np.diff(t)
+    return np.concatenate([dt[:1], dt])
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def make_run_figures(
+    run_dir: Path, snapshot_times: Sequence[float] = (5, 10, 20, 30)
+) -> list[Path]:
+    """Write the figures of a run into ``run_dir/figures/`` and return their paths.
+
+    run_dir holds ``trajectory.npz`` (recorder format) and optionally ``metrics.json``.
+    snapshot_times (s) are the times of the LMST snapshots of fig9 (1 to 4 of them);
+    each is clipped to the run and the nearest sample is shown, duplicates merged.
+
+    Figures: fig7_overview, fig8_velocity, fig9_lmst_snapshots, degree, loss, separation
+    (``.png``). Raises FileNotFoundError without trajectory.npz, ValueError on malformed
+    input (naming the offending array or field).
+    """
+    times = [float(x) for x in snapshot_times]
+    if not 1 <= len(times) <= 4:
+        raise ValueError(f"snapshot_times: give 1 to 4 times, got {len(times)}")
+    if not all(math.isfinite(x) for x in times):
+        raise ValueError(f"snapshot_times: times must be finite, got {times}")
+    run = _load(Path(run_dir))
+    out = Path(run_dir) / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    spread = _spread(run)
+    return [
+        _fig7(run, out / "fig7_overview.png"),
+        _fig8(run, spread, out / "fig8_velocity.png"),
+        _fig9(run, _nearest_samples(run.t, times), out / "fig9_lmst_snapshots.png"),
+        _degree_fig(run, out / "degree.png"),
+        _loss_fig(run, out / "loss.png"),
+        _separation_fig(run, out / "separation.png"),
+    ]
+
+
+def _parse_cell(text: str | None) -> float | None:
+    """A CSV cell as a float; None for empty/None/null/NaN (missing). Raises ValueError."""
+    if text is None or text.strip().lower() in _MISSING:
+        return None
+    value = float(text)
+    if not math.isfinite(value):
+        return None
+    return value
+
+
+def _read_table(table_csv: Path) -> tuple[list[str], list[dict[str, str]]]:
+    try:
+        with Path(table_csv).open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            rows = list(reader)
+            columns = list(reader.fieldnames or [])
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"{table_csv}: cannot read study table ({exc})") from exc
+    if not columns:
+        raise ValueError(f"{table_csv}: study table has no header")
+    if not rows:
+        raise ValueError(f"{table_csv}: study table has no rows")
+    return columns, rows
+
+
+def make_study_figures(
+    table_csv: Path, out_dir: Path, x: str, group: str | None = None
+) -> list[Path]:
+    """Plot each study metric against the swept column ``x``; return the PNG paths.
+
+    One row per case; rows sharing (group, x) are seeds and are drawn as their mean
+    with bars from min to max. A numeric ``x`` gets a numeric axis, anything else a
+    categorical axis in first-appearance order. Missing values (empty, None, null, NaN)
+    are dropped and counted on the plot; for convergence_time_s they mean "not
+    converged" and are marked. Files: ``out_dir/study_<metric>.png`` for every metric
+    of :data:`STUDY_METRICS` present in the table.
+    """
+    columns, rows = _read_table(Path(table_csv))
+    if x not in columns:
+        raise ValueError(f"x: column {x!r} not in study table (columns: {', '.join(columns)})")
+    if group is not None and group not in columns:
+        raise ValueError(
+            f"group: column {group!r} not in study table (columns: {', '.join(columns)})"
+        )
+    metrics = [m for m in STUDY_METRICS if m in columns and m != x and m != group]
+    if not metrics:
+        raise ValueError(
+            f"{table_csv}: no metric column found; expected some of {', '.join(STUDY_METRICS)}"
+        )
+    x_raw = [(row.get(x) or "").strip() for row in rows]
+    if any(v == "" for v in x_raw):
+        raise ValueError(f"x: column {x!r} has an empty value")
+    try:
+        x_num = [float(v) for v in x_raw]
+        numeric = all(math.isfinite(v) for v in x_num)
+    except ValueError:
+        numeric = False
+    categories = list(dict.fromkeys(x_raw))
+    x_pos = x_num if numeric else [float(categories.index(v)) for v in x_raw]
+    groups = (
+        [(row.get(group) or "").strip() or "(none)" for row in rows] if group else [""] * len(rows)
+    )
+
+    log_x = numeric and _wants_log(x_num)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for metric in metrics:
+        values = []
+        for line_no, row in enumerate(rows, start=2):
+            try:
+                values.append(_parse_cell(row.get(metric)))
+            except ValueError as exc:
+                raise ValueError(
+                    f"{table_csv}: line {line_no}, column {metric!r}: not a number: "
+                    f"{row.get(metric)!r}"
+                ) from exc
+        fig = _study_figure(
+            metric,
+            x,
+            _cases(x_pos, groups, values),
+            numeric,
+            categories,
+            log_x,
+            _seeds_per_case(x_pos, groups),
+        )
+        paths.append(_save(fig, out / f"study_{metric}.png"))
+    return paths
+
+
+def _wants_log(xs: list[float]) -> bool:
+    lo, hi = min(xs), max(xs)
+    return lo > 0 and hi / lo >= 100
+
+
+def _seeds_per_case(x_pos: list[float], groups: list[str]) -> str:
+    counts: dict[tuple[str, float], int] = {}
+    for key in zip(groups, x_pos, strict=True):
+        counts[key] = counts.get(key, 0) + 1
+    lo, hi = min(counts.values()), max(counts.values())
+    return f"{lo} run{'s' if lo > 1 else ''}" if lo == hi else f"{lo}–{hi} runs"
+
+
+_Cases = dict[str, dict[float, list[float | None]]]
+
+
+def _cases(x_pos: list[float], groups: list[str], values: list[float | None]) -> _Cases:
+    """group -> x -> values of the runs (seeds) of that case, None = missing."""
+    cases: _Cases = {}
+    for xv, gv, val in zip(x_pos, groups, values, strict=True):
+        cases.setdefault(gv, {}).setdefault(xv, []).append(val)
+    return cases
+
+
+def _shift(xs: np.ndarray, offset: float, log_x: bool) -> np.ndarray:
+    """Move positions by offset (data units, or decades on a log axis) to dodge groups."""
+    return 10.0 ** (np.log10(xs) + offset) if log_x else xs + offset
+
+
+def _dodge(
+    xs: np.ndarray, g_index: int, n_groups: int, spacing: float, log_x: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Left edges and widths of bars of group g_index around positions xs (data units)."""
+    width = 0.7 * spacing / n_groups
+    offset = (g_index - (n_groups - 1) / 2.0) * width
+    if log_x:
+        centre = np.log10(xs) + offset
+        left, right = 10.0 ** (centre - width / 2.0), 10.0 ** (centre + width / 2.0)
+        return left, right - left
+    return xs + offset - width / 2.0, np.full(xs.shape, width)
+
+
+def _study_figure(
+    metric: str,
+    x: str,
+    cases: _Cases,
+    numeric: bool,
+    categories: list[str],
+    log_x: bool,
+    seeds_text: str,
+) -> Figure:
+    """Top: mean and min–max of the present values per case, one line per group.
+    Bottom (for convergence time, or when values are missing): the fraction of runs per
+    case that did not converge / have no value, as bars with the count k/n."""
+    from matplotlib import colormaps
+
+    palette = colormaps["tab10"]
+    convergence = metric == "convergence_time_s"
+    any_missing = any(v is None for by_x in cases.values() for vals in by_x.values() for v in vals)
+    two_panels = convergence or any_missing
+    fig = _new_figure(8.0, 6.2 if two_panels else 5.0)
+    if two_panels:
+        ax, ax_miss = fig.subplots(2, 1, sharex=True, height_ratios=[3, 1.2])
+    else:
+        ax, ax_miss = fig.subplots(), None
+    all_x = sorted({xv for by_x in cases.values() for xv in by_x})
+    if log_x:
+        spacing = float(np.min(np.diff(np.log10(all_x)))) if len(all_x) > 1 else 1.0
+    else:
+        spacing = float(np.min(np.diff(all_x))) if len(all_x) > 1 else 1.0
+    for g_index, (name, by_x) in enumerate(cases.items()):
+        colour = palette(g_index % 10)
+        xs = np.array(sorted(by_x))
+        stats = []
+        for xv in xs:
+            present = [v for v in by_x[xv] if v is not None]
+            if present:
+                stats.append((xv, np.mean(present), np.min(present), np.max(present)))
+        if stats:
+            sx, mean, lo, hi = (np.array(col, dtype=float) for col in zip(*stats, strict=True))
+            sx = _shift(sx, 0.08 * spacing * (g_index - (len(cases) - 1) / 2.0), log_x)
+            yerr = np.maximum(0.0, np.vstack([mean - lo, hi - mean]))
+            ax.errorbar(
+                sx,
+                mean,
+                yerr=yerr,
+                color=colour,
+                marker="o",
+                ms=5,
+                capsize=4,
+                lw=1.5,
+                label=name or None,
+            )
+        elif name:
+            ax.plot([], [], color=colour, marker="o", ls="", label=f"{name} (no values)")
+        if ax_miss is not None:
+            n_runs = np.array([len(by_x[xv]) for xv in xs])
+            n_missing = np.array([sum(v is None for v in by_x[xv]) for xv in xs])
+            left, width = _dodge(xs, g_index, len(cases), spacing, log_x)
+            ax_miss.bar(
+                left,
+                n_missing / n_runs,
+                width=width,
+                align="edge",
+                color=colour,
+                edgecolor="black",
+                linewidth=0.5,
+            )
+            for lx, wx, k, n in zip(left, width, n_missing, n_runs, strict=True):
+                if k:
+                    ax_miss.annotate(
+                        f"{k}/{n}",
+                        (lx + wx / 2.0, k / n),
+                        xytext=(0, 2),
+                        textcoords="offset points",
+                        ha="center",
+                        va="bottom",
+                        fontsize=7,
+                    )
+    ax.grid(True, alpha=0.25)
+    ax.set_ylabel(STUDY_METRICS[metric])
+    if any(name for name in cases):
+        ax.legend(fontsize=8, loc="best")
+    which = " (converged runs only)" if convergence else ""
+    ax.set_title(
+        f"{STUDY_METRICS[metric]} vs {x}\nmean, bars = min–max over {seeds_text} per case{which}",
+        fontsize=10,
+    )
+    bottom = ax
+    if ax_miss is not None:
+        bottom = ax_miss
+        ax_miss.set_ylim(0.0, 1.25)
+        ax_miss.set_yticks([0.0, 0.5, 1.0])
+        ax_miss.set_ylabel(
+            "not converged\n(fraction)" if convergence else "missing\n(fraction)", fontsize=9
+        )
+        ax_miss.grid(True, axis="y", alpha=0.25)
+        if not any_missing:
+            ax_miss.text(
+                0.5,
+                0.5,
+                "all runs converged",
+                transform=ax_miss.transAxes,
+                ha="center",
+                va="center",
+                color="0.35",
+            )
+    bottom.set_xlabel(x)
+    if not numeric:
+        bottom.set_xticks(range(len(categories)), categories)
+        bottom.set_xlim(-0.5, len(categories) - 0.5)
+    elif log_x:
+        bottom.set_xscale("log")
+    if numeric and len(all_x) <= 12:
+        from matplotlib.ticker import NullLocator
+
+        bottom.set_xticks(all_x, [f"{v:g}" for v in all_x])
+        bottom.xaxis.set_minor_locator(NullLocator())
+    if numeric and len(all_x) > 1:
+        pad = 0.5 * spacing
+        if log_x:
+            bottom.set_xlim(10 ** (np.log10(all_x[0]) - pad), 10 ** (np.log10(all_x[-1]) + pad))
+        else:
+            bottom.set_xlim(all_x[0] - pad, all_x[-1] + pad)
+    return fig

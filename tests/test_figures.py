@@ -1,0 +1,501 @@
+"""Tests of deploy.figures: run figures from a synthetic trajectory.npz, study figures
+from a synthetic CSV, the analysis helpers against brute-force computations, and the
+rejection of malformed input."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import gc
+import json
+import math
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.sparse.csgraph import minimum_spanning_tree
+
+from deploy import figures
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+RUN_FIGURES = (
+    "fig7_overview.png",
+    "fig8_velocity.png",
+    "fig9_lmst_snapshots.png",
+    "degree.png",
+    "loss.png",
+    "separation.png",
+)
+TAB_BLUE = np.array([31, 119, 180]) / 255.0
+TAB_RED = np.array([214, 39, 40]) / 255.0
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _local_mst_neighbours(p: np.ndarray, comm: np.ndarray) -> list[tuple[int, int]]:
+    """Directed LMST edges (i, j), j in LN_i, computed independently of the project:
+    G_i = robots within l_i of i, visible edges ||r_a - r_b|| <= min(l_a, l_b)."""
+    n = p.shape[0]
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    out = []
+    for i in range(n):
+        nodes = np.flatnonzero(d[i] <= comm[i])
+        sub = d[np.ix_(nodes, nodes)]
+        visible = sub <= np.minimum.outer(comm[nodes], comm[nodes])
+        # Tie-break as the paper's (distance, max id, min id) weight.
+        ids = nodes.astype(float)
+        w = sub + 1e-9 * np.maximum.outer(ids, ids) + 1e-12 * np.minimum.outer(ids, ids)
+        tree = minimum_spanning_tree(np.where(visible, w, 0.0)).toarray()
+        me = int(np.flatnonzero(nodes == i)[0])
+        for other in np.flatnonzero((tree[me] > 0) | (tree[:, me] > 0)):
+            out.append((i, int(nodes[other])))
+    return out
+
+
+def write_synthetic_run(
+    run_dir: Path,
+    n: int = 12,
+    k: int = 200,
+    dt: float = 0.1,
+    beacon_every: int = 10,
+    seed: int = 0,
+    loss: float = 0.1,
+    obstacles: bool = True,
+    tau: float = 6.0,
+    size: float = 20.0,
+    comm: float = 6.0,
+) -> dict[str, np.ndarray]:
+    """Write trajectory.npz + metrics.json in the recorder format; return the arrays.
+
+    Robots start uniformly in a size x size m square with v ~ U[1, 2]^2 m/s scaled to
+    2 m/s, and velocities converge exponentially (time constant tau s) to their mean.
+    """
+    rng = np.random.default_rng(seed)
+    t = dt * np.arange(k)
+    p0 = rng.uniform(0.0, size, (n, 2))
+    v0 = rng.uniform(1.0, 2.0, (n, 2))
+    v0 *= np.minimum(1.0, 2.0 / np.linalg.norm(v0, axis=1))[:, None]
+    v_star = v0.mean(axis=0)
+    decay = np.exp(-t / tau)[:, None, None]
+    vel = v_star + (v0 - v_star) * decay
+    pos = p0 + v_star * t[:, None, None] + (v0 - v_star) * tau * (1.0 - decay)
+    u = -(v0 - v_star) / tau * decay
+    alive = np.ones((k, n), dtype=bool)
+    comm_range = np.full(n, comm)
+    edges = []
+    for kk in range(1, k):  # no logical edges before the first beacons
+        if (kk - 1) % beacon_every == 0:
+            current = _local_mst_neighbours(pos[kk], comm_range)
+        edges.extend((kk, i, j) for i, j in current)
+    if obstacles:
+        obstacle_radius = np.array([0.5, 0.8])
+        start = np.array([[size / 2, size / 2], [size, 0.0]])
+        obstacle_pos = start + np.array([[0.0, 0.0], [0.3, 0.3]]) * t[:, None, None]
+    else:
+        obstacle_radius = np.zeros(0)
+        obstacle_pos = np.zeros((k, 0, 2))
+    in_range = np.zeros(k, dtype=np.int64)
+    for kk in range(0, k, beacon_every):
+        d = np.linalg.norm(pos[kk][:, None] - pos[kk][None], axis=2)
+        in_range[kk] = int(((d <= comm) & ~np.eye(n, dtype=bool)).sum())
+    lost = rng.binomial(in_range, loss).astype(np.int64)
+    delivered = np.roll(in_range - lost, 1)  # delivered one sample later
+    delivered[0] = 0
+    arrays = {
+        "t": t,
+        "pos": pos,
+        "vel": vel,
+        "u": u,
+        "alive": alive,
+        "logical_edges": np.asarray(edges, dtype=np.int32).reshape(-1, 3),
+        "obstacle_pos": obstacle_pos,
+        "radius": np.full(n, 0.1),
+        "comm_range": comm_range,
+        "sense_range": np.full(n, 4.0),
+        "obstacle_radius": obstacle_radius,
+        "beacons_in_range": in_range,
+        "beacons_delivered": delivered,
+        "beacons_lost": lost,
+    }
+    run_dir.mkdir(parents=True, exist_ok=True)
+    np.savez(run_dir / "trajectory.npz", **arrays)
+    metrics = {
+        "robots": n,
+        "duration_s": float(t[-1]),
+        "convergence_time_s": None,
+        "observed_loss_rate": float(lost.sum() / max(in_range.sum(), 1)),
+    }
+    (run_dir / "metrics.json").write_text(json.dumps(metrics))
+    return arrays
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC, f"{path.name} is not a PNG"
+    assert data[12:16] == b"IHDR"
+    width, height = struct.unpack(">II", data[16:24])
+    return width, height
+
+
+def colour_fraction(path: Path, rgb: np.ndarray, tol: float = 0.06) -> float:
+    """Fraction of pixels within tol of rgb (per channel)."""
+    from matplotlib.image import imread
+
+    img = imread(path)[..., :3]
+    return float(np.mean(np.all(np.abs(img - rgb) < tol, axis=2)))
+
+
+def coloured_fraction(path: Path, rows: slice) -> float:
+    """Fraction of saturated (non-grey) pixels in the given pixel rows."""
+    from matplotlib.image import imread
+
+    img = imread(path)[rows, :, :3]
+    return float(np.mean(img.max(axis=2) - img.min(axis=2) > 0.3))
+
+
+def non_white_fraction(path: Path) -> float:
+    from matplotlib.image import imread
+
+    img = imread(path)[..., :3]
+    return float(np.mean(np.any(img < 0.95, axis=2)))
+
+
+# --------------------------------------------------------------------------- run figures
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Path], float]:
+    """The paper's size: 30 robots, 1200 samples (60 s at 0.05 s); returns the render time."""
+    import time
+
+    run_dir = tmp_path_factory.mktemp("run")
+    write_synthetic_run(run_dir, n=30, k=1200, dt=0.05, comm=8.0)
+    start = time.perf_counter()
+    paths = figures.make_run_figures(run_dir, snapshot_times=(5, 10, 15, 100))
+    return run_dir, paths, time.perf_counter() - start
+
+
+def test_run_figures_are_valid_pngs(rendered: tuple[Path, list[Path], float]) -> None:
+    run_dir, paths, _ = rendered
+    assert [p.name for p in paths] == list(RUN_FIGURES)
+    for path in paths:
+        assert path.parent == run_dir / "figures"
+        width, height = png_size(path)
+        assert 500 <= width <= 2500 and 300 <= height <= 2500, (path.name, width, height)
+        assert path.stat().st_size > 20_000, path.name
+        # Drawn content, not a blank canvas: lines, markers and text cover the page.
+        assert non_white_fraction(path) > 0.02, path.name
+
+
+def test_snapshots_show_lmst_edges(
+    rendered: tuple[Path, list[Path], float], tmp_path: Path
+) -> None:
+    run_dir, paths, _ = rendered
+    fig9 = paths[2]
+    # Mutual LMST links are drawn in tab:blue; with the edges removed they vanish.
+    assert colour_fraction(fig9, TAB_BLUE) > 0.0003
+    run = figures._load(run_dir)
+    no_edges = dataclasses.replace(
+        run, edges=np.zeros((0, 3), np.int64), edge_start=np.zeros(run.n_samples + 1, np.int64)
+    )
+    samples = figures._nearest_samples(run.t, (5, 10, 15, 100))
+    bare = figures._fig9(no_edges, samples, tmp_path / "bare.png")
+    assert colour_fraction(bare, TAB_BLUE) < 0.1 * colour_fraction(fig9, TAB_BLUE)
+
+
+def test_separation_marks_contact(tmp_path: Path) -> None:
+    arrays = write_synthetic_run(tmp_path, obstacles=False)
+    run = figures._load(tmp_path)
+    clean = figures._separation_fig(run, tmp_path / "clean.png")
+    # Put robot 1 just beside robot 0 for ten samples: bodies (s = 0.1 m) overlap by 0.15 m.
+    pos = arrays["pos"].copy()
+    pos[50:60, 1] = pos[50:60, 0] + [0.05, 0.0]
+    hit_run = dataclasses.replace(run, pos=pos)
+    rr, ro = figures._separation(hit_run)
+    assert np.all(np.isnan(ro))  # no obstacles
+    np.testing.assert_allclose(rr[50:60], -0.15, atol=1e-12)
+    d = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=3) + np.where(np.eye(12), np.inf, 0)
+    np.testing.assert_allclose(rr, d.min(axis=(1, 2)) - 0.2, atol=1e-12)
+    hit = figures._separation_fig(hit_run, tmp_path / "hit.png")
+    # The overlap is shaded tab:red at alpha 0.35 over white (the legend patch excepted).
+    shade = 1.0 - 0.35 * (1.0 - TAB_RED)
+    assert colour_fraction(hit, shade, tol=0.03) > 0.001 > colour_fraction(clean, shade, tol=0.03)
+
+
+def test_dead_robots_single_snapshot_and_no_leak(tmp_path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    arrays = write_synthetic_run(tmp_path, n=6, k=60)
+    arrays["alive"][30:, 2] = False
+    arrays["pos"][30:, 2] = np.nan  # a dead robot's pose may be unknown
+    arrays["vel"][30:, 2] = np.nan
+    e = arrays["logical_edges"]
+    arrays["logical_edges"] = e[~((e[:, 0] >= 30) & (e[:, 1:] == 2).any(axis=1))]
+    np.savez(tmp_path / "trajectory.npz", **arrays)
+    paths = figures.make_run_figures(tmp_path, snapshot_times=(4.0,))
+    assert all(p.stat().st_size > 10_000 for p in paths)
+    run = figures._load(tmp_path)
+    spread = figures._spread(run)
+    v = arrays["vel"][40, [0, 1, 3, 4, 5]]
+    assert spread[40] == pytest.approx(np.linalg.norm(v - v.mean(axis=0), axis=1).max())
+    for _ in range(3):  # artists hold weakref callbacks: a second pass frees the cycle
+        gc.collect()
+    assert not [o for o in gc.get_objects() if isinstance(o, Figure)]
+
+
+def test_one_sample_one_robot_run(tmp_path: Path) -> None:
+    arrays = write_synthetic_run(tmp_path, n=1, k=1, obstacles=False)
+    assert arrays["logical_edges"].shape == (0, 3)
+    paths = figures.make_run_figures(tmp_path)
+    assert all(png_size(p)[0] > 500 for p in paths)
+    arrays["alive"][:] = False
+    np.savez(tmp_path / "trajectory.npz", **arrays)
+    with pytest.raises(ValueError, match="'alive' is all False"):
+        figures.make_run_figures(tmp_path)
+
+
+def test_import_does_not_load_matplotlib() -> None:
+    code = "import sys, deploy.figures; sys.exit('matplotlib' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+# --------------------------------------------------------------------------- malformed input
+
+
+@pytest.mark.parametrize("missing", ["t", "pos", "logical_edges", "beacons_lost", "comm_range"])
+def test_missing_array_is_named(tmp_path: Path, missing: str) -> None:
+    arrays = write_synthetic_run(tmp_path, n=4, k=20)
+    del arrays[missing]
+    np.savez(tmp_path / "trajectory.npz", **arrays)
+    with pytest.raises(ValueError, match=rf"missing array\(s\) {missing}\b"):
+        figures.make_run_figures(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("name", "bad", "message"),
+    [
+        ("pos", lambda a: a["pos"][:, :, :1], "'pos'"),
+        ("vel", lambda a: np.where(np.arange(20)[:, None, None] == 3, np.nan, a["vel"]), "'vel'"),
+        ("t", lambda a: a["t"][::-1], "'t' must be strictly increasing"),
+        ("radius", lambda a: -a["radius"], "'radius' must be > 0"),
+        ("alive", lambda a: np.full(a["alive"].shape, 2), "'alive'"),
+        ("logical_edges", lambda a: np.array([[0, 0, 99]], np.int32), "robot id outside"),
+        ("logical_edges", lambda a: np.array([[25, 0, 1]], np.int32), "sample index outside"),
+        ("logical_edges", lambda a: np.array([[1, 2, 2]], np.int32), "self-loop"),
+        ("logical_edges", lambda a: a["logical_edges"].astype(float), "'logical_edges'"),
+        ("beacons_lost", lambda a: a["beacons_lost"] - 100, "'beacons_lost' must be >= 0"),
+        ("obstacle_pos", lambda a: a["obstacle_pos"][:, :1], "'obstacle_pos'"),
+    ],
+)
+def test_malformed_array_is_rejected(tmp_path: Path, name: str, bad, message: str) -> None:
+    arrays = write_synthetic_run(tmp_path, n=4, k=20)
+    arrays[name] = bad(arrays)
+    np.savez(tmp_path / "trajectory.npz", **arrays)
+    with pytest.raises(ValueError, match=message):
+        figures.make_run_figures(tmp_path)
+
+
+def test_other_bad_inputs(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"trajectory\.npz"):
+        figures.make_run_figures(tmp_path)
+    (tmp_path / "trajectory.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match=r"cannot read as \.npz"):
+        figures.make_run_figures(tmp_path)
+    write_synthetic_run(tmp_path, n=4, k=20)
+    (tmp_path / "metrics.json").write_text("{broken")
+    with pytest.raises(ValueError, match=r"metrics\.json: not valid JSON"):
+        figures.make_run_figures(tmp_path)
+    (tmp_path / "metrics.json").write_text('{"convergence_time_s": "soon"}')
+    with pytest.raises(ValueError, match="convergence_time_s"):
+        figures.make_run_figures(tmp_path)
+    (tmp_path / "metrics.json").write_text('{"velocity_spread_threshold": -1}')
+    with pytest.raises(ValueError, match="velocity_spread_threshold"):
+        figures.make_run_figures(tmp_path)
+    # A reported threshold is honoured: the spread (< 2 m/s) is below 10 m/s from t_0 on.
+    (tmp_path / "metrics.json").write_text('{"velocity_spread_threshold": 10}')
+    run = figures._load(tmp_path)
+    assert figures._reported_convergence(run, figures._spread(run))[0] == run.t[0]
+    (tmp_path / "metrics.json").unlink()  # metrics.json is optional
+    assert figures._load(tmp_path).metrics == {}
+    for times in [(), (1, 2, 3, 4, 5), (math.nan,)]:
+        with pytest.raises(ValueError, match="snapshot_times"):
+            figures.make_run_figures(tmp_path, snapshot_times=times)
+
+
+# --------------------------------------------------------------------------- analysis helpers
+
+_points = st.integers(2, 25).flatmap(
+    lambda n: st.tuples(
+        st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20)), min_size=n, max_size=n).map(
+            np.array
+        ),
+        st.lists(st.floats(0.05, 1.5), min_size=n, max_size=n).map(np.array),
+    )
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(_points)
+def test_min_gap_within_matches_brute_force(case: tuple[np.ndarray, np.ndarray]) -> None:
+    p, s = case
+    d = np.linalg.norm(p[:, None] - p[None], axis=2) - s[:, None] - s[None]
+    np.fill_diagonal(d, np.inf)
+    assert figures._min_gap_within(p, s) == pytest.approx(d.min(), abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(_points, _points)
+def test_min_gap_between_matches_brute_force(robots, obstacles) -> None:
+    (p, s), (q, big_s) = robots, obstacles
+    d = np.linalg.norm(p[:, None] - q[None], axis=2) - s[:, None] - big_s[None]
+    assert figures._min_gap_between(p, s, q, big_s) == pytest.approx(d.min(), abs=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(_points)
+def test_physical_pairs_match_definition(case: tuple[np.ndarray, np.ndarray]) -> None:
+    p, s = case
+    comm = 4.0 * s  # heterogeneous ranges 0.2..6 m
+    got = {tuple(sorted(map(int, e))) for e in figures._physical_pairs(p, comm)}
+    n = p.shape[0]
+    want = {
+        (a, b)
+        for a in range(n)
+        for b in range(a + 1, n)
+        if math.dist(p[a], p[b]) <= min(comm[a], comm[b])
+    }
+    assert got == want
+
+
+def test_spread_convergence_and_degrees(tmp_path: Path) -> None:
+    arrays = write_synthetic_run(tmp_path, n=8, k=300, tau=3.0)
+    run = figures._load(tmp_path)
+    spread = figures._spread(run)
+    vel = arrays["vel"]
+    want = np.linalg.norm(vel - vel.mean(axis=1, keepdims=True), axis=2).max(axis=1)
+    np.testing.assert_allclose(spread, want, rtol=1e-12)
+    # Exponential decay: spread(t) = spread(0) e^{-t/tau}; below 0.05 m/s from then on.
+    t_conv = figures._convergence_time(run.t, spread)
+    t_exact = 3.0 * math.log(want[0] / figures.CONVERGENCE_THRESHOLD_MPS)
+    assert t_conv == pytest.approx(t_exact, abs=0.1 + 1e-9)
+    assert figures._convergence_time(run.t, spread + 1.0) is None
+
+    mean_l, max_l = figures._logical_degree(run)
+    for k in (0, 1, 150, 299):
+        out_deg = np.bincount(
+            arrays["logical_edges"][arrays["logical_edges"][:, 0] == k][:, 1], minlength=8
+        )
+        assert mean_l[k] == pytest.approx(out_deg.mean())
+        assert max_l[k] == out_deg.max()
+    assert max_l.max() <= figures.LMST_DEGREE_BOUND  # Proposition 1 on the synthetic LMST
+    ks, mean_p = figures._physical_degree(run)
+    d = np.linalg.norm(arrays["pos"][ks[5]][:, None] - arrays["pos"][ks[5]][None], axis=2)
+    assert mean_p[5] == pytest.approx(((d <= 6.0).sum() - 8) / 8)
+
+
+def test_nearest_samples_clip_and_dedupe() -> None:
+    t = np.arange(0.0, 10.0, 0.5)
+    assert figures._nearest_samples(t, [-3.0, 0.2, 0.3, 4.9, 99.0]) == [0, 1, 10, 19]
+
+
+# --------------------------------------------------------------------------- study figures
+
+_STUDY_COLUMNS = [
+    "loss_rate",
+    "controller",
+    "seed",
+    "convergence_time_s",
+    "collisions",
+    "physical_connected_fraction",
+    "lmst_connected_fraction",
+    "mean_logical_degree",
+    "mean_physical_degree",
+    "beacons_delivered",
+    "observed_loss_rate",
+]
+
+
+def _write_study(path: Path, not_converged: bool, columns: int = len(_STUDY_COLUMNS)) -> None:
+    """A study table (first `columns` columns): 2 controllers x 4 loss rates x 3 seeds."""
+    rng = np.random.default_rng(1)
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(_STUDY_COLUMNS[:columns])
+        for controller in ("safe", "flooding"):
+            for loss in (0.0, 0.1, 0.3, 0.5):
+                for seed in range(3):
+                    conv = 20 + 30 * loss + rng.uniform(-2, 2)
+                    conv_cell = "" if (not_converged and loss == 0.5 and seed < 2) else conv
+                    if not_converged and controller == "flooding" and loss == 0.5:
+                        conv_cell = "None"
+                    writer.writerow(
+                        [
+                            loss,
+                            controller,
+                            seed,
+                            conv_cell,
+                            int(rng.integers(0, 3)),
+                            1 - loss / 2,
+                            1 - loss,
+                            1.9,
+                            9.5,
+                            int(1e4 * (1 - loss)),
+                            loss + rng.uniform(-0.01, 0.01),
+                        ][:columns]
+                    )
+
+
+def test_study_figures(tmp_path: Path) -> None:
+    table = tmp_path / "study.csv"
+    _write_study(table, not_converged=True)
+    paths = figures.make_study_figures(table, tmp_path / "plots", x="loss_rate", group="controller")
+    metrics = [c for c in _STUDY_COLUMNS if c in figures.STUDY_METRICS]
+    assert [p.name for p in paths] == [f"study_{m}.png" for m in metrics]
+    for path in paths:
+        width, height = png_size(path)
+        assert width > 500 and height > 300
+        assert non_white_fraction(path) > 0.02, path.name
+    # Not-converged runs are drawn as group-coloured bars in the bottom panel; an
+    # all-converged table leaves that panel without coloured pixels.
+    marked = coloured_fraction(paths[0], rows=slice(-220, -60))
+    _write_study(table, not_converged=False, columns=5)  # convergence + collisions
+    clean = figures.make_study_figures(table, tmp_path / "clean", x="loss_rate", group="controller")
+    assert coloured_fraction(clean[0], rows=slice(-220, -60)) < 1e-4 < marked
+    # Other metrics had no missing values: a single panel, so a shorter image.
+    assert png_size(clean[1])[1] < png_size(clean[0])[1]
+
+
+def test_study_categorical_x_and_no_group(tmp_path: Path) -> None:
+    table = tmp_path / "study.csv"
+    table.write_text(
+        "loss_model,seed,convergence_time_s,collisions\n"
+        "none,0,12.5,0\nnone,1,13.0,0\nbernoulli,0,,1\ngilbert_elliott,0,null,2\n"
+    )
+    paths = figures.make_study_figures(table, tmp_path, x="loss_model")
+    assert [p.name for p in paths] == ["study_convergence_time_s.png", "study_collisions.png"]
+    assert coloured_fraction(paths[0], rows=slice(-220, -60)) > 1e-3  # 2 of 4 not converged
+    cases = figures._cases([0.0, 0.0, 1.0, 2.0], ["", "", "", ""], [12.5, 13.0, None, None])
+    assert cases == {"": {0.0: [12.5, 13.0], 1.0: [None], 2.0: [None]}}
+
+
+def test_study_bad_inputs(tmp_path: Path) -> None:
+    table = tmp_path / "study.csv"
+    table.write_text("loss_rate,seed,collisions\n0.1,0,zero\n")
+    with pytest.raises(ValueError, match="x: column 'delay'"):
+        figures.make_study_figures(table, tmp_path, x="delay")
+    with pytest.raises(ValueError, match="group: column 'controller'"):
+        figures.make_study_figures(table, tmp_path, x="loss_rate", group="controller")
+    with pytest.raises(ValueError, match=r"line 2, column 'collisions'"):
+        figures.make_study_figures(table, tmp_path, x="loss_rate")
+    table.write_text("loss_rate,seed\n0.1,0\n")
+    with pytest.raises(ValueError, match="no metric column"):
+        figures.make_study_figures(table, tmp_path, x="loss_rate")
+    table.write_text("loss_rate,collisions\n")
+    with pytest.raises(ValueError, match="no rows"):
+        figures.make_study_figures(table, tmp_path, x="loss_rate")
