@@ -36,7 +36,8 @@ def _vector2(value: object, name: str) -> np.ndarray:
 
 
 def _number(value: object, name: str, *, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real):
+    # Fast path first (beacons from the codec are plain floats): ABC checks are slow.
+    if type(value) is not float and (isinstance(value, bool) or not isinstance(value, Real)):
         raise ValueError(f"{name}: expected a number, got {value!r}")
     number = float(value)
     if not math.isfinite(number):
@@ -49,6 +50,10 @@ def _number(value: object, name: str, *, positive: bool = False, nonneg: bool = 
 
 
 def _integer(value: object, name: str) -> int:
+    if type(value) is int:
+        if value < 0:
+            raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
+        return value
     if isinstance(value, bool) or not isinstance(value, Integral) or value < 0:
         raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
     return int(value)

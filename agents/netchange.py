@@ -22,7 +22,6 @@ from numbers import Integral, Real
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.integrate import quad
 
 __all__ = [
     "NetChangeEstimator",
@@ -84,6 +83,7 @@ def _lens_area(l_r: float, r: float, x: float) -> float:
 @lru_cache(maxsize=1024)
 def _entry_mass(comm_range: float, r: float) -> float:
     """h(l, r) = S_0 p_e / γ (m²): p_e without the density 1/S_0 and the ratio γ."""
+    from scipy.integrate import quad  # lazy: import cost paid once, on first use
 
     def integrand(x: float) -> float:
         return 2.0 * x * _lens_area(comm_range, r, x) / (r * r)

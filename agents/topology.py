@@ -24,7 +24,6 @@ from numbers import Integral, Real
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 __all__ = [
     "DISTANCE_RESOLUTION_M",
@@ -232,6 +231,8 @@ def lmst_topology(
     ranges = _check_ranges(comm_range, n)
     if n == 0:
         return []
+    from scipy.spatial import cKDTree  # lazy: agents only need lmst_neighbors
+
     tree = cKDTree(xy)
     candidates = tree.query_ball_point(
         xy, r=ranges * (1.0 + _SEARCH_SLACK) + _SEARCH_SLACK, return_sorted=True
@@ -303,6 +304,8 @@ def physical_topology(positions: ArrayLike, comm_range: float | ArrayLike) -> li
     if n < 2:
         return adjacency
     search = float(ranges.max()) * (1.0 + _SEARCH_SLACK) + _SEARCH_SLACK
+    from scipy.spatial import cKDTree
+
     pairs = cKDTree(xy).query_pairs(r=search, output_type="ndarray")
     if pairs.size == 0:
         return adjacency

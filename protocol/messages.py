@@ -567,6 +567,47 @@ def encode(msg: Message) -> bytes:
     return packed
 
 
+def encode_state_arrays(
+    robot_id: int,
+    k: int,
+    t: float,
+    pos: Any,
+    vel: Any,
+    sensed_ids: Any,
+    sensed_kinds: Any,
+    sensed_pos: Any,
+    sensed_vel: Any,
+    sensed_radius: Any,
+) -> bytes:
+    """The bytes of ``encode(State(...))``, built straight from the world's arrays.
+
+    The world sends every robot its odometry and tens of sensed objects every tick;
+    building and validating a :class:`Sensed` per object there costs more than the
+    physics. This producer-side fast path skips the objects (its input is the world's
+    own finite arrays) and yields byte-identical payloads (tested); receivers still
+    decode and validate everything.
+    """
+    ids = [int(x) for x in sensed_ids]
+    kinds = [str(x) for x in sensed_kinds]
+    p = sensed_pos.tolist() if hasattr(sensed_pos, "tolist") else list(sensed_pos)
+    v = sensed_vel.tolist() if hasattr(sensed_vel, "tolist") else list(sensed_vel)
+    r = sensed_radius.tolist() if hasattr(sensed_radius, "tolist") else list(sensed_radius)
+    wire = {
+        "id": int(robot_id),
+        "k": int(k),
+        "t": float(t),
+        "pos": [float(pos[0]), float(pos[1])],
+        "vel": [float(vel[0]), float(vel[1])],
+        "sensed": [
+            {"id": ids[m], "kind": kinds[m], "pos": p[m], "vel": v[m], "radius": r[m]}
+            for m in range(len(ids))
+        ],
+        "v": SCHEMA_VERSION,
+    }
+    packed: bytes = msgpack.packb(wire, use_bin_type=True)
+    return packed
+
+
 def decode(payload: bytes, expected: type[M]) -> M:
     """Decode and validate a payload as a message of type ``expected``.
 

@@ -692,3 +692,36 @@ def test_pure_modules_do_not_load_zenoh_or_asyncio() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+@settings(max_examples=50, deadline=None)
+@given(n=st.integers(0, 6), seed=st.integers(0, 2**16))
+def test_state_fast_path_is_byte_identical(n: int, seed: int) -> None:
+    import numpy as np
+
+    from protocol.messages import encode_state_arrays
+
+    rng = np.random.default_rng(seed)
+    pos = rng.normal(size=(n, 2))
+    vel = rng.normal(size=(n, 2))
+    rad = rng.uniform(0.05, 1.0, size=n)
+    kinds = ["robot" if i % 2 else "obstacle" for i in range(n)]
+    own_p, own_v = rng.normal(size=2), rng.normal(size=2)
+    ids = np.arange(n) + 10
+    slow = encode(
+        State(
+            id=3,
+            k=7,
+            t=0.7,
+            pos=tuple(own_p),
+            vel=tuple(own_v),
+            sensed=tuple(
+                Sensed(id=int(ids[m]), kind=kinds[m], pos=tuple(pos[m]), vel=tuple(vel[m]),
+                       radius=float(rad[m]))
+                for m in range(n)
+            ),
+        )
+    )
+    fast = encode_state_arrays(3, 7, 0.7, own_p, own_v, ids, kinds, pos, vel, rad)
+    assert fast == slow
+    assert decode(fast, State).sensed == decode(slow, State).sensed

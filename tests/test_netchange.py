@@ -49,7 +49,7 @@ def test_lens_area_is_the_standard_formula(comm_range, r, frac):
         x = 1e-9
     scale = max(comm_range, r) ** 2
     assert lens_area(comm_range, r, x) == pytest.approx(
-        standard_lens(comm_range, r, x), abs=1e-7 * scale
+        standard_lens(comm_range, r, x), abs=1e-6 * scale  # acos near ±1 at tangency
     )
 
 

@@ -207,6 +207,7 @@ class MetricsAccumulator:
         dt: float,
         spread_threshold: float = 0.05,
         obstacle_ids: ArrayLike | None = None,
+        discovery_s: float = 0.0,
     ) -> None:
         if isinstance(n_robots, bool) or not isinstance(n_robots, int | np.integer):
             raise ValueError(f"n_robots: expected an int, got {n_robots!r}")
@@ -233,6 +234,14 @@ class MetricsAccumulator:
             raise ValueError(f"spread_threshold: must be finite and > 0, got {spread_threshold}")
         self._dt = float(dt)
         self._threshold = float(spread_threshold)
+        if not (math.isfinite(discovery_s) and discovery_s >= 0.0):
+            raise ValueError(f"discovery_s: must be finite and >= 0, got {discovery_s}")
+        # Before the first beacons arrive no agent has logical neighbours: the logical
+        # graph metrics start after this discovery phase (docs/world.md).
+        self._discovery_s = float(discovery_s)
+        self._logical_ticks = 0
+        self._logical_alive_sum = 0
+        self._phys_connected_after = 0
         s_max = float(self._radii.max())
         o_max = float(self._orad.max()) if self._m else 0.0
         self._s_max, self._o_max = s_max, o_max
@@ -317,14 +326,18 @@ class MetricsAccumulator:
         self._ticks += 1
         self._t_last = t
         self._phys_connected += phys
-        self._lmst_connected += lmst
-        self._both_connected += phys and lmst
         self._alive_sum += int(live.sum())
         self._phys_degree_sum += 2 * int(pa.size)
-        live_sizes = sizes[live]
-        self._logical_degree_sum += int(live_sizes.sum())
-        if live_sizes.size:
-            self._max_logical_degree = max(self._max_logical_degree, int(live_sizes.max()))
+        if t >= self._discovery_s:
+            self._logical_ticks += 1
+            self._logical_alive_sum += int(live.sum())
+            self._phys_connected_after += phys
+            self._lmst_connected += lmst
+            self._both_connected += phys and lmst
+            live_sizes = sizes[live]
+            self._logical_degree_sum += int(live_sizes.sum())
+            if live_sizes.size:
+                self._max_logical_degree = max(self._max_logical_degree, int(live_sizes.max()))
 
     def finish(
         self,
@@ -548,12 +561,21 @@ class MetricsAccumulator:
             "velocity_spread_threshold": self._threshold,
             "convergence_time_s": self._converged_since,
             "physical_connected_fraction": self._phys_connected / ticks if ticks else None,
-            "lmst_connected_fraction": self._lmst_connected / ticks if ticks else None,
-            "lmst_connected_when_physical": (
-                self._both_connected / self._phys_connected if self._phys_connected else None
+            "lmst_connected_fraction": (
+                self._lmst_connected / self._logical_ticks if self._logical_ticks else None
             ),
+            "lmst_connected_when_physical": (
+                self._both_connected / self._phys_connected_after
+                if self._phys_connected_after
+                else None
+            ),
+            "discovery_s": self._discovery_s,
             "mean_physical_degree": self._phys_degree_sum / alive_sum if alive_sum else None,
-            "mean_logical_degree": self._logical_degree_sum / alive_sum if alive_sum else None,
+            "mean_logical_degree": (
+                self._logical_degree_sum / self._logical_alive_sum
+                if self._logical_alive_sum
+                else None
+            ),
             "max_logical_degree": self._max_logical_degree,
         }
         return json_ready(out)

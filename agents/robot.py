@@ -1,0 +1,286 @@
+"""One robot's decision logic, independent of transport and clock.
+
+A :class:`RobotAgent` is fed what the robot receives — hello beacons from the radio
+(:class:`protocol.messages.RxBatch`) and its own odometry plus sensed objects
+(:class:`protocol.messages.State`) — and produces what it sends: a hello beacon when
+one is due and an acceleration command every ΔT_c. The asyncio runtime
+(`agents/runtime.py`) and the in-process backend (`deploy/inproc.py`) wire the same
+object to zenoh or to direct calls, under the simulated or the wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from agents.neighbours import NeighbourInfo, NeighbourTable
+from agents.netchange import expected_entering, expected_leaving
+from agents.topology import lmst_neighbors, local_variant, transmission_radius
+from protocol.messages import Beacon, Command, RxBatch, State
+
+if TYPE_CHECKING:
+    from agents.controller import SafeController
+
+CONTROLLERS = ("safe", "consensus", "flooding")
+
+
+@dataclass(frozen=True)
+class AgentParams:
+    """A robot's own limits and the swarm-wide timing it was configured with."""
+
+    id: int
+    radius: float  # s_i, m
+    v_max: float  # m/s
+    a_max: float  # m/s²
+    comm_range: float  # l^R, m
+    sense_range: float  # l^s, m
+    beacon_period: float  # ΔT, s
+    control_period: float  # ΔT_c, s
+    ttl: float  # neighbour-table TTL, s
+    controller: str = "safe"
+    lmst_variant: str = "directed"
+    n_robots: int = 1  # N, for the entry estimate of eq. 15
+    area: float = 400.0  # S_0, m², for the entry estimate of eq. 15
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller: must be one of {CONTROLLERS}, got {self.controller!r}")
+        for name in (
+            "radius",
+            "v_max",
+            "a_max",
+            "comm_range",
+            "sense_range",
+            "beacon_period",
+            "control_period",
+            "ttl",
+            "area",
+        ):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be finite and > 0, got {v}")
+
+    @property
+    def beacon_every(self) -> int:
+        """ΔT in control ticks."""
+        return max(1, int(round(self.beacon_period / self.control_period)))
+
+
+class RobotAgent:
+    """The robot: neighbour table, LMST logical neighbours, controller."""
+
+    def __init__(self, params: AgentParams, controller: SafeController | None = None) -> None:
+        if params.controller == "safe" and controller is None:
+            raise ValueError("controller: the 'safe' controller needs a SafeController")
+        self.params = params
+        self._controller = controller
+        rng = np.random.default_rng([params.seed, params.id, 0xBEAC])
+        #: beacon phase in ticks (sim clock) and in seconds (wall clock)
+        self.beacon_phase_ticks = int(rng.integers(params.beacon_every))
+        self.beacon_phase_s = float(rng.uniform(0.0, params.beacon_period))
+        self._entering: dict[int, float] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (an agent restart): empty table, sequence from 0."""
+        self.table = NeighbourTable(self.params.id, self.params.ttl)
+        self.seq = 0
+        self.logical: frozenset[int] = frozenset()
+        self.state: State | None = None
+        self.beacons_rejected = 0
+
+    # --- inputs -------------------------------------------------------------------
+    def on_rx(self, batch: RxBatch, now: float) -> None:
+        """Ingest the beacons the radio delivered (already validated by the codec)."""
+        for b in batch.beacons:
+            info = NeighbourInfo(
+                id=b.id,
+                seq=b.seq,
+                t=b.t,
+                pos=np.asarray(b.pos, dtype=float),
+                vel=np.asarray(b.vel, dtype=float),
+                comm_range=b.range,
+                radius=b.radius,
+                v_max=b.v_max,
+                a_max=b.a_max,
+                lmst=frozenset(b.lmst),
+                received_at=now,
+            )
+            if not self.table.update(info):
+                self.beacons_rejected += 1
+
+    def on_state(self, state: State) -> None:
+        self.state = state
+
+    def step_sim(
+        self, k: int, now: float, state: State, rx: RxBatch | None
+    ) -> tuple[Beacon | None, Command]:
+        """One lockstep tick (sim clock): ingest, beacon if due, control.
+
+        The in-process backend and the zenoh runtime both call exactly this, in this
+        order, which is what makes their runs identical.
+        """
+        if rx is not None:
+            self.on_rx(rx, now)
+        self.on_state(state)
+        beacon = self.make_beacon(now) if self.beacon_due(k) else None
+        cmd = self.control(k, now, beacon.seq if beacon is not None else -1)
+        return beacon, cmd
+
+    # --- outputs ------------------------------------------------------------------
+    def beacon_due(self, k: int) -> bool:
+        """Sim clock: a beacon every ΔT, at this robot's random phase."""
+        return (k - self.beacon_phase_ticks) % self.params.beacon_every == 0
+
+    def make_beacon(self, now: float) -> Beacon:
+        """A hello beacon with the current odometry and logical neighbours."""
+        st = self._require_state()
+        p = self.params
+        beacon = Beacon(
+            id=p.id,
+            seq=self.seq,
+            t=now,
+            pos=st.pos,
+            vel=st.vel,
+            range=p.comm_range,
+            radius=p.radius,
+            v_max=p.v_max,
+            a_max=p.a_max,
+            lmst=tuple(sorted(self.logical)),
+        )
+        self.seq += 1
+        return beacon
+
+    def control(self, k: int, now: float, beacon_seq: int = -1) -> Command:
+        """One control step at time `now` (s): LMST, then the controller."""
+        st = self._require_state()
+        p = self.params
+        self.table.expire(now)
+        predicted = self.table.predicted(now)
+        own_pos = np.asarray(st.pos, dtype=float)
+        own_vel = np.asarray(st.vel, dtype=float)
+
+        positions: dict[int, np.ndarray] = {p.id: own_pos}
+        ranges: dict[int, float] = {p.id: p.comm_range}
+        for j, (pos_j, _vel_j) in predicted.items():
+            positions[j] = pos_j
+            ranges[j] = self.table.get(j).comm_range
+        own_ln = lmst_neighbors(p.id, positions, ranges)
+        if p.lmst_variant != "directed":
+            neighbour_ln = {j: set(self.table.lmst_of(j)) for j in predicted}
+            own_ln = local_variant(p.id, set(own_ln), neighbour_ln, p.lmst_variant)
+        self.logical = frozenset(own_ln)
+        tx_radius = transmission_radius(p.id, positions, set(own_ln))
+
+        ln_sorted = sorted(own_ln)
+        net = self.net_change(own_pos, predicted)
+
+        solve_ms = 0.0
+        slack_active = False
+        gain = 0.0
+        status = p.controller
+        if p.controller == "safe":
+            assert self._controller is not None
+            res = self._solve_safe(own_pos, own_vel, ln_sorted, predicted, st)
+            u = np.asarray(res.u, dtype=float)
+            solve_ms = float(res.solve_ms)
+            slack_active = bool(res.slack_active)
+            gain = float(res.gain)
+            status = str(res.status)
+        else:
+            from agents.controller import consensus_command
+
+            ids = ln_sorted if p.controller == "consensus" else sorted(predicted)
+            vels = np.array([predicted[j][1] for j in ids]).reshape(-1, 2)
+            u = consensus_command(own_vel, vels, p.a_max, p.v_max, p.control_period)
+            gain = 1.0 if ids else 0.0
+        return Command(
+            id=p.id,
+            k=k,
+            u=(float(u[0]), float(u[1])),
+            beacon_seq=beacon_seq,
+            lmst=tuple(ln_sorted),
+            tx_radius=float(tx_radius),
+            solve_ms=solve_ms,
+            slack_active=slack_active,
+            status=status[:64],
+            gain=min(max(gain, 0.0), 1.0),
+            net_change=float(net),
+        )
+
+    def net_change(
+        self, own_pos: np.ndarray, predicted: dict[int, tuple[np.ndarray, np.ndarray]]
+    ) -> float:
+        """Δn_i of eq. 15 over one beacon period (n̂^e cached per n_i: it depends on nothing else).
+
+        S_0 is the scenario's area, but at least the disk of radius l^R + r that the
+        entry model integrates over, so that p_e stays a probability in small scenarios.
+        """
+        p = self.params
+        n_i = min(len(predicted), p.n_robots - 1)
+        entering = self._entering.get(n_i)
+        if entering is None:
+            r = 2.0 * p.v_max * p.beacon_period
+            area = max(p.area, math.pi * (p.comm_range + r) ** 2)
+            entering = expected_entering(
+                p.n_robots, n_i, p.comm_range, 2.0 * p.v_max, p.beacon_period, area
+            )
+            self._entering[n_i] = entering
+        if not predicted:
+            return entering
+        ids = sorted(predicted)
+        leaving = expected_leaving(
+            own_pos,
+            np.array([predicted[j][0] for j in ids]),
+            np.array([predicted[j][1] for j in ids]),
+            p.comm_range,
+            p.beacon_period,
+        )
+        return entering - leaving
+
+    def _solve_safe(self, own_pos, own_vel, ln_sorted, predicted, st: State):  # type: ignore[no-untyped-def]
+        from agents.controller import ControllerInput
+
+        assert self._controller is not None
+        ln_rel = np.array([predicted[j][0] - own_pos for j in ln_sorted]).reshape(-1, 2)
+        ln_vel = np.array([predicted[j][1] for j in ln_sorted]).reshape(-1, 2)
+        ln_rad = np.array([self.table.get(j).radius for j in ln_sorted], dtype=float)
+        sensed = st.sensed
+        s_rel = np.array([np.subtract(s.pos, own_pos) for s in sensed]).reshape(-1, 2)
+        s_vel = np.array([s.vel for s in sensed], dtype=float).reshape(-1, 2)
+        s_rad = np.array([s.radius for s in sensed], dtype=float)
+        s_amax = np.array(
+            [
+                (self.table.get(s.id).a_max if s.id in self.table else self.params.a_max)
+                if s.kind == "robot"
+                else 0.0
+                for s in sensed
+            ],
+            dtype=float,
+        )
+        inp = ControllerInput(
+            v_i=own_vel,
+            neighbour_rel_pos=ln_rel,
+            neighbour_vel=ln_vel,
+            neighbour_radius=ln_rad,
+            sensed_rel_pos=s_rel,
+            sensed_vel=s_vel,
+            sensed_radius=s_rad,
+            sensed_a_max=s_amax,
+            sensed_cooperative=np.array([s.kind == "robot" for s in sensed], dtype=bool),
+        )
+        return self._controller.solve(inp)
+
+    def _require_state(self) -> State:
+        if self.state is None:
+            raise RuntimeError(f"agent {self.params.id}: no odometry received yet")
+        return self.state
+
+
+def wall_ms() -> float:
+    return time.perf_counter() * 1e3

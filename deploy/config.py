@@ -1,0 +1,511 @@
+"""Swarm configuration: built in one place, validated, frozen.
+
+A scenario file (TOML) and the command line are merged into a :class:`SwarmConfig`;
+:func:`resolve` then draws the random placement from the seed and returns a config
+whose robots are all explicit, which is what the run directory records and what
+every process (world, agents) is started from. Units: m, s, m/s, m/s², navigation
+frame.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CONTROLLERS = ("safe", "consensus", "flooding")
+LMST_VARIANTS = ("directed", "plus", "minus")
+CLOCKS = ("sim", "realtime")
+BACKENDS = ("zenoh", "inproc")
+_RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class ConfigError(ValueError):
+    """A scenario or command-line value is invalid; the message names the field."""
+
+
+def _check(cond: bool, name: str, msg: str) -> None:
+    if not cond:
+        raise ConfigError(f"{name}: {msg}")
+
+
+def _finite(name: str, x: float, *, positive: bool = False, nonneg: bool = False) -> float:
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        raise ConfigError(f"{name}: expected a number, got {type(x).__name__}")
+    x = float(x)
+    _check(math.isfinite(x), name, f"must be finite, got {x}")
+    if positive:
+        _check(x > 0, name, f"must be > 0, got {x}")
+    if nonneg:
+        _check(x >= 0, name, f"must be >= 0, got {x}")
+    return x
+
+
+def _vec2(name: str, v: Any) -> tuple[float, float]:
+    if not isinstance(v, list | tuple) or len(v) != 2:
+        raise ConfigError(f"{name}: expected [x, y], got {v!r}")
+    return (_finite(f"{name}[0]", v[0]), _finite(f"{name}[1]", v[1]))
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The paper's scenario (Section 5) and the robots' common limits.
+
+    Defaults: 30 robots uniform in a 20 m × 20 m square, v_x, v_y ~ U[1, 2] m/s,
+    s_i = 0.1 m, v_max = 2 m/s, a_max = 0.1 m/s². The ranges are chosen from the
+    limits (docs/parameters.md): l^s must cover the head-on safe distance of eq. 11
+    at the largest relative speed 2·v_max (8.0 m) plus one control step of closing
+    (0.4 m); l^R = 8 m keeps the initial flooding graph connected with ~10 neighbours.
+    """
+
+    robots: int = 30
+    area: tuple[float, float] = (20.0, 20.0)
+    seed: int = 0
+    duration: float = 60.0
+    beacon_period: float = 0.5  # ΔT, s
+    control_period: float = 0.1  # ΔT_c, s
+    comm_range: float = 8.0  # l^R, m
+    sense_range: float = 10.0  # l^s, m
+    radius: float = 0.1  # s_i, m
+    v_max: float = 2.0  # m/s
+    a_max: float = 0.1  # m/s²
+    v_init: tuple[float, float] = (1.0, 2.0)  # v_x, v_y ~ U[lo, hi], m/s
+    min_spacing: float = 0.5  # rejection sampling of initial positions, m
+
+    def __post_init__(self) -> None:
+        _check(
+            isinstance(self.robots, int) and not isinstance(self.robots, bool) and self.robots >= 1,
+            "world.robots",
+            f"must be an integer >= 1, got {self.robots!r}",
+        )
+        _check(self.robots <= 5000, "world.robots", f"at most 5000, got {self.robots}")
+        _check(
+            isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0,
+            "world.seed",
+            f"must be an integer >= 0, got {self.seed!r}",
+        )
+        for name in ("duration", "beacon_period", "control_period", "comm_range"):
+            _finite(f"world.{name}", getattr(self, name), positive=True)
+        for name in ("sense_range", "radius", "v_max", "a_max"):
+            _finite(f"world.{name}", getattr(self, name), positive=True)
+        _finite("world.min_spacing", self.min_spacing, nonneg=True)
+        _check(
+            self.area[0] > 0 and self.area[1] > 0, "world.area", f"must be > 0, got {self.area}"
+        )
+        _check(
+            self.v_init[0] <= self.v_init[1], "world.v_init", "expected [lo, hi] with lo <= hi"
+        )
+        _check(
+            self.beacon_period >= self.control_period,
+            "world.beacon_period",
+            f"ΔT ({self.beacon_period}) must be >= ΔT_c ({self.control_period})",
+        )
+        ratio = self.beacon_period / self.control_period
+        _check(
+            abs(ratio - round(ratio)) < 1e-9,
+            "world.beacon_period",
+            f"ΔT ({self.beacon_period}) must be a whole multiple of ΔT_c ({self.control_period})",
+        )
+        _check(
+            self.duration >= self.control_period,
+            "world.duration",
+            "must be at least one control period",
+        )
+
+    @property
+    def ticks(self) -> int:
+        return int(round(self.duration / self.control_period))
+
+    @property
+    def beacon_every(self) -> int:
+        return int(round(self.beacon_period / self.control_period))
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """How every agent runs: the controller, the LMST variant, the neighbour TTL."""
+
+    controller: str = "safe"
+    lmst_variant: str = "directed"
+    ttl_periods: float = 3.0  # neighbour-table TTL in units of ΔT
+    l_max: int = 8  # logical-neighbour slots of the convex program
+    s_max: int = 12  # sensed-object slots of the convex program
+
+    def __post_init__(self) -> None:
+        _check(
+            self.controller in CONTROLLERS,
+            "agent.controller",
+            f"must be one of {CONTROLLERS}, got {self.controller!r}",
+        )
+        _check(
+            self.lmst_variant in LMST_VARIANTS,
+            "agent.lmst_variant",
+            f"must be one of {LMST_VARIANTS}, got {self.lmst_variant!r}",
+        )
+        _finite("agent.ttl_periods", self.ttl_periods, positive=True)
+        _check(1 <= self.l_max <= 32, "agent.l_max", f"must be in [1, 32], got {self.l_max}")
+        _check(1 <= self.s_max <= 64, "agent.s_max", f"must be in [1, 64], got {self.s_max}")
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One robot's initial state and limits (explicit in a resolved config)."""
+
+    id: int
+    pos: tuple[float, float]
+    vel: tuple[float, float]
+    radius: float
+    v_max: float
+    a_max: float
+    comm_range: float
+    sense_range: float
+
+    def __post_init__(self) -> None:
+        name = f"robots[{self.id}]"
+        _check(self.id >= 0, f"{name}.id", "must be >= 0")
+        for f in ("radius", "v_max", "a_max", "comm_range", "sense_range"):
+            _finite(f"{name}.{f}", getattr(self, f), positive=True)
+        speed = math.hypot(*self.vel)
+        _check(
+            speed <= self.v_max * (1 + 1e-12),
+            f"{name}.vel",
+            f"initial speed {speed:.3f} m/s exceeds v_max {self.v_max} m/s (eq. 1)",
+        )
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """A circular obstacle moving at constant velocity ([0, 0] for static)."""
+
+    id: int
+    pos: tuple[float, float]
+    vel: tuple[float, float]
+    radius: float
+
+    def __post_init__(self) -> None:
+        _finite(f"obstacles[{self.id}].radius", self.radius, positive=True)
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    """Everything a run needs. `robots` is empty until :func:`resolve` fills it."""
+
+    world: WorldConfig = field(default_factory=WorldConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    channel: dict[str, Any] = field(default_factory=lambda: {"loss": "none"})
+    robots: tuple[RobotSpec, ...] = ()
+    obstacles: tuple[ObstacleSpec, ...] = ()
+    events: tuple[dict[str, Any], ...] = ()
+    run_id: str = "run"
+    clock: str = "sim"
+    backend: str = "zenoh"
+    agents_per_process: int = 1
+    deadline_s: float = 10.0  # sim: how long the world waits for a command
+    name: str = "paper"
+
+    def __post_init__(self) -> None:
+        _check(bool(_RUN_ID.match(self.run_id)), "run_id", "must match [A-Za-z0-9_-]{1,64}")
+        _check(self.clock in CLOCKS, "clock", f"must be one of {CLOCKS}, got {self.clock!r}")
+        _check(
+            self.backend in BACKENDS, "backend", f"must be one of {BACKENDS}, got {self.backend!r}"
+        )
+        _check(self.agents_per_process >= 1, "agents_per_process", "must be >= 1")
+        _finite("deadline_s", self.deadline_s, positive=True)
+        if self.robots:
+            ids = [r.id for r in self.robots]
+            _check(
+                ids == list(range(len(ids))),
+                "robots",
+                "ids must be 0..N-1 in order",
+            )
+            _check(
+                len(self.robots) == self.world.robots,
+                "world.robots",
+                f"is {self.world.robots} but {len(self.robots)} [[robots]] are given",
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def _build(cls: type, table: dict[str, Any], section: str) -> Any:
+    known = {f.name for f in fields(cls)}
+    unknown = set(table) - known
+    if unknown:
+        raise ConfigError(f"[{section}]: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    kw: dict[str, Any] = {}
+    for k, v in table.items():
+        kw[k] = tuple(v) if isinstance(v, list) else v
+    try:
+        return cls(**kw)
+    except TypeError as exc:
+        raise ConfigError(f"[{section}]: {exc}") from exc
+
+
+def _robot_from_table(i: int, t: dict[str, Any], world: WorldConfig) -> RobotSpec:
+    known = {"pos", "vel", "radius", "v_max", "a_max", "comm_range", "sense_range", "id"}
+    unknown = set(t) - known
+    if unknown:
+        raise ConfigError(f"[[robots]][{i}]: unknown key(s) {sorted(unknown)}")
+    if "id" in t and t["id"] != i:
+        raise ConfigError(f"[[robots]][{i}].id: robots must be listed in id order 0..N-1")
+    if "pos" not in t:
+        raise ConfigError(f"[[robots]][{i}].pos: required")
+    return RobotSpec(
+        id=i,
+        pos=_vec2(f"[[robots]][{i}].pos", t["pos"]),
+        vel=_vec2(f"[[robots]][{i}].vel", t.get("vel", [0.0, 0.0])),
+        radius=float(t.get("radius", world.radius)),
+        v_max=float(t.get("v_max", world.v_max)),
+        a_max=float(t.get("a_max", world.a_max)),
+        comm_range=float(t.get("comm_range", world.comm_range)),
+        sense_range=float(t.get("sense_range", world.sense_range)),
+    )
+
+
+def load_scenario(path: Path | str | None) -> SwarmConfig:
+    """Read a scenario TOML (default: the shipped paper scenario) into a config."""
+    if path is None:
+        text = resources.files("deploy.scenarios").joinpath("paper.toml").read_text()
+        source = "paper.toml"
+    else:
+        p = Path(path)
+        if not p.is_file():
+            # A bare name picks a shipped scenario: --scenario head_on
+            shipped = resources.files("deploy.scenarios").joinpath(p.name)
+            if not p.suffix:
+                shipped = resources.files("deploy.scenarios").joinpath(p.name + ".toml")
+            if not shipped.is_file():
+                raise ConfigError(f"scenario: no such file {path} (and no shipped scenario)")
+            text = shipped.read_text()
+            source = shipped.name
+        else:
+            text = p.read_text()
+            source = str(p)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scenario {source}: invalid TOML: {exc}") from exc
+    return config_from_dict(doc, name=Path(source).stem)
+
+
+def config_from_dict(doc: dict[str, Any], name: str = "scenario") -> SwarmConfig:
+    known = {"world", "agent", "channel", "robots", "obstacles", "events", "name"}
+    unknown = set(doc) - known
+    if unknown:
+        raise ConfigError(f"scenario: unknown table(s) {sorted(unknown)}; known: {sorted(known)}")
+    world_t = dict(doc.get("world", {}))
+    robots_t = doc.get("robots", [])
+    if robots_t and "robots" not in world_t:
+        world_t["robots"] = len(robots_t)
+    world = _build(WorldConfig, world_t, "world")
+    agent = _build(AgentConfig, doc.get("agent", {}), "agent")
+    robots = tuple(_robot_from_table(i, t, world) for i, t in enumerate(robots_t))
+    obstacles = tuple(
+        ObstacleSpec(
+            id=i,
+            pos=_vec2(f"[[obstacles]][{i}].pos", t.get("pos")),
+            vel=_vec2(f"[[obstacles]][{i}].vel", t.get("vel", [0.0, 0.0])),
+            radius=_finite(f"[[obstacles]][{i}].radius", t.get("radius", 0.5), positive=True),
+        )
+        for i, t in enumerate(doc.get("obstacles", []))
+    )
+    channel = dict(doc.get("channel", {"loss": "none"}))
+    events = tuple(dict(e) for e in doc.get("events", []))
+    return SwarmConfig(
+        world=world,
+        agent=agent,
+        channel=channel,
+        robots=robots,
+        obstacles=obstacles,
+        events=events,
+        name=str(doc.get("name", name)),
+    )
+
+
+def with_overrides(cfg: SwarmConfig, **over: Any) -> SwarmConfig:
+    """Apply command-line overrides (None means: keep the scenario's value)."""
+    world_over = {
+        k: over.pop(k)
+        for k in list(over)
+        if k in {f.name for f in fields(WorldConfig)} and over[k] is not None
+    }
+    agent_over = {
+        k: over.pop(k)
+        for k in list(over)
+        if k in {f.name for f in fields(AgentConfig)} and over[k] is not None
+    }
+    channel = channel_overrides(
+        cfg.channel,
+        loss=over.pop("loss", None),
+        loss_model=over.pop("loss_model", None),
+        delay=over.pop("delay", None),
+        jitter=over.pop("jitter", None),
+    )
+    top = {k: v for k, v in over.items() if v is not None}
+    world = cfg.world
+    robots = cfg.robots
+    if world_over:
+        if robots and "robots" in world_over and world_over["robots"] != len(robots):
+            raise ConfigError(
+                f"--robots {world_over['robots']}: the scenario lists {len(robots)} explicit robots"
+            )
+        world = replace(world, **world_over)
+        if robots:
+            # Limits given on the command line apply to explicit robots too.
+            lim = {
+                k: world_over[k]
+                for k in ("radius", "v_max", "a_max", "comm_range", "sense_range")
+                if k in world_over
+            }
+            if lim:
+                robots = tuple(replace(r, **lim) for r in robots)
+    agent = replace(cfg.agent, **agent_over) if agent_over else cfg.agent
+    return replace(cfg, world=world, agent=agent, channel=channel, robots=robots, **top)
+
+
+LOSS_MODELS = ("bernoulli", "gilbert_elliott", "distance")
+GE_P_BG = 0.25  # Gilbert–Elliott bad→good probability: mean burst of 4 transmissions
+
+
+def channel_overrides(
+    channel: dict[str, Any],
+    loss: float | None = None,
+    loss_model: str | None = None,
+    delay: float | None = None,
+    jitter: float | None = None,
+) -> dict[str, Any]:
+    """The channel of `--loss P [--loss-model M] [--delay S] [--jitter S]`.
+
+    `P` is the mean loss rate whatever the model: Bernoulli(P); Gilbert–Elliott with
+    loss_good = 0, loss_bad = 1, p_bg = 0.25 and p_gb set so that the stationary
+    bad-state probability is P (bursts of 4 on average); distance-dependent with
+    p(d) = 2P·(d/l^R)², whose mean over a uniform disk is P (docs/parameters.md).
+    """
+    out = dict(channel)
+    if loss is not None:
+        _check(0.0 <= loss <= 1.0, "--loss", f"must be in [0, 1], got {loss}")
+        model = loss_model or "bernoulli"
+        _check(model in LOSS_MODELS, "--loss-model", f"must be one of {LOSS_MODELS}")
+        keep = {k: v for k, v in out.items() if k in ("delay_s", "jitter_s")}
+        if loss == 0:
+            out = {**keep, "loss": "none"}
+        elif model == "bernoulli":
+            out = {**keep, "loss": "bernoulli", "p": float(loss)}
+        elif model == "gilbert_elliott":
+            _check(loss < 1.0, "--loss", "must be < 1 for gilbert_elliott")
+            out = {
+                **keep,
+                "loss": "gilbert_elliott",
+                "p_gb": min(1.0, loss * GE_P_BG / (1.0 - loss)),
+                "p_bg": GE_P_BG,
+                "loss_good": 0.0,
+                "loss_bad": 1.0,
+            }
+        else:
+            out = {**keep, "loss": "distance", "p0": 0.0, "p1": min(1.0, 2.0 * loss),
+                   "exponent": 2.0}
+    elif loss_model is not None:
+        raise ConfigError("--loss-model: needs --loss P (the mean loss rate)")
+    if delay is not None:
+        out["delay_s"] = _finite("--delay", delay, nonneg=True)
+    if jitter is not None:
+        out["jitter_s"] = _finite("--jitter", jitter, nonneg=True)
+    return out
+
+
+def sample_robots(world: WorldConfig) -> tuple[RobotSpec, ...]:
+    """The paper's random placement, reproducible from `world.seed`.
+
+    Positions uniform in the area (rejection-sampled to keep `min_spacing` between
+    centres), v_x, v_y ~ U[v_init]. A sampled velocity whose norm exceeds v_max is
+    scaled down to v_max so that eq. 1 holds from the start (docs/parameters.md).
+    """
+    rng = np.random.default_rng([world.seed, 0x5EED])
+    w, h = world.area
+    pos: list[np.ndarray] = []
+    attempts = 0
+    while len(pos) < world.robots:
+        p = rng.uniform([0.0, 0.0], [w, h])
+        attempts += 1
+        if all(np.hypot(*(p - q)) >= world.min_spacing for q in pos):
+            pos.append(p)
+        elif attempts > 200 * world.robots:
+            raise ConfigError(
+                f"world.min_spacing: cannot place {world.robots} robots "
+                f"{world.min_spacing} m apart in {w} m × {h} m"
+            )
+    from world.physics import clip_norm  # ||v|| <= v_max exactly, also after rounding
+
+    vel = rng.uniform(world.v_init[0], world.v_init[1], size=(world.robots, 2))
+    vel, _ = clip_norm(vel, np.full(world.robots, world.v_max))
+    return tuple(
+        RobotSpec(
+            id=i,
+            pos=(float(pos[i][0]), float(pos[i][1])),
+            vel=(float(vel[i, 0]), float(vel[i, 1])),
+            radius=world.radius,
+            v_max=world.v_max,
+            a_max=world.a_max,
+            comm_range=world.comm_range,
+            sense_range=world.sense_range,
+        )
+        for i in range(world.robots)
+    )
+
+
+def resolve(cfg: SwarmConfig) -> SwarmConfig:
+    """Fill in random robots (if none are explicit) and check the whole scenario."""
+    robots = cfg.robots or sample_robots(cfg.world)
+    out = replace(cfg, robots=robots)
+    # Validate the channel and events now, with the error naming the table.
+    from world.channel import ChannelConfig
+    from world.events import parse_events
+
+    try:
+        ChannelConfig.from_dict(out.channel)
+    except ValueError as exc:
+        raise ConfigError(f"[channel]: {exc}") from exc
+    try:
+        parse_events(list(out.events))
+    except ValueError as exc:
+        raise ConfigError(f"[[events]]: {exc}") from exc
+    return out
+
+
+def config_from_json(text: str) -> SwarmConfig:
+    """Inverse of :meth:`SwarmConfig.to_json` (the resolved config of a run)."""
+    d = json.loads(text)
+    world = WorldConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["world"].items()})
+    agent = AgentConfig(**d["agent"])
+    robots = tuple(
+        RobotSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in r.items()})
+        for r in d["robots"]
+    )
+    obstacles = tuple(
+        ObstacleSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in o.items()})
+        for o in d["obstacles"]
+    )
+    top = {
+        k: d[k]
+        for k in ("run_id", "clock", "backend", "agents_per_process", "deadline_s", "name")
+    }
+    return SwarmConfig(
+        world=world,
+        agent=agent,
+        channel=d["channel"],
+        robots=robots,
+        obstacles=obstacles,
+        events=tuple(d["events"]),
+        **top,
+    )

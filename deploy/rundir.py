@@ -1,0 +1,163 @@
+"""One run, start to finish, and the run directory it leaves behind.
+
+    runs/<run-id>/
+      config.json      the resolved configuration (every robot explicit)
+      metrics.json     SPEC §8 metrics (+ wall_total_s, real_time_factor)
+      trajectory.npz   per-tick positions, velocities, commands, logical links
+      events.jsonl     the event log (scenario events, deadline misses, the end)
+      figures/*.png    Figs. 7, 8, 9 of the paper's kind, degree, loss, separation
+      logs/*.log       one log per process (distributed runs)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from deploy.config import SwarmConfig
+
+log = logging.getLogger("swarm.run")
+
+SUMMARY_KEYS = (
+    ("robots", "robots", "{:d}"),
+    ("duration_s", "simulated duration (s)", "{:.1f}"),
+    ("wall_total_s", "wall time incl. start-up (s)", "{:.2f}"),
+    ("real_time_factor", "real-time factor", "{:.1f}"),
+    ("collisions", "collisions", "{:d}"),
+    ("min_separation_m", "min gap between bodies (m)", "{:.3f}"),
+    ("safety_region_violations", "safety-region violations (pair-ticks)", "{:d}"),
+    ("max_speed", "max speed (m/s)", "{:.3f}"),
+    ("max_accel", "max acceleration (m/s²)", "{:.4f}"),
+    ("velocity_spread_initial", "velocity spread, initial (m/s)", "{:.3f}"),
+    ("velocity_spread_final", "velocity spread, final (m/s)", "{:.4f}"),
+    ("convergence_time_s", "convergence time (s)", "{:.1f}"),
+    ("physical_connected_fraction", "physical graph connected (fraction)", "{:.3f}"),
+    ("lmst_connected_fraction", "LMST graph connected (fraction)", "{:.3f}"),
+    ("mean_physical_degree", "mean physical (flooding) degree", "{:.2f}"),
+    ("mean_logical_degree", "mean logical (LMST) degree", "{:.2f}"),
+    ("max_logical_degree", "max logical degree", "{:d}"),
+    ("transmit_power_ratio", "transmit power, LMST / max", "{:.3f}"),
+    ("beacons_sent", "beacons sent", "{:d}"),
+    ("beacons_delivered", "beacons delivered", "{:d}"),
+    ("observed_loss_rate", "observed loss rate", "{:.3f}"),
+    ("qp_solves", "QP solves", "{:d}"),
+    ("qp_slack_active", "QP solves with safety slack", "{:d}"),
+    ("qp_solve_ms_p50", "QP solve p50 (ms)", "{:.3f}"),
+    ("qp_solve_ms_p99", "QP solve p99 (ms)", "{:.3f}"),
+    ("deadline_misses", "deadline misses", "{:d}"),
+    ("bad_messages", "bad messages dropped", "{:d}"),
+)
+
+
+def summary_table(metrics: dict[str, Any]) -> str:
+    rows = []
+    for key, label, fmt in SUMMARY_KEYS:
+        v = metrics.get(key)
+        if v is None:
+            text = "—" if key != "convergence_time_s" else "not converged"
+        else:
+            try:
+                text = fmt.format(v)
+            except (ValueError, TypeError):
+                text = str(v)
+        rows.append((label, text))
+    width = max(len(r[0]) for r in rows)
+    return "\n".join(f"  {label:<{width}}  {text}" for label, text in rows)
+
+
+def write_world_outputs(core: Any, metrics: dict[str, Any], out: Path) -> None:
+    """What the world writes: trajectory, metrics (called by both backends)."""
+    out.mkdir(parents=True, exist_ok=True)
+    core.recorder.save(out / "trajectory.npz")
+    _write_json(out / "metrics.json", metrics)
+
+
+def _write_json(path: Path, obj: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, allow_nan=False))
+    tmp.replace(path)
+
+
+def run_swarm(
+    cfg: SwarmConfig,
+    out: Path,
+    connect: list[str] | None = None,
+    figures: bool = True,
+    quiet: bool = False,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> int:
+    """`swarm run`: returns the exit status (0 ok, 1 the run failed)."""
+    from deploy.launcher import RunFailed, launch
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(cfg.to_json())
+    t0 = time.perf_counter()
+    if not quiet:
+        print(
+            f"swarm run {cfg.run_id}: {len(cfg.robots)} robots, {cfg.world.duration:g} s, "
+            f"{cfg.clock} clock, {cfg.backend} backend, controller {cfg.agent.controller} "
+            f"-> {out}",
+            file=sys.stderr,
+        )
+    try:
+        if cfg.agent.controller == "safe":
+            # Compile the convex program once, here, so that no agent pays for cvxpy.
+            from deploy.build import compiled_controller
+
+            compiled_controller(cfg)
+        if cfg.backend == "inproc":
+            metrics = _run_inproc(cfg, out, progress)
+        else:
+            metrics = asyncio.run(launch(cfg, out, connect, on_progress=progress))
+    except RunFailed as exc:
+        print(f"swarm run: FAILED: {exc}", file=sys.stderr)
+        return 1
+    wall = time.perf_counter() - t0
+    metrics["wall_total_s"] = wall
+    metrics["real_time_factor"] = metrics["duration_s"] / wall if wall > 0 else None
+    _write_json(out / "metrics.json", metrics)
+    if figures:
+        try:
+            from deploy.figures import make_run_figures
+
+            make_run_figures(out)
+        except (ValueError, OSError) as exc:
+            print(f"swarm run: figures not written: {exc}", file=sys.stderr)
+    if not quiet:
+        print(summary_table(metrics))
+        print(f"run directory: {out}")
+    return 0
+
+
+def _run_inproc(
+    cfg: SwarmConfig, out: Path, progress: Callable[[int, int, float], None] | None
+) -> dict[str, Any]:
+    from deploy.inproc import run_inproc
+    from world.recorder import EventLog
+
+    events = EventLog(out / "events.jsonl")
+    t0 = time.perf_counter()
+    try:
+        core = run_inproc(
+            cfg,
+            events,
+            (lambda k, n: progress(k, n, time.perf_counter() - t0)) if progress else None,
+        )
+        wall = time.perf_counter() - t0
+        metrics = core.summary(wall)
+        write_world_outputs(core, metrics, out)
+        events.log(core.t, "end", ok=True)
+    finally:
+        events.close()
+    return metrics
+
+
+def finite_or_none(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else x

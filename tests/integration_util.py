@@ -1,0 +1,117 @@
+"""Helpers for the integration tests: run `swarm` as a real process, with timeouts."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class RunResult:
+    returncode: int
+    stdout: str
+    stderr: str
+    out: Path
+
+    @property
+    def metrics(self) -> dict:
+        return json.loads((self.out / "metrics.json").read_text())
+
+    def trajectory(self) -> dict[str, np.ndarray]:
+        with np.load(self.out / "trajectory.npz") as z:
+            return {k: z[k] for k in z.files}
+
+
+def swarm(args: list[str], out: Path, timeout: float = 240.0, env: dict | None = None) -> RunResult:
+    """Run `python -m deploy.cli ARGS --out OUT` in its own process group.
+
+    On timeout the whole group is killed (no orphans) and the test fails with the
+    output so far.
+    """
+    cmd = [sys.executable, "-m", "deploy.cli", *args, "--out", str(out)]
+    full_env = {**os.environ, **(env or {})}
+    proc = subprocess.Popen(
+        cmd,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=full_env,
+        start_new_session=True,
+    )
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=30)
+        raise AssertionError(
+            f"swarm {' '.join(args)} timed out after {timeout} s\nstdout:\n{stdout}\n"
+            f"stderr:\n{stderr}"
+        ) from None
+    return RunResult(proc.returncode, stdout, stderr, out)
+
+
+def write_scenario(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+SMALL = """
+name = "small"
+[world]
+robots = 5
+area = [5.0, 5.0]
+seed = {seed}
+duration = {duration}
+beacon_period = 0.5
+control_period = 0.1
+v_init = [0.2, 0.6]
+"""
+
+DETERMINISTIC_KEYS = (
+    "collisions",
+    "min_separation_m",
+    "safety_region_violations",
+    "max_speed",
+    "max_accel",
+    "velocity_spread_initial",
+    "velocity_spread_final",
+    "convergence_time_s",
+    "physical_connected_fraction",
+    "lmst_connected_fraction",
+    "mean_physical_degree",
+    "mean_logical_degree",
+    "max_logical_degree",
+    "beacons_sent",
+    "beacons_delivered",
+    "beacons_lost",
+    "observed_loss_rate",
+    "qp_solves",
+    "qp_slack_active",
+    "transmit_power_ratio",
+)
+
+
+def processes_mentioning(text: str) -> list[tuple[int, str]]:
+    """Live processes whose command line contains `text` (to catch orphans)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (entry / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if text in cmdline and state != "Z":
+            found.append((int(entry.name), cmdline))
+    return found

@@ -1,0 +1,162 @@
+"""End to end: `swarm run` with a real router, a world process and agent processes.
+
+Everything talks over zenoh on 127.0.0.1 with explicit endpoints and multicast
+scouting off. Readiness is awaited on messages and liveliness inside the launcher;
+these tests only wait for processes to exit, with timeouts.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.integration_util import (
+    DETERMINISTIC_KEYS,
+    SMALL,
+    processes_mentioning,
+    swarm,
+    write_scenario,
+)
+
+pytestmark = pytest.mark.integration
+
+
+def _small(tmp_path: Path, seed: int = 1, duration: float = 30.0) -> Path:
+    return write_scenario(tmp_path / "small.toml", SMALL.format(seed=seed, duration=duration))
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory: pytest.TempPathFactory):
+    d = tmp_path_factory.mktemp("sim")
+    sc = _small(d)
+    res = swarm(["run", "--scenario", str(sc), "--no-figures", "--run-id", "itest-a"], d / "a")
+    assert res.returncode == 0, res.stderr
+    return sc, res
+
+
+def test_small_sim_run_converges_safely(sim_run) -> None:
+    _, res = sim_run
+    m = res.metrics
+    assert m["robots"] == 5
+    assert m["collisions"] == 0
+    assert m["max_speed"] <= 2.0 + 1e-9
+    assert m["max_accel"] <= 0.1 + 1e-9
+    assert m["velocity_spread_final"] < 0.05, m
+    assert m["velocity_spread_final"] < m["velocity_spread_initial"]
+    assert m["convergence_time_s"] is not None
+    assert m["deadline_misses"] == 0
+    assert m["bad_messages"] == 0
+    assert m["beacons_delivered"] > 0
+    # The summary table and the run directory.
+    assert "collisions" in res.stdout
+    for name in ("config.json", "metrics.json", "trajectory.npz", "events.jsonl"):
+        assert (res.out / name).is_file(), name
+    for name in ("world.log", "agent-0.log", "agent-4.log"):
+        assert (res.out / "logs" / name).is_file(), name
+
+
+def test_same_seed_same_run(sim_run, tmp_path: Path) -> None:
+    sc, first = sim_run
+    again = swarm(["run", "--scenario", str(sc), "--no-figures", "--run-id", "itest-b"],
+                  tmp_path / "b")
+    assert again.returncode == 0, again.stderr
+    for k in DETERMINISTIC_KEYS:
+        assert first.metrics[k] == again.metrics[k], k
+    ta, tb = first.trajectory(), again.trajectory()
+    for k in ("pos", "vel", "u", "logical_edges"):
+        np.testing.assert_array_equal(ta[k], tb[k], err_msg=k)
+
+
+@pytest.mark.parametrize("loss", [0.0, 0.3])
+def test_distributed_equals_inproc(tmp_path: Path, loss: float) -> None:
+    sc = _small(tmp_path, seed=2, duration=15.0)
+    args = ["run", "--scenario", str(sc), "--no-figures", "--loss", str(loss)]
+    z = swarm([*args, "--run-id", "itest-z"], tmp_path / "zenoh")
+    i = swarm([*args, "--backend", "inproc"], tmp_path / "inproc")
+    assert z.returncode == 0, z.stderr
+    assert i.returncode == 0, i.stderr
+    tz, ti = z.trajectory(), i.trajectory()
+    for k in ("pos", "vel", "u", "logical_edges", "beacons_delivered", "beacons_lost"):
+        np.testing.assert_array_equal(tz[k], ti[k], err_msg=k)
+    for k in DETERMINISTIC_KEYS:
+        assert z.metrics[k] == i.metrics[k], k
+    if loss > 0:
+        assert z.metrics["beacons_lost"] > 0
+
+
+def test_thirty_percent_loss_still_converges(tmp_path: Path) -> None:
+    sc = _small(tmp_path, seed=3, duration=40.0)
+    res = swarm(["run", "--scenario", str(sc), "--no-figures", "--loss", "0.3",
+                 "--agents-per-process", "5"], tmp_path / "lossy")
+    assert res.returncode == 0, res.stderr
+    m = res.metrics
+    assert 0.2 < m["observed_loss_rate"] < 0.4
+    assert m["collisions"] == 0
+    assert m["velocity_spread_final"] < 0.05, m
+
+
+def test_realtime_run(tmp_path: Path) -> None:
+    sc = _small(tmp_path, seed=4, duration=6.0)
+    res = swarm(["run", "--scenario", str(sc), "--no-figures", "--clock", "realtime"],
+                tmp_path / "rt")
+    assert res.returncode == 0, res.stderr
+    m = res.metrics
+    assert m["collisions"] == 0
+    assert m["beacons_delivered"] > 0
+    assert m["qp_solves"] > 0
+    # Wall-clock run: it took about as long as it simulated.
+    assert m["wall_s"] >= 0.8 * m["duration_s"]
+
+
+def test_explicit_robots_are_honoured(tmp_path: Path) -> None:
+    sc = write_scenario(
+        tmp_path / "pair.toml",
+        """
+name = "pair"
+[world]
+duration = 3.0
+[[robots]]
+pos = [1.0, 2.0]
+vel = [0.3, 0.0]
+v_max = 1.5
+[[robots]]
+pos = [4.0, 2.0]
+vel = [-0.3, 0.1]
+radius = 0.2
+""",
+    )
+    res = swarm(["run", "--scenario", str(sc), "--no-figures"], tmp_path / "pair")
+    assert res.returncode == 0, res.stderr
+    tr = res.trajectory()
+    np.testing.assert_array_equal(tr["pos"][0], [[1.0, 2.0], [4.0, 2.0]])
+    np.testing.assert_array_equal(tr["vel"][0], [[0.3, 0.0], [-0.3, 0.1]])
+    np.testing.assert_array_equal(tr["radius"], [0.1, 0.2])
+    assert res.metrics["robots"] == 2
+
+
+def test_infeasible_initial_speed_is_rejected(tmp_path: Path) -> None:
+    sc = write_scenario(
+        tmp_path / "fast.toml",
+        """
+[[robots]]
+pos = [0.0, 0.0]
+vel = [2.0, 2.0]
+""",
+    )
+    res = swarm(["run", "--scenario", str(sc), "--no-figures"], tmp_path / "fast", timeout=60)
+    assert res.returncode == 2
+    assert "robots[0].vel" in res.stderr and "v_max" in res.stderr
+
+
+def test_crashed_agent_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> None:
+    sc = _small(tmp_path, seed=5, duration=30.0)
+    res = swarm(
+        ["run", "--scenario", str(sc), "--no-figures", "--run-id", "itest-crash"],
+        tmp_path / "crash",
+        env={"LMST_SWARM_FAULT": "agent:2:tick:50"},
+    )
+    assert res.returncode == 1
+    assert "agent-2" in res.stderr and "exited with status" in res.stderr
+    assert processes_mentioning(str(tmp_path / "crash")) == []

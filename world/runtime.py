@@ -1,0 +1,218 @@
+"""The world process: drives :class:`world.core.WorldCore` over zenoh.
+
+Sim clock (lockstep): for every tick k the world publishes each live robot's
+odometry and sensed objects (`state/<id>`), the beacons the channel delivers to it
+(`rx/<id>`, only when there are some) and then the tick (`clock`); it waits until
+every live agent answered with its command (`cmd/<id>`, after its beacon on
+`tx/<id>` when one was due) or the deadline passed, then advances the physics.
+Zenoh keeps one session's publications in order, so an agent that sees `clock` k
+already holds `state` k and `rx` k.
+
+Realtime clock: the world integrates every ΔT_c of wall time with the latest
+command of every agent, and relays beacons through the channel as they arrive.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from protocol import keys
+from protocol.messages import (
+    BadMessageCounter,
+    Beacon,
+    Clock,
+    Command,
+    Done,
+    Progress,
+    Shutdown,
+    decode_or_count,
+    encode,
+)
+from protocol.transport import Transport
+from world.core import WorldCore, WorldSetup
+from world.recorder import EventLog
+
+log = logging.getLogger("swarm.world")
+
+
+class WorldRuntime:
+    """One world on one zenoh session."""
+
+    def __init__(
+        self,
+        setup: WorldSetup,
+        run_id: str,
+        clock: str,
+        deadline_s: float,
+        event_log: EventLog | None = None,
+    ) -> None:
+        self.core = WorldCore(setup, event_log)
+        self.run_id = run_id
+        self.clock = clock
+        self.deadline_s = deadline_s
+        self.events = event_log
+        self.bad = BadMessageCounter()
+        self.agents_alive: set[int] = set()
+        self._all_alive = asyncio.Event()
+        self._answered = asyncio.Event()
+        self._tr: Transport | None = None
+        self.wall_s = 0.0
+
+    # --- inbound (run on the event loop by the transport bridge) --------------------
+    def _on_tx(self, key: str, payload: bytes) -> None:
+        b = decode_or_count(payload, Beacon, self.bad, log)
+        if b is None:
+            return
+        if b.id != keys.id_from_key(key):
+            self.bad.count("id_mismatch")
+            return
+        self.core.submit_beacon(b)
+        self._check_answered()
+
+    def _on_cmd(self, key: str, payload: bytes) -> None:
+        c = decode_or_count(payload, Command, self.bad, log)
+        if c is None:
+            return
+        if c.id != keys.id_from_key(key):
+            self.bad.count("id_mismatch")
+            return
+        if self.clock == "sim" and c.k != self.core.k:
+            self.bad.count("stale_tick")
+            return
+        self.core.submit_command(c, strict=self.clock == "sim")
+        self._check_answered()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        parts = key.split("/")
+        if len(parts) < 2 or parts[-2] != "agent":
+            return
+        rid = keys.id_from_key(key)
+        if alive:
+            self.agents_alive.add(rid)
+            if self.agents_alive >= set(range(self.core.setup.n)):
+                self._all_alive.set()
+        else:
+            self.agents_alive.discard(rid)
+            log.warning("agent %d left (liveliness token dropped)", rid)
+            if self.events is not None:
+                self.events.log(self.core.t, "agent_left", robot=rid)
+            self._check_answered()
+
+    def _check_answered(self) -> None:
+        core = self.core
+        waiting = [i for i in core.missing() if i in self.agents_alive]
+        if waiting:
+            return
+        for i, cmd in core.pending_commands().items():
+            if cmd.beacon_seq >= 0 and not core.has_beacon(i, cmd.beacon_seq):
+                return
+        self._answered.set()
+
+    # --- outbound ----------------------------------------------------------------------
+    def _publish_tick(self) -> None:
+        tr = self._tr
+        assert tr is not None
+        core = self.core
+        for i in core.take_restarts():
+            tr.publish(keys.ctl(self.run_id, f"restart/{i}"), encode(Shutdown(reason="restart")))
+        for i, (state, rx) in core.observe().items():
+            tr.publish(keys.state(self.run_id, i), state)
+            if rx is not None:
+                tr.publish(keys.rx(self.run_id, i), rx)
+        tr.publish(keys.clock(self.run_id), encode(Clock(k=core.k, t=core.t, dt=core.setup.dt)))
+
+    # --- main ------------------------------------------------------------------------
+    async def run(
+        self,
+        connect: list[str],
+        ready_timeout: float = 60.0,
+        on_finished: Callable[[dict], None] | None = None,
+        progress_every: int = 10,
+    ) -> dict:
+        """Wait for the agents, run every tick, hand the metrics to `on_finished`.
+
+        `on_finished` writes the outputs while the session is still open; then the
+        launcher is told (`ctl/done`, with the failure reason if anything raised) and
+        the agents are told to shut down.
+        """
+        tr = await Transport.open(connect)
+        self._tr = tr
+        ok, reason = False, "aborted"
+        try:
+            tr.subscribe(keys.tx_all(self.run_id), self._on_tx)
+            tr.subscribe(keys.cmd_all(self.run_id), self._on_cmd)
+            tr.watch_alive(keys.alive_all(self.run_id), self._on_alive)
+            tr.declare_alive(keys.alive(self.run_id, "world", 0))
+            try:
+                await asyncio.wait_for(self._all_alive.wait(), ready_timeout)
+            except TimeoutError:
+                missing = sorted(set(range(self.core.setup.n)) - self.agents_alive)
+                raise TimeoutError(
+                    f"{len(missing)} agent(s) not ready after {ready_timeout:.0f} s: {missing[:10]}"
+                ) from None
+            log.info("all %d agents ready; starting (%s clock)", self.core.setup.n, self.clock)
+            t0 = time.perf_counter()
+            if self.clock == "sim":
+                await self._run_sim(progress_every)
+            else:
+                await self._run_realtime(progress_every)
+            self.wall_s = time.perf_counter() - t0
+            self.core.finish()
+            metrics = self.core.summary(self.wall_s, bad_messages=self.bad.total)
+            metrics["bad_message_reasons"] = self.bad.as_dict()
+            if on_finished is not None:
+                on_finished(metrics)
+            ok, reason = True, "done"
+            return metrics
+        except BaseException as exc:
+            reason = f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            try:
+                tr.publish(
+                    keys.ctl(self.run_id, "done"), encode(Done(ok=ok, reason=reason, out_dir=""))
+                )
+                tr.publish(keys.ctl(self.run_id, "shutdown"), encode(Shutdown(reason=reason)))
+            finally:
+                await tr.close()
+
+    def _progress(self, every: int) -> None:
+        core = self.core
+        if core.k % every == 0 or core.done:
+            assert self._tr is not None
+            self._tr.publish(
+                keys.ctl(self.run_id, "progress"),
+                encode(Progress(k=core.k, t=core.t, total_k=core.setup.ticks)),
+            )
+
+    async def _run_sim(self, every: int) -> None:
+        core = self.core
+        while not core.done:
+            self._answered.clear()
+            self._publish_tick()
+            self._check_answered()
+            try:
+                await asyncio.wait_for(self._answered.wait(), self.deadline_s)
+            except TimeoutError:
+                late = core.missing()
+                log.warning("tick %d: deadline %.1f s missed by %s", core.k, self.deadline_s, late)
+                if self.events is not None:
+                    self.events.log(core.t, "deadline_miss", robots=late)
+            core.advance()
+            self._progress(every)
+
+    async def _run_realtime(self, every: int) -> None:
+        core = self.core
+        loop = asyncio.get_running_loop()
+        dt = core.setup.dt
+        start = loop.time()
+        while not core.done:
+            self._publish_tick()
+            target = start + (core.k + 1) * dt
+            await asyncio.sleep(max(0.0, target - loop.time()))  # the wall clock itself
+            core.advance(stale_after=3)
+            self._progress(every)
