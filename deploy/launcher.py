@@ -13,12 +13,14 @@ import asyncio
 import contextlib
 import json
 import logging
+import multiprocessing
+import multiprocessing.context
+import multiprocessing.process
 import os
 import signal
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 from deploy.config import SwarmConfig
@@ -30,11 +32,20 @@ class RunFailed(RuntimeError):
     """A run could not complete; the message says which process and why."""
 
 
-@dataclass
 class Child:
-    name: str
-    proc: asyncio.subprocess.Process
-    log_path: Path
+    """A process the launcher started: a subprocess or a forked agent."""
+
+    def __init__(self, name: str, pid: int, log_path: Path) -> None:
+        self.name = name
+        self.pid = pid
+        self.log_path = log_path
+
+    @property
+    def returncode(self) -> int | None:
+        raise NotImplementedError
+
+    async def wait(self) -> int:
+        raise NotImplementedError
 
     def tail(self, lines: int = 15) -> str:
         try:
@@ -42,6 +53,48 @@ class Child:
         except OSError:
             return ""
         return "\n".join(text[-lines:])
+
+
+class _Subprocess(Child):
+    def __init__(self, name: str, proc: asyncio.subprocess.Process, log_path: Path) -> None:
+        super().__init__(name, proc.pid, log_path)
+        self.proc = proc
+
+    @property
+    def returncode(self) -> int | None:
+        return self.proc.returncode
+
+    async def wait(self) -> int:
+        return await self.proc.wait()
+
+
+class _Forked(Child):
+    """An agent process forked from the preloaded zygote (multiprocessing forkserver)."""
+
+    def __init__(self, name: str, proc: multiprocessing.process.BaseProcess, log_path: Path):
+        assert proc.pid is not None
+        super().__init__(name, proc.pid, log_path)
+        self.proc = proc
+        self._done: asyncio.Future[int] | None = None
+
+    @property
+    def returncode(self) -> int | None:
+        return self.proc.exitcode
+
+    async def wait(self) -> int:
+        loop = asyncio.get_running_loop()
+        if self._done is None:
+            self._done = loop.create_future()
+            fd = self.proc.sentinel
+
+            def ended() -> None:
+                loop.remove_reader(fd)
+                self.proc.join()
+                if not self._done.done():  # type: ignore[union-attr]
+                    self._done.set_result(int(self.proc.exitcode or 0))  # type: ignore[union-attr]
+
+            loop.add_reader(fd, ended)
+        return await self._done
 
 
 def _chunks(ids: list[int], k: int) -> list[list[int]]:
@@ -65,22 +118,54 @@ async def _spawn(name: str, args: list[str], log_dir: Path, env: dict[str, str])
         )
     finally:
         fh.close()
-    return Child(name, proc, log_path)
+    return _Subprocess(name, proc, log_path)
+
+
+#: Modules the zygote imports once so that every forked agent starts warm (an agent
+#: process costs ~0.45 s of imports otherwise, ×30 on 2 cores). No zenoh session is
+#: opened before the fork: each agent opens its own afterwards.
+ZYGOTE_PRELOAD = ["deploy.zygote"]
+
+
+def _forkserver() -> multiprocessing.context.BaseContext | None:
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return None
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(ZYGOTE_PRELOAD)
+    return ctx
+
+
+def _spawn_forked(
+    ctx: multiprocessing.context.BaseContext, name: str, args: list[str], log_dir: Path
+) -> Child:
+    from deploy.zygote import agent_entry
+
+    log_path = log_dir / f"{name}.log"
+    proc = ctx.Process(target=agent_entry, args=(args, str(log_path)), name=name, daemon=False)  # type: ignore[attr-defined]
+    proc.start()
+    return _Forked(name, proc, log_path)
+
+
+def _signal(child: Child, sig: int) -> None:
+    """Signal the child's process group (the child itself if it has none yet)."""
+    try:
+        os.killpg(child.pid, sig)
+    except ProcessLookupError:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(child.pid, sig)
 
 
 async def _terminate(children: list[Child], grace: float = 5.0) -> None:
     """SIGTERM every live child's process group, then SIGKILL what is left."""
-    live = [c for c in children if c.proc.returncode is None]
+    live = [c for c in children if c.returncode is None]
     for c in live:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(c.proc.pid, signal.SIGTERM)
+        _signal(c, signal.SIGTERM)
     if not live:
         return
-    _, pending = await asyncio.wait([asyncio.create_task(c.proc.wait()) for c in live], timeout=grace)
+    _, pending = await asyncio.wait([asyncio.create_task(c.wait()) for c in live], timeout=grace)
     for c in live:
-        if c.proc.returncode is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(c.proc.pid, signal.SIGKILL)
+        if c.returncode is None:
+            _signal(c, signal.SIGKILL)
     if pending:
         await asyncio.wait(pending, timeout=grace)
 
@@ -91,6 +176,7 @@ async def launch(
     connect: list[str] | None,
     on_progress: Callable[[int, int, float], None] | None = None,
     ready_timeout: float = 120.0,
+    fork_agents: bool = True,
 ) -> dict:
     """Run a resolved config distributed over zenoh; return the world's metrics."""
     from protocol import keys
@@ -151,18 +237,16 @@ async def launch(
             )
         )
         ids = [r.id for r in cfg.robots]
+        ctx = _forkserver() if fork_agents else None
         for chunk in _chunks(ids, cfg.agents_per_process):
             name = f"agent-{chunk[0]}" if len(chunk) == 1 else f"agents-{chunk[0]}-{chunk[-1]}"
-            children.append(
-                await _spawn(
-                    name,
-                    ["agent", "--config", str(config_path), "--connect", ep,
-                     "--ids", ",".join(map(str, chunk))],
-                    log_dir,
-                    env,
-                )
-            )
-        waits = {asyncio.create_task(c.proc.wait()): c for c in children}
+            args = ["agent", "--config", str(config_path), "--connect", ep,
+                    "--ids", ",".join(map(str, chunk))]
+            if ctx is not None:
+                children.append(_spawn_forked(ctx, name, args, log_dir))
+            else:
+                children.append(await _spawn(name, args, log_dir, env))
+        waits = {asyncio.create_task(c.wait()): c for c in children}
         pending: set[asyncio.Future] = {done, stop_signal, *waits}
         while True:
             finished, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
@@ -175,20 +259,20 @@ async def launch(
                 break
             for task in finished:
                 c = waits[task]
-                rc = c.proc.returncode
+                rc = c.returncode
                 if rc != 0 or c.name == "world":
                     raise RunFailed(
                         f"{c.name} exited with status {rc} before the run finished; "
                         f"last lines of {c.log_path}:\n{c.tail()}"
                     )
         # Normal end: the world published shutdown; let everyone exit by themselves.
-        remaining = [asyncio.create_task(c.proc.wait()) for c in children if c.proc.returncode is None]
+        remaining = [asyncio.create_task(c.wait()) for c in children if c.returncode is None]
         if remaining:
             await asyncio.wait(remaining, timeout=15.0)
-        stuck = [c.name for c in children if c.proc.returncode is None]
+        stuck = [c.name for c in children if c.returncode is None]
         if stuck:
             log.warning("killing children that did not exit after shutdown: %s", stuck)
-        failed = [(c.name, c.proc.returncode) for c in children if c.proc.returncode not in (0, None)]
+        failed = [(c.name, c.returncode) for c in children if c.returncode not in (0, None)]
         if failed:
             raise RunFailed(f"children failed at shutdown: {failed} (logs in {log_dir})")
         metrics = json.loads((out_dir / "metrics.json").read_text())

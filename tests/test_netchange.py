@@ -28,10 +28,14 @@ def standard_lens(a: float, b: float, x: float) -> float:
         return 0.0
     if x <= abs(a - b):
         return math.pi * min(a, b) ** 2
-    kite = 0.5 * math.sqrt((-x + a + b) * (x + a - b) * (x - a + b) * (x + a + b))
+    kite = 0.5 * math.sqrt(max(0.0, (-x + a + b) * (x + a - b) * (x - a + b) * (x + a + b)))
+
+    def acos(c: float) -> float:  # rounding can push cos a hair outside [-1, 1]
+        return math.acos(min(1.0, max(-1.0, c)))
+
     return (
-        a * a * math.acos((x * x + a * a - b * b) / (2 * x * a))
-        + b * b * math.acos((x * x + b * b - a * a) / (2 * x * b))
+        a * a * acos((x * x + a * a - b * b) / (2 * x * a))
+        + b * b * acos((x * x + b * b - a * a) / (2 * x * b))
         - kite
     )
 
