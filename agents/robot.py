@@ -11,7 +11,6 @@ object to zenoh or to direct calls, under the simulated or the wall clock.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -68,7 +67,7 @@ class AgentParams:
     @property
     def beacon_every(self) -> int:
         """ΔT in control ticks."""
-        return max(1, int(round(self.beacon_period / self.control_period)))
+        return max(1, round(self.beacon_period / self.control_period))
 
 
 class RobotAgent:
@@ -280,7 +279,3 @@ class RobotAgent:
         if self.state is None:
             raise RuntimeError(f"agent {self.params.id}: no odometry received yet")
         return self.state
-
-
-def wall_ms() -> float:
-    return time.perf_counter() * 1e3

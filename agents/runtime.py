@@ -11,6 +11,7 @@ on `clock` (zenoh delivers the world's publications in order, so `state` k and
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import time
@@ -68,10 +69,8 @@ class AgentRunner:
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
-            try:
+            with contextlib.suppress(asyncio.CancelledError):
                 await task
-            except asyncio.CancelledError:
-                pass
 
     # --- inbound --------------------------------------------------------------------
     def _on_state(self, _key: str, payload: bytes) -> None:
@@ -212,8 +211,9 @@ async def run_agents(
         try:
             await asyncio.wait_for(world_seen.wait(), world_timeout)
         except TimeoutError:
-            raise TimeoutError(f"agents {[a.params.id for a in agents]}: no world after "
-                               f"{world_timeout:.0f} s") from None
+            raise TimeoutError(
+                f"agents {[a.params.id for a in agents]}: no world after {world_timeout:.0f} s"
+            ) from None
         await stop.wait()
         return bad.as_dict()
     finally:

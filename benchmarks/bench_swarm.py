@@ -25,8 +25,17 @@ REPO = Path(__file__).resolve().parents[1]
 def _run(args: list[str], out: Path) -> tuple[float, dict]:
     t0 = time.perf_counter()
     proc = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "run", *args, "--out", str(out), "--quiet",
-         "--no-figures"],
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "run",
+            *args,
+            "--out",
+            str(out),
+            "--quiet",
+            "--no-figures",
+        ],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -58,9 +67,19 @@ def main() -> None:
             )
             rows.append((wall_i, wall_z, m_i, m_z))
     wall_i, wall_z, m_i, m_z = min(rows, key=lambda r: r[1])
-    keys = ("collisions", "max_speed", "max_accel", "velocity_spread_final",
-            "physical_connected_fraction", "lmst_connected_fraction", "mean_logical_degree",
-            "mean_physical_degree", "qp_solve_ms_p50", "qp_solve_ms_p99", "transmit_power_ratio")
+    keys = (
+        "collisions",
+        "max_speed",
+        "max_accel",
+        "velocity_spread_final",
+        "physical_connected_fraction",
+        "lmst_connected_fraction",
+        "mean_logical_degree",
+        "mean_physical_degree",
+        "qp_solve_ms_p50",
+        "qp_solve_ms_p99",
+        "transmit_power_ratio",
+    )
     report = {
         "robots": a.robots,
         "duration_s": a.duration,

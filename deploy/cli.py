@@ -40,11 +40,17 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--comm-range", type=float, dest="comm_range", help="l^R, m")
     g.add_argument("--sense-range", type=float, dest="sense_range", help="l^s, m")
     g.add_argument("--loss", type=float, help="mean beacon loss rate P (Bernoulli by default)")
-    g.add_argument("--loss-model", dest="loss_model", choices=("bernoulli", "gilbert_elliott",
-                   "distance"), help="how --loss is realised (default bernoulli)")
+    g.add_argument(
+        "--loss-model",
+        dest="loss_model",
+        choices=("bernoulli", "gilbert_elliott", "distance"),
+        help="how --loss is realised (default bernoulli)",
+    )
     g.add_argument("--delay", type=float, help="fixed beacon delay, s")
     g.add_argument("--jitter", type=float, help="uniform extra beacon delay [0, J], s")
-    g.add_argument("--controller", choices=CONTROLLERS, help="safe (default) | consensus | flooding")
+    g.add_argument(
+        "--controller", choices=CONTROLLERS, help="safe (default) | consensus | flooding"
+    )
     g.add_argument("--lmst-variant", choices=LMST_VARIANTS, dest="lmst_variant")
     g.add_argument("--clock", choices=CLOCKS, help="sim (lockstep, default) | realtime")
     g.add_argument("--backend", choices=BACKENDS, help="zenoh (default) | inproc")
@@ -100,7 +106,9 @@ class ProgressBar:
             width = 30
             bar = "#" * int(frac * width) + "-" * (width - int(frac * width))
             eta = wall / frac - wall if frac > 0 else float("nan")
-            sys.stderr.write(f"\r[{bar}] {frac:6.1%} tick {k}/{total}  {wall:6.1f} s  eta {eta:5.1f} s")
+            sys.stderr.write(
+                f"\r[{bar}] {frac:6.1%} tick {k}/{total}  {wall:6.1f} s  eta {eta:5.1f} s"
+            )
             if k >= total:
                 sys.stderr.write("\n")
             sys.stderr.flush()
@@ -207,8 +215,15 @@ def cmd_agent(args: argparse.Namespace) -> int:
     ids = _parse_ids(args.ids, len(cfg.robots))
     compiled = compiled_controller(cfg) if cfg.agent.controller == "safe" else None
     agents = [make_agent(cfg, i, compiled) for i in ids]
-    bad = asyncio.run(run_agents(agents, _endpoints(args.connect), cfg.run_id, cfg.clock,
-                                 world_timeout=args.world_timeout))
+    bad = asyncio.run(
+        run_agents(
+            agents,
+            _endpoints(args.connect),
+            cfg.run_id,
+            cfg.clock,
+            world_timeout=args.world_timeout,
+        )
+    )
     if bad:
         log.warning("bad messages dropped: %s", bad)
     return 0
@@ -298,9 +313,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     study = sub.add_parser("study", help="sweep parameters, run every case, tabulate, plot")
     _add_scenario_args(study)
-    study.add_argument("--sweep", action="append", default=[],
-                       help="NAME=V1,V2,... (loss, beacon_period, delay, robots, seed, controller, "
-                            "lmst_variant); repeatable, cases are the product")
+    study.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        help="NAME=V1,V2,... (loss, beacon_period, delay, robots, seed, controller, "
+        "lmst_variant); repeatable, cases are the product",
+    )
     study.add_argument("--seeds", type=int, default=1, help="seeds per case (0..n-1)")
     study.add_argument("--out", help="study directory (default: runs/study-<time>)")
     study.add_argument("--jobs", type=int, default=1, help="cases run side by side")
@@ -310,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help", "-v", "--verbose"):
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "-v", "--verbose")):
         argv = ["run", *argv]
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -324,11 +343,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm {args.command}: invalid configuration: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"swarm {args.command}: interrupted after {time.perf_counter() - t0:.1f} s",
-              file=sys.stderr)
+        print(
+            f"swarm {args.command}: interrupted after {time.perf_counter() - t0:.1f} s",
+            file=sys.stderr,
+        )
         return 130
 
 
 if __name__ == "__main__":
     sys.exit(main())
-

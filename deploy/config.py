@@ -96,12 +96,8 @@ class WorldConfig:
         for name in ("sense_range", "radius", "v_max", "a_max"):
             _finite(f"world.{name}", getattr(self, name), positive=True)
         _finite("world.min_spacing", self.min_spacing, nonneg=True)
-        _check(
-            self.area[0] > 0 and self.area[1] > 0, "world.area", f"must be > 0, got {self.area}"
-        )
-        _check(
-            self.v_init[0] <= self.v_init[1], "world.v_init", "expected [lo, hi] with lo <= hi"
-        )
+        _check(self.area[0] > 0 and self.area[1] > 0, "world.area", f"must be > 0, got {self.area}")
+        _check(self.v_init[0] <= self.v_init[1], "world.v_init", "expected [lo, hi] with lo <= hi")
         _check(
             self.beacon_period >= self.control_period,
             "world.beacon_period",
@@ -121,11 +117,11 @@ class WorldConfig:
 
     @property
     def ticks(self) -> int:
-        return int(round(self.duration / self.control_period))
+        return round(self.duration / self.control_period)
 
     @property
     def beacon_every(self) -> int:
-        return int(round(self.beacon_period / self.control_period))
+        return round(self.beacon_period / self.control_period)
 
 
 @dataclass(frozen=True)
@@ -413,8 +409,13 @@ def channel_overrides(
                 "loss_bad": 1.0,
             }
         else:
-            out = {**keep, "loss": "distance", "p0": 0.0, "p1": min(1.0, 2.0 * loss),
-                   "exponent": 2.0}
+            out = {
+                **keep,
+                "loss": "distance",
+                "p0": 0.0,
+                "p1": min(1.0, 2.0 * loss),
+                "exponent": 2.0,
+            }
     elif loss_model is not None:
         raise ConfigError("--loss-model: needs --loss P (the mean loss rate)")
     if delay is not None:
@@ -486,7 +487,9 @@ def resolve(cfg: SwarmConfig) -> SwarmConfig:
 def config_from_json(text: str) -> SwarmConfig:
     """Inverse of :meth:`SwarmConfig.to_json` (the resolved config of a run)."""
     d = json.loads(text)
-    world = WorldConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["world"].items()})
+    world = WorldConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in d["world"].items()}
+    )
     agent = AgentConfig(**d["agent"])
     robots = tuple(
         RobotSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in r.items()})
@@ -497,8 +500,7 @@ def config_from_json(text: str) -> SwarmConfig:
         for o in d["obstacles"]
     )
     top = {
-        k: d[k]
-        for k in ("run_id", "clock", "backend", "agents_per_process", "deadline_s", "name")
+        k: d[k] for k in ("run_id", "clock", "backend", "agents_per_process", "deadline_s", "name")
     }
     return SwarmConfig(
         world=world,

@@ -634,6 +634,13 @@ def _fig7(run: _Run, path: Path) -> Path:
 
     ax = axes[1, 0]
     has_edges = np.flatnonzero(np.diff(run.edge_start) > 0)
+    # The initial LMST is the one every robot has formed once it heard every
+    # neighbour's first beacon: the first sample after the discovery phase
+    # (metrics.json `discovery_s`, ΔT + ΔT_c), not the first partial one.
+    discovery = float(run.metrics.get("discovery_s") or 0.0)
+    settled = has_edges[run.t[has_edges] >= discovery - 1e-9] if has_edges.size else has_edges
+    if settled.size:
+        has_edges = settled
     if has_edges.size:
         k_l = int(has_edges[0])
         n_links, n_one_way, comps_l = _draw_lmst(ax, run, k_l)
@@ -649,7 +656,7 @@ def _fig7(run: _Run, path: Path) -> Path:
             frameon=False,
         )
         ax.set_title(
-            f"(c) Initial LMST topology (first beacons, t = {run.t[k_l]:.2f} s)\n"
+            f"(c) Initial LMST topology (after the first beacons, t = {run.t[k_l]:.2f} s)\n"
             f"{n_links} links ({n_one_way} one-way), {_connectivity_text(comps_l)}"
         )
     else:

@@ -8,7 +8,6 @@ the messaging layer's overhead.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -53,5 +52,3 @@ def run_inproc(
             progress(world.k, total)
     world.finish()
     return world
-
-

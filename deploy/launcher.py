@@ -230,8 +230,17 @@ async def launch(
         children.append(
             await _spawn(
                 "world",
-                ["world", "--config", str(config_path), "--connect", ep, "--out", str(out_dir),
-                 "--ready-timeout", str(ready_timeout)],
+                [
+                    "world",
+                    "--config",
+                    str(config_path),
+                    "--connect",
+                    ep,
+                    "--out",
+                    str(out_dir),
+                    "--ready-timeout",
+                    str(ready_timeout),
+                ],
                 log_dir,
                 env,
             )
@@ -240,8 +249,15 @@ async def launch(
         ctx = _forkserver() if fork_agents else None
         for chunk in _chunks(ids, cfg.agents_per_process):
             name = f"agent-{chunk[0]}" if len(chunk) == 1 else f"agents-{chunk[0]}-{chunk[-1]}"
-            args = ["agent", "--config", str(config_path), "--connect", ep,
-                    "--ids", ",".join(map(str, chunk))]
+            args = [
+                "agent",
+                "--config",
+                str(config_path),
+                "--connect",
+                ep,
+                "--ids",
+                ",".join(map(str, chunk)),
+            ]
             if ctx is not None:
                 children.append(_spawn_forked(ctx, name, args, log_dir))
             else:

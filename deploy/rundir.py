@@ -1,12 +1,12 @@
 """One run, start to finish, and the run directory it leaves behind.
 
-    runs/<run-id>/
-      config.json      the resolved configuration (every robot explicit)
-      metrics.json     SPEC §8 metrics (+ wall_total_s, real_time_factor)
-      trajectory.npz   per-tick positions, velocities, commands, logical links
-      events.jsonl     the event log (scenario events, deadline misses, the end)
-      figures/*.png    Figs. 7, 8, 9 of the paper's kind, degree, loss, separation
-      logs/*.log       one log per process (distributed runs)
+runs/<run-id>/
+  config.json      the resolved configuration (every robot explicit)
+  metrics.json     SPEC §8 metrics (+ wall_total_s, real_time_factor)
+  trajectory.npz   per-tick positions, velocities, commands, logical links
+  events.jsonl     the event log (scenario events, deadline misses, the end)
+  figures/*.png    Figs. 7, 8, 9 of the paper's kind, degree, loss, separation
+  logs/*.log       one log per process (distributed runs)
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -157,7 +156,3 @@ def _run_inproc(
     finally:
         events.close()
     return metrics
-
-
-def finite_or_none(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else x

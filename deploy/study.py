@@ -122,8 +122,19 @@ async def _run_cases(
         nonlocal finished
         case_dir = out / f"case-{idx:03d}"
         flags = [f for name, v in case.items() for f in (SWEEPS[name], v)]
-        cmd = [sys.executable, "-m", "deploy.cli", "run", *base, *flags,
-               "--out", str(case_dir), "--quiet", "--run-id", f"study-{out.name[-20:]}-{idx}"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "run",
+            *base,
+            *flags,
+            "--out",
+            str(case_dir),
+            "--quiet",
+            "--run-id",
+            f"study-{out.name[-20:]}-{idx}",
+        ]
         async with sem:
             case_dir.mkdir(parents=True, exist_ok=True)
             with open(case_dir / "swarm.log", "wb") as fh:
@@ -149,8 +160,11 @@ def _progress(done: int, total: int, wall: float, row: dict[str, Any]) -> None:
     fill = int(width * done / total)
     eta = wall / done * (total - done)
     label = " ".join(f"{k}={v}" for k, v in row.items() if k not in ("case", "status"))[:60]
-    print(f"[{'#' * fill}{'-' * (width - fill)}] {done}/{total} cases, {wall:.0f} s, "
-          f"eta {eta:.0f} s  (case {row['case']}: {row['status']}; {label})", file=sys.stderr)
+    print(
+        f"[{'#' * fill}{'-' * (width - fill)}] {done}/{total} cases, {wall:.0f} s, "
+        f"eta {eta:.0f} s  (case {row['case']}: {row['status']}; {label})",
+        file=sys.stderr,
+    )
 
 
 def run_study(args: argparse.Namespace) -> int:
@@ -183,7 +197,9 @@ def run_study(args: argparse.Namespace) -> int:
         print(f"swarm study: plots not written: {exc}", file=sys.stderr)
     print(f"table: {table}")
     if failed:
-        print(f"swarm study: {len(failed)} of {len(rows)} case(s) failed; see "
-              f"{out}/case-*/swarm.log", file=sys.stderr)
+        print(
+            f"swarm study: {len(failed)} of {len(rows)} case(s) failed; see {out}/case-*/swarm.log",
+            file=sys.stderr,
+        )
         return 1
     return 0

@@ -17,10 +17,10 @@ import clarabel  # noqa: F401  (preload)
 import numpy  # noqa: F401  (preload)
 import scipy.sparse  # noqa: F401  (preload)
 
-import agents.controller  # noqa: F401  (preload)
-import agents.robot  # noqa: F401  (preload)
+import agents.controller
+import agents.robot
 import agents.runtime  # noqa: F401  (preload)
-import deploy.build  # noqa: F401  (preload)
+import deploy.build
 import deploy.cli
 import protocol.transport  # noqa: F401  (preload: the module, not a session)
 

@@ -59,8 +59,9 @@ def test_small_sim_run_converges_safely(sim_run) -> None:
 
 def test_same_seed_same_run(sim_run, tmp_path: Path) -> None:
     sc, first = sim_run
-    again = swarm(["run", "--scenario", str(sc), "--no-figures", "--run-id", "itest-b"],
-                  tmp_path / "b")
+    again = swarm(
+        ["run", "--scenario", str(sc), "--no-figures", "--run-id", "itest-b"], tmp_path / "b"
+    )
     assert again.returncode == 0, again.stderr
     for k in DETERMINISTIC_KEYS:
         assert first.metrics[k] == again.metrics[k], k
@@ -88,8 +89,19 @@ def test_distributed_equals_inproc(tmp_path: Path, loss: float) -> None:
 
 def test_thirty_percent_loss_still_converges(tmp_path: Path) -> None:
     sc = _small(tmp_path, seed=3, duration=40.0)
-    res = swarm(["run", "--scenario", str(sc), "--no-figures", "--loss", "0.3",
-                 "--agents-per-process", "5"], tmp_path / "lossy")
+    res = swarm(
+        [
+            "run",
+            "--scenario",
+            str(sc),
+            "--no-figures",
+            "--loss",
+            "0.3",
+            "--agents-per-process",
+            "5",
+        ],
+        tmp_path / "lossy",
+    )
     assert res.returncode == 0, res.stderr
     m = res.metrics
     assert 0.2 < m["observed_loss_rate"] < 0.4
@@ -99,8 +111,9 @@ def test_thirty_percent_loss_still_converges(tmp_path: Path) -> None:
 
 def test_realtime_run(tmp_path: Path) -> None:
     sc = _small(tmp_path, seed=4, duration=6.0)
-    res = swarm(["run", "--scenario", str(sc), "--no-figures", "--clock", "realtime"],
-                tmp_path / "rt")
+    res = swarm(
+        ["run", "--scenario", str(sc), "--no-figures", "--clock", "realtime"], tmp_path / "rt"
+    )
     assert res.returncode == 0, res.stderr
     m = res.metrics
     assert m["collisions"] == 0

@@ -38,8 +38,19 @@ def test_shipped_scenario_resolves(name: str) -> None:
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_scenario_smoke(name: str, tmp_path: Path) -> None:
     res = swarm(
-        ["run", "--scenario", name, "--backend", "inproc", "--duration", "4", "--seed", "7",
-         "--no-figures", "--quiet"],
+        [
+            "run",
+            "--scenario",
+            name,
+            "--backend",
+            "inproc",
+            "--duration",
+            "4",
+            "--seed",
+            "7",
+            "--no-figures",
+            "--quiet",
+        ],
         tmp_path / "run",
         timeout=180,
     )
@@ -47,14 +58,18 @@ def test_shipped_scenario_smoke(name: str, tmp_path: Path) -> None:
     m = res.metrics
     assert m["duration_s"] == pytest.approx(4.0)
     assert m["collisions"] == 0
-    assert m["max_speed"] <= max(r["v_max"] for r in json.loads(
-        (tmp_path / "run" / "config.json").read_text())["robots"])
+    assert m["max_speed"] <= max(
+        r["v_max"] for r in json.loads((tmp_path / "run" / "config.json").read_text())["robots"]
+    )
 
 
 def test_head_on_pair_passes_safely(tmp_path: Path) -> None:
     """Two robots closing at 1 m/s: they end up with one velocity and never touch."""
-    res = swarm(["run", "--scenario", "head_on", "--backend", "inproc", "--quiet"],
-                tmp_path / "run", timeout=180)
+    res = swarm(
+        ["run", "--scenario", "head_on", "--backend", "inproc", "--quiet"],
+        tmp_path / "run",
+        timeout=180,
+    )
     assert res.returncode == 0, res.stderr
     m = res.metrics
     assert m["collisions"] == 0
@@ -80,10 +95,25 @@ def test_the_safety_term_is_what_avoids_an_obstacle(tmp_path: Path) -> None:
     """A robot heading into a static obstacle: `safe` stops short, `consensus` does not."""
     sc = tmp_path / "wall.toml"
     sc.write_text(WALL)
-    safe = swarm(["run", "--scenario", str(sc), "--backend", "inproc", "--quiet"],
-                 tmp_path / "safe", timeout=180)
-    bare = swarm(["run", "--scenario", str(sc), "--backend", "inproc", "--quiet",
-                  "--controller", "consensus"], tmp_path / "bare", timeout=180)
+    safe = swarm(
+        ["run", "--scenario", str(sc), "--backend", "inproc", "--quiet"],
+        tmp_path / "safe",
+        timeout=180,
+    )
+    bare = swarm(
+        [
+            "run",
+            "--scenario",
+            str(sc),
+            "--backend",
+            "inproc",
+            "--quiet",
+            "--controller",
+            "consensus",
+        ],
+        tmp_path / "bare",
+        timeout=180,
+    )
     assert safe.returncode == 0, safe.stderr
     assert bare.returncode == 0, bare.stderr
     assert safe.metrics["collisions"] == 0
@@ -101,8 +131,19 @@ def test_unknown_scenario_key_is_a_clear_error(tmp_path: Path) -> None:
 def test_study_sweeps_and_tabulates(tmp_path: Path) -> None:
     out = tmp_path / "study"
     res = swarm(
-        ["study", "--scenario", "crossing", "--backend", "inproc", "--duration", "3",
-         "--sweep", "loss=0,0.5", "--seeds", "2"],
+        [
+            "study",
+            "--scenario",
+            "crossing",
+            "--backend",
+            "inproc",
+            "--duration",
+            "3",
+            "--sweep",
+            "loss=0,0.5",
+            "--seeds",
+            "2",
+        ],
         out,
         timeout=300,
     )

@@ -164,7 +164,15 @@ class WorldCore:
         for i in self.live_ids():
             ss = sensed[i]
             state = encode_state_arrays(
-                i, self.k, t, self.pos[i], self.vel[i], ss.ids, ss.kinds, ss.pos, ss.vel,
+                i,
+                self.k,
+                t,
+                self.pos[i],
+                self.vel[i],
+                ss.ids,
+                ss.kinds,
+                ss.pos,
+                ss.vel,
                 ss.radius,
             )
             got = deliveries.get(i)
