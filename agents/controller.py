@@ -26,6 +26,7 @@ cvxpy; only :func:`compile_controller` and :func:`build_problem` do.
 
 from __future__ import annotations
 
+import hashlib
 import importlib.metadata
 import json
 import logging
@@ -632,9 +633,17 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "lmst-swarm"
 
 
+def _source_digest() -> str:
+    """Short hash of this module's source: any edit to the model invalidates the cache,
+    even one that forgets to bump MODEL_VERSION."""
+    return hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:12]
+
+
 def _cache_path(cache_dir: Path, l_max: int, s_max: int) -> Path:
     cvxpy_version = importlib.metadata.version("cvxpy")
-    return cache_dir / f"controller-{MODEL_VERSION}-L{l_max}-S{s_max}-cvxpy{cvxpy_version}.npz"
+    return cache_dir / (
+        f"controller-{MODEL_VERSION}-{_source_digest()}-L{l_max}-S{s_max}-cvxpy{cvxpy_version}.npz"
+    )
 
 
 def load_or_compile(

@@ -1,0 +1,19 @@
+"""Test-session setup: a private controller cache, so tests never touch ~/.cache."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_controller_cache(tmp_path_factory: pytest.TempPathFactory):
+    """Every process the tests start compiles into (and shares) one temporary cache."""
+    old = os.environ.get("LMST_SWARM_CACHE")
+    os.environ["LMST_SWARM_CACHE"] = str(tmp_path_factory.mktemp("controller-cache"))
+    yield
+    if old is None:
+        os.environ.pop("LMST_SWARM_CACHE", None)
+    else:
+        os.environ["LMST_SWARM_CACHE"] = old
