@@ -93,6 +93,18 @@ class RobotAgent:
         self.state: State | None = None
         self.beacons_rejected = 0
 
+    def warm_up(self) -> None:
+        """Pay the one-off costs of the first control step now, not on the first tick.
+
+        The first step builds the solver, evaluates the entry integral of eq. 15 and
+        imports what those need; under the wall clock that would delay the robot's
+        first command by a large fraction of a second. Leaves the agent as new.
+        """
+        p = self.params
+        self.on_state(State(id=p.id, k=0, t=0.0, pos=(0.0, 0.0), vel=(0.0, 0.0)))
+        self.control(0, 0.0)
+        self.reset()
+
     # --- inputs -------------------------------------------------------------------
     def on_rx(self, batch: RxBatch, now: float) -> None:
         """Ingest the beacons the radio delivered (already validated by the codec)."""

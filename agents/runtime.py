@@ -184,6 +184,8 @@ async def run_agents(
     world_timeout: float = 60.0,
 ) -> dict[str, int]:
     """Run `agents` until the world says shutdown or goes away; return bad-message counts."""
+    for a in agents:
+        a.warm_up()
     tr = await Transport.open(connect)
     bad = BadMessageCounter()
     stop = asyncio.Event()

@@ -7,6 +7,7 @@ these tests only wait for processes to exit, with timeouts.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -173,3 +174,50 @@ def test_crashed_agent_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> No
     assert res.returncode == 1
     assert "agent-2" in res.stderr and "exited with status" in res.stderr
     assert processes_mentioning(str(tmp_path / "crash")) == []
+
+
+def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path) -> None:
+    """Garbage on the world's and an agent's keys during a live run: counted, no crash."""
+    import subprocess
+    import sys
+
+    from protocol import keys
+    from protocol.transport import EmbeddedRouter, SyncTransport
+    from tests.integration_util import REPO
+
+    sc = _small(tmp_path, seed=6, duration=20.0)
+    run_id = "itest-hostile"
+    hostile = [b"", b"\xc1", b"\x93\x01\x02", b'{"v": 1}', b"\x81\xa1v\x63", b"\xff" * 64]
+    with EmbeddedRouter() as router:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "run", "--scenario", str(sc), "--no-figures",
+             "--quiet", "--connect", router.endpoint, "--run-id", run_id,
+             "--out", str(tmp_path / "run")],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            start_new_session=True,
+        )
+        sent = 0
+        with SyncTransport.open([router.endpoint]) as tr:
+            # A bounded traffic generator, paced by the run itself: it stops when the
+            # run exits (or after 20 000 messages).
+            while proc.poll() is None and sent < 20_000:
+                for payload in hostile:
+                    tr.publish(keys.cmd(run_id, 0), payload)
+                    tr.publish(keys.tx(run_id, 1), payload)
+                    tr.publish(keys.state(run_id, 2), payload)
+                    sent += 3
+                try:
+                    proc.wait(timeout=0.005)
+                except subprocess.TimeoutExpired:
+                    pass
+        stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["bad_messages"] > 0
+    assert sum(m["bad_message_reasons"].values()) == m["bad_messages"]
+    assert "malformed_msgpack" in m["bad_message_reasons"]
+    # The run itself was not disturbed.
+    assert m["collisions"] == 0
+    assert m["deadline_misses"] == 0
+    assert m["velocity_spread_final"] < m["velocity_spread_initial"]
+    assert "dropped bad state message" in (tmp_path / "run" / "logs" / "agent-2.log").read_text()

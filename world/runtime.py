@@ -59,6 +59,7 @@ class WorldRuntime:
         self._all_alive = asyncio.Event()
         self._answered = asyncio.Event()
         self._tr: Transport | None = None
+        self._heard: set[int] = set()
         self.wall_s = 0.0
 
     # --- inbound (run on the event loop by the transport bridge) --------------------
@@ -82,6 +83,9 @@ class WorldRuntime:
         if self.clock == "sim" and c.k != self.core.k:
             self.bad.count("stale_tick")
             return
+        if c.id not in self._heard:
+            self._heard.add(c.id)
+            log.info("first command from robot %d at tick %d (for tick %d)", c.id, self.core.k, c.k)
         self.core.submit_command(c, strict=self.clock == "sim")
         self._check_answered()
 
