@@ -15,7 +15,7 @@ import sys
 
 import clarabel  # noqa: F401  (preload)
 import numpy  # noqa: F401  (preload)
-import scipy.integrate  # noqa: F401  (preload: eq. 15's quad)
+import scipy.integrate
 import scipy.sparse  # noqa: F401  (preload)
 
 import agents.controller

@@ -7,6 +7,7 @@ these tests only wait for processes to exit, with timeouts.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -190,10 +191,26 @@ def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path) -> None:
     hostile = [b"", b"\xc1", b"\x93\x01\x02", b'{"v": 1}', b"\x81\xa1v\x63", b"\xff" * 64]
     with EmbeddedRouter() as router:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "run", "--scenario", str(sc), "--no-figures",
-             "--quiet", "--connect", router.endpoint, "--run-id", run_id,
-             "--out", str(tmp_path / "run")],
-            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "run",
+                "--scenario",
+                str(sc),
+                "--no-figures",
+                "--quiet",
+                "--connect",
+                router.endpoint,
+                "--run-id",
+                run_id,
+                "--out",
+                str(tmp_path / "run"),
+            ],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
             start_new_session=True,
         )
         sent = 0
@@ -206,11 +223,9 @@ def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path) -> None:
                     tr.publish(keys.tx(run_id, 1), payload)
                     tr.publish(keys.state(run_id, 2), payload)
                     sent += 3
-                try:
+                with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=0.005)
-                except subprocess.TimeoutExpired:
-                    pass
-        stdout, stderr = proc.communicate(timeout=120)
+        _stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["bad_messages"] > 0
@@ -220,4 +235,4 @@ def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path) -> None:
     assert m["collisions"] == 0
     assert m["deadline_misses"] == 0
     assert m["velocity_spread_final"] < m["velocity_spread_initial"]
-    assert "dropped bad state message" in (tmp_path / "run" / "logs" / "agent-2.log").read_text()
+    assert "dropped bad State message" in (tmp_path / "run" / "logs" / "agent-2.log").read_text()
