@@ -347,6 +347,52 @@ class Sensed(Message):
         _set(self, "radius", self.radius, _positive(self.radius, "radius"))
 
 
+def _plain_vec2(v: object) -> bool:
+    """A wire 2-vector of two finite floats (the common case the fast paths accept)."""
+    return (
+        (type(v) is tuple or type(v) is list)
+        and len(v) == 2
+        and type(v[0]) is float
+        and type(v[1]) is float
+        and math.isfinite(v[0])
+        and math.isfinite(v[1])
+    )
+
+
+def _sensed_from_wire_fast(wire: Mapping[str, Any]) -> Sensed:
+    """Decode one sensed object: a tight check of the common, well-formed case.
+
+    A State carries tens of these per robot per tick, so the generic dataclass path
+    dominated the agents' decoding time. Anything unusual (ints for floats, a missing
+    or odd field) goes through the generic path, which gives the precise error.
+    """
+    i = wire.get("id")
+    kind = wire.get("kind")
+    pos = wire.get("pos")
+    vel = wire.get("vel")
+    radius = wire.get("radius")
+    if (
+        type(i) is int
+        and 0 <= i <= MAX_INT
+        and kind in SENSED_KINDS
+        and _plain_vec2(pos)
+        and _plain_vec2(vel)
+        and type(radius) is float
+        and math.isfinite(radius)
+        and radius > 0.0
+    ):
+        obj = object.__new__(Sensed)
+        put = object.__setattr__
+        put(obj, "id", i)
+        put(obj, "kind", kind)
+        put(obj, "pos", pos if type(pos) is tuple else (pos[0], pos[1]))  # type: ignore[index]
+        put(obj, "vel", vel if type(vel) is tuple else (vel[0], vel[1]))  # type: ignore[index]
+        put(obj, "radius", radius)
+        return obj
+    result: Sensed = Sensed.from_wire(wire)
+    return result
+
+
 @dataclass(frozen=True, slots=True)
 class State(Message):
     """World → robot ``id`` at tick ``k`` / time ``t`` (key state/<id>).
@@ -392,7 +438,7 @@ class State(Message):
     def from_wire(cls, wire: Mapping[str, Any]) -> State:
         robot_id, k, t, pos, vel, raw = (_get(wire, name) for name in cls._fields)
         raw = _sequence(raw, "sensed", MAX_SENSED)
-        sensed = tuple(Sensed.from_wire(_nested_map(item, "sensed")) for item in raw)
+        sensed = tuple(_sensed_from_wire_fast(_nested_map(item, "sensed")) for item in raw)
         return cls(robot_id, k, t, pos, vel, sensed)
 
 
