@@ -464,3 +464,21 @@ def test_event_log_lines_are_flushed_json(tmp_path) -> None:  # type: ignore[no-
     assert [x["kind"] for x in lines] == ["kill", "channel_change"]
     with pytest.raises(ValueError, match="closed"):
         log.log(3.0, "late")
+
+
+@pytest.mark.parametrize("discovery_s", [0.0, 0.25])
+def test_logical_metrics_start_after_discovery(discovery_s: float) -> None:
+    """Before the first beacons no agent has logical neighbours; with a discovery phase
+    those ticks do not count against the logical graph."""
+    acc = _acc(3, discovery_s=discovery_s)
+    pos = [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]
+    chain = [{1}, {0, 2}, {1}]
+    for k in range(10):  # t = 0.0 .. 0.9 s; logical links from t = 0.3 s on
+        _tick(acc, k, pos, logical=chain if k >= 3 else None)
+    out = acc.computed()
+    counted = [k for k in range(10) if 0.1 * k >= discovery_s]
+    linked = [k for k in counted if k >= 3]
+    assert out["lmst_connected_fraction"] == pytest.approx(len(linked) / len(counted))
+    assert out["lmst_connected_when_physical"] == pytest.approx(len(linked) / len(counted))
+    assert out["mean_logical_degree"] == pytest.approx(4 / 3 * len(linked) / len(counted))
+    assert out["physical_connected_fraction"] == 1.0  # physical metrics count every tick

@@ -96,7 +96,8 @@ class WorldCore:
         self.bad_messages = 0
         self.fail_safe = 0
         self.power_ratios: list[float] = []
-        self.net_change_sum = 0.0
+        self.net_change_sum = 0.0  # Σ of the agents' eq. 15 estimates Δn_i
+        self.commands_applied = 0
         self.metrics = MetricsAccumulator(
             n_robots=n,
             radii=setup.radius,
@@ -255,6 +256,7 @@ class WorldCore:
             self._logical[i] = set(cmd.lmst)
             self._tx_radius[i] = cmd.tx_radius
             self.net_change_sum += cmd.net_change
+            self.commands_applied += 1
             if cmd.solve_ms > 0:
                 self.qp_solve_ms.append(cmd.solve_ms)
             if cmd.slack_active:
