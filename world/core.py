@@ -362,6 +362,9 @@ class WorldCore:
             "transmit_power_ratio": float(np.mean(self.power_ratios))
             if self.power_ratios
             else None,
+            "mean_net_change": (
+                self.net_change_sum / self.commands_applied if self.commands_applied else None
+            ),
         }
         return self.metrics.result(extra)
 
