@@ -186,7 +186,10 @@ class RobotAgent:
             neighbour_ln = {j: set(self.table.lmst_of(j)) for j in predicted}
             own_ln = local_variant(p.id, set(own_ln), neighbour_ln, p.lmst_variant)
         self.logical = frozenset(own_ln)
-        tx_radius = transmission_radius(p.id, positions, set(own_ln))
+        # Transmission radius after topology control: the farthest neighbour this robot
+        # must reach — its logical neighbours, or every physical one when flooding.
+        reach = set(predicted) if p.controller == "flooding" else set(own_ln)
+        tx_radius = transmission_radius(p.id, positions, reach)
 
         ln_sorted = sorted(own_ln)
         net = self.net_change(own_pos, predicted)
