@@ -115,3 +115,22 @@ def processes_mentioning(text: str) -> list[tuple[int, str]]:
         if text in cmdline and state != "Z":
             found.append((int(entry.name), cmdline))
     return found
+
+
+def processes_with_env(name: str, value: str) -> list[tuple[int, str]]:
+    """Live processes whose environment has NAME=VALUE: every descendant of a run
+    inherits it (forked agents too, whose command line is the zygote's)."""
+    needle = f"{name}={value}".encode()
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            env = (entry / "environ").read_bytes().split(b"\0")
+            state = (entry / "stat").read_text().split()[2]
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if needle in env and state != "Z":
+            found.append((int(entry.name), cmdline))
+    return found

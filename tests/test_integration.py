@@ -18,6 +18,7 @@ from tests.integration_util import (
     DETERMINISTIC_KEYS,
     SMALL,
     processes_mentioning,
+    processes_with_env,
     swarm,
     write_scenario,
 )
@@ -170,11 +171,65 @@ def test_crashed_agent_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> No
     res = swarm(
         ["run", "--scenario", str(sc), "--no-figures", "--run-id", "itest-crash"],
         tmp_path / "crash",
-        env={"LMST_SWARM_FAULT": "agent:2:tick:50"},
+        env={"LMST_SWARM_FAULT": "agent:2:tick:50", "LMST_SWARM_TEST_TAG": str(tmp_path)},
     )
     assert res.returncode == 1
     assert "agent-2" in res.stderr and "exited with status" in res.stderr
     assert processes_mentioning(str(tmp_path / "crash")) == []
+    assert processes_with_env("LMST_SWARM_TEST_TAG", str(tmp_path)) == []
+
+
+def test_killed_launcher_leaves_no_orphans(tmp_path: Path) -> None:
+    """SIGKILL the launcher mid-run: its children notice (parent-death signal, router
+    gone) and exit by themselves."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from tests.integration_util import REPO
+
+    sc = _small(tmp_path, seed=8, duration=120.0)
+    tag = str(tmp_path)
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "run",
+            "--scenario",
+            str(sc),
+            "--out",
+            str(out),
+            "--no-figures",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "LMST_SWARM_TEST_TAG": tag},
+    )
+    # Wait until the run is under way: the launcher reports progress on stderr.
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if line.startswith("progress:"):
+            break
+    else:
+        raise AssertionError("the run never reported progress")
+    assert len(processes_with_env("LMST_SWARM_TEST_TAG", tag)) >= 7  # launcher, world, 5 agents
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    proc.stderr.close()
+    # Children exit on their own; poll the process table until they are gone.
+    import time
+
+    deadline = time.monotonic() + 30.0
+    left = processes_with_env("LMST_SWARM_TEST_TAG", tag)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)  # polling the process table, not synchronising with a peer
+        left = processes_with_env("LMST_SWARM_TEST_TAG", tag)
+    assert left == [], left
 
 
 def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path) -> None:
