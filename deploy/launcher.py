@@ -32,6 +32,10 @@ class RunFailed(RuntimeError):
     """A run could not complete; the message says which process and why."""
 
 
+class Interrupted(RunFailed):
+    """Ctrl-C or SIGTERM stopped the run (everything it started was shut down)."""
+
+
 class Child:
     """A process the launcher started: a subprocess or a forked agent."""
 
@@ -267,7 +271,7 @@ async def launch(
         while True:
             finished, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
             if stop_signal in finished:
-                raise RunFailed(f"interrupted by {signal.Signals(stop_signal.result()).name}")
+                raise Interrupted(f"interrupted by {signal.Signals(stop_signal.result()).name}")
             if done in finished:
                 d = done.result()
                 if not d.ok:

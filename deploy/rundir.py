@@ -93,7 +93,7 @@ def run_swarm(
     progress: Callable[[int, int, float], None] | None = None,
 ) -> int:
     """`swarm run`: returns the exit status (0 ok, 1 the run failed)."""
-    from deploy.launcher import RunFailed, launch
+    from deploy.launcher import Interrupted, RunFailed, launch
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(cfg.to_json())
@@ -115,6 +115,9 @@ def run_swarm(
             metrics = _run_inproc(cfg, out, progress)
         else:
             metrics = asyncio.run(launch(cfg, out, connect, on_progress=progress))
+    except Interrupted as exc:
+        print(f"swarm run: {exc}; all processes stopped", file=sys.stderr)
+        return 130
     except RunFailed as exc:
         print(f"swarm run: FAILED: {exc}", file=sys.stderr)
         return 1

@@ -291,3 +291,45 @@ def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path) -> None:
     assert m["deadline_misses"] == 0
     assert m["velocity_spread_final"] < m["velocity_spread_initial"]
     assert "dropped bad State message" in (tmp_path / "run" / "logs" / "agent-2.log").read_text()
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str) -> None:
+    """Ctrl-C / SIGTERM on `swarm run`: exit 130, a clear line, no process left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from tests.integration_util import REPO
+
+    sc = _small(tmp_path, seed=9, duration=120.0)
+    tag = str(tmp_path)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "run",
+            "--scenario",
+            str(sc),
+            "--out",
+            str(tmp_path / "run"),
+            "--no-figures",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "LMST_SWARM_TEST_TAG": tag},
+    )
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if line.startswith("progress:"):
+            break
+    proc.send_signal(getattr(signal, sig))
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 130
+    proc.stderr.close()
+    assert f"interrupted by {sig}" in rest
+    assert processes_with_env("LMST_SWARM_TEST_TAG", tag) == []
