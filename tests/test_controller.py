@@ -412,7 +412,7 @@ def test_save_load_round_trip(compiled: CompiledController, tmp_path: Path) -> N
 
 def test_cache_hits_do_not_compile(cache_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     first = load_or_compile(cache_dir)
-    files = list(cache_dir.glob(f"controller-{MODEL_VERSION}-L8-S12-cvxpy*.npz"))
+    files = list(cache_dir.glob(f"controller-{MODEL_VERSION}-*-L8-S12-cvxpy*.npz"))
     assert len(files) == 1
     assert not list(cache_dir.glob("*.tmp"))
 
