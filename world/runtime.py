@@ -60,6 +60,8 @@ class WorldRuntime:
         self._answered = asyncio.Event()
         self._tr: Transport | None = None
         self._heard: set[int] = set()
+        #: where the world's wall time goes under the sim clock (s, summed over ticks)
+        self.phase_s = {"observe_publish": 0.0, "wait_agents": 0.0, "advance": 0.0}
         self.wall_s = 0.0
 
     # --- inbound (run on the event loop by the transport bridge) --------------------
@@ -167,6 +169,10 @@ class WorldRuntime:
             self.core.finish()
             metrics = self.core.summary(self.wall_s, bad_messages=self.bad.total)
             metrics["bad_message_reasons"] = self.bad.as_dict()
+            if self.clock == "sim" and self.core.k:
+                metrics["world_tick_ms"] = {
+                    name: 1e3 * total / self.core.k for name, total in self.phase_s.items()
+                }
             if on_finished is not None:
                 on_finished(metrics)
             ok, reason = True, "done"
@@ -194,10 +200,14 @@ class WorldRuntime:
 
     async def _run_sim(self, every: int) -> None:
         core = self.core
+        clock = time.perf_counter
+        phases = self.phase_s
         while not core.done:
+            t0 = clock()
             self._answered.clear()
             self._publish_tick()
             self._check_answered()
+            t1 = clock()
             try:
                 await asyncio.wait_for(self._answered.wait(), self.deadline_s)
             except TimeoutError:
@@ -205,8 +215,12 @@ class WorldRuntime:
                 log.warning("tick %d: deadline %.1f s missed by %s", core.k, self.deadline_s, late)
                 if self.events is not None:
                     self.events.log(core.t, "deadline_miss", robots=late)
+            t2 = clock()
             core.advance()
             self._progress(every)
+            phases["observe_publish"] += t1 - t0
+            phases["wait_agents"] += t2 - t1
+            phases["advance"] += clock() - t2
 
     async def _run_realtime(self, every: int) -> None:
         core = self.core
