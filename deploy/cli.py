@@ -119,9 +119,10 @@ class ProgressBar:
                 print(f"progress: {frac:.0%} (tick {k}/{total}, {wall:.1f} s)", file=sys.stderr)
 
 
-def _setup_logging(verbose: bool, role: str) -> None:
+def _setup_logging(verbose: bool, role: str, quiet: bool = False) -> None:
+    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
     logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
+        level=level,
         format=f"%(asctime)s {role} %(name)s %(levelname)s: %(message)s",
         stream=sys.stderr,
     )
@@ -335,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         args = parser.parse_args(["run", *argv])
-    _setup_logging(args.verbose, args.command)
+    _setup_logging(args.verbose, args.command, quiet=bool(getattr(args, "quiet", False)))
     t0 = time.perf_counter()
     try:
         return int(args.func(args))
