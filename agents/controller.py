@@ -79,6 +79,10 @@ _GAP_TOLERANCE = 1e-10  # clarabel tol_gap_abs / tol_gap_rel (docs/controller.md
 # --------------------------------------------------------------------------------------
 
 
+#: margin (normalised units) by which the nominal point must satisfy every row to skip the solve
+_SHORTCUT_TOL = 1e-9
+
+
 def _check_positive(name: str, value: float) -> None:
     if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
@@ -712,6 +716,7 @@ class SafeController:
         *,
         reuse_solver: bool = True,
         equilibrate: bool = False,
+        shortcut: bool = True,
     ) -> None:
         import clarabel
         from scipy import sparse
@@ -726,6 +731,7 @@ class SafeController:
         cfg = config
         self.config = cfg
         self.compiled = compiled
+        self._shortcut = shortcut
         self._clarabel = clarabel
         self._sparse = sparse
         self._L, self._S = cfg.l_max, cfg.s_max
@@ -982,6 +988,9 @@ class SafeController:
         start = time.perf_counter()
         cfg = self.config
         prep = self._fill_parameters(inp)
+        nominal = self._nominal_if_optimal(inp, prep, start)
+        if nominal is not None:
+            return nominal
         qba = self.compiled.evaluate_qba(self._p)
         if self._reuse:
             solver = self._solver
@@ -1021,6 +1030,59 @@ class SafeController:
             solve_ms=(time.perf_counter() - start) * 1e3,
             truncated=prep.keep_n is not None or prep.keep_s is not None,
             iterations=int(solution.iterations),
+        )
+
+    def _nominal_if_optimal(
+        self, inp: ControllerInput, prep: _Prepared, start: float
+    ) -> ControlResult | None:
+        """The program's solution without solving it, when that solution is eq. 17.
+
+        Without the safety, range and speed constraints the minimiser is the saturated
+        eq. 17 command with uniform weights b_j = t/m and w = 0 (the targets are built
+        so: docs/controller.md). A minimiser over a set that lies inside a smaller set
+        minimises over the smaller set too, so when that point satisfies every safety
+        row, every range row and the speed bound, it *is* the solution — exactly, not
+        approximately. Most steps of a calm swarm end here and skip clarabel.
+        """
+        if not self._shortcut:
+            return None
+        cfg = self.config
+        v = _check_speed(inp.v_i, cfg.v_max)
+        vx, vy = float(v[0]), float(v[1])
+        rel = inp.neighbour_rel_pos if prep.keep_n is None else inp.neighbour_rel_pos[prep.keep_n]
+        vel = inp.neighbour_vel if prep.keep_n is None else inp.neighbour_vel[prep.keep_n]
+        m = rel.shape[0]
+        if m:
+            mx = float(vel[:, 0].mean()) - vx
+            my = float(vel[:, 1].mean()) - vy
+            norm = math.hypot(mx, my)
+            t = min(1.0, cfg.a_max / norm) if norm > 0.0 else 0.0
+        else:
+            mx = my = t = 0.0
+        ux, uy = t * mx / cfg.a_max, t * my / cfg.a_max  # normalised u~
+        nx, ny = vx + t * mx * cfg.dt_c, vy + t * my * cfg.dt_c
+        if math.hypot(nx, ny) > cfg.v_max * (1.0 - _SHORTCUT_TOL):
+            return None  # the speed bound would bind: the program decides
+        for fx, fy, f in prep.range_rows:
+            if fx * ux + fy * uy > f - _SHORTCUT_TOL:
+                return None
+        for ex, ey, h in prep.safety_rows:
+            if ex * ux + ey * uy > h - _SHORTCUT_TOL:
+                return None
+        n_given, s_given = inp.neighbour_rel_pos.shape[0], inp.sensed_rel_pos.shape[0]
+        weights = [1.0 / m] * m if m else []
+        return ControlResult(
+            u=self._enforce_limits(inp.v_i, ux * cfg.a_max, uy * cfg.a_max),
+            weights=_scatter(weights, prep.keep_n, n_given),
+            gain=t,
+            w=np.zeros(2),
+            safety_slack=np.zeros(s_given),
+            range_slack=np.zeros(n_given),
+            slack_active=False,
+            status="nominal",
+            solve_ms=(time.perf_counter() - start) * 1e3,
+            truncated=prep.keep_n is not None or prep.keep_s is not None,
+            iterations=0,
         )
 
     def _enforce_limits(self, v_i: FloatArray, ux: float, uy: float) -> FloatArray:

@@ -110,15 +110,20 @@ def bench_controller(
         load_s = time.perf_counter() - t0
         size_kb = path.stat().st_size / 1024
     t0 = time.perf_counter()
-    ctl = SafeController(CONFIG, loaded)
+    # The solver path is what is measured: the exact shortcut (no solve when eq. 17 is
+    # already the program's solution) is reported on its own below.
+    ctl = SafeController(CONFIG, loaded, shortcut=False)
     construct_s = time.perf_counter() - t0
-    fresh = SafeController(CONFIG, loaded, reuse_solver=False)
+    fresh = SafeController(CONFIG, loaded, reuse_solver=False, shortcut=False)
+    with_shortcut = SafeController(CONFIG, loaded)
 
     for inp in inputs[:50]:  # warm-up
         ctl.solve(inp)
     wall, cpu = _time_steps(ctl, inputs)
     results = [ctl.solve(inp) for inp in inputs]
     fresh_wall, _ = _time_steps(fresh, inputs[:baseline_repeats])
+    shortcut_wall, _ = _time_steps(with_shortcut, inputs)
+    shortcut_taken = float(np.mean([with_shortcut.solve(i).status == "nominal" for i in inputs]))
 
     t0 = time.perf_counter()
     for inp in inputs[:baseline_repeats]:
@@ -155,6 +160,8 @@ def bench_controller(
         "compiled_update": ours_stats,
         "compiled_update_cpu": _percentiles(cpu),
         "compiled_fresh_solver": _percentiles(fresh_wall),
+        "with_exact_shortcut": _percentiles(shortcut_wall),
+        "shortcut_taken_fraction": round(shortcut_taken, 3),
         "plain_problem_solve": plain_stats,
         "speedup_p50": round(plain_stats["p50_ms"] / ours_stats["p50_ms"], 2),
         "speedup_p99": round(plain_stats["p99_ms"] / ours_stats["p99_ms"], 2),

@@ -212,7 +212,7 @@ def test_solution_respects_limits_and_simplex(
     ctl = _controllers(compiled)[paper]
     inp = random_input(np.random.default_rng(seed), cfg, n, s)
     res = ctl.solve(inp)
-    assert res.status in ("solved", "almost_solved")
+    assert res.status in ("solved", "almost_solved", "nominal")
     assert np.all(np.isfinite(res.u))
     assert np.linalg.norm(res.u) <= cfg.a_max * (1 + TOL)
     assert np.linalg.norm(inp.v_i + res.u * cfg.dt_c) <= cfg.v_max * (1 + TOL)
@@ -257,7 +257,7 @@ def test_nothing_around_gives_zero_command(paper_controller: SafeController) -> 
     for v in ([0.0, 0.0], [1.0, -0.5], [2.0, 0.0]):
         res = paper_controller.solve(ControllerInput(v_i=v))
         np.testing.assert_allclose(res.u, 0.0, atol=1e-7)
-        assert res.status == "solved" and not res.slack_active
+        assert res.status in ("solved", "nominal") and not res.slack_active
 
 
 def test_free_space_command_is_eq17(paper_controller: SafeController) -> None:
@@ -472,7 +472,8 @@ import numpy as np
 from agents.controller import ControllerConfig, ControllerInput, SafeController, load_or_compile
 assert "cvxpy" not in sys.modules
 ctl = SafeController(ControllerConfig(a_max=1.0, v_max=2.0, dt_c=0.05, beacon_period=0.2,
-                     comm_range=10.0, radius=0.2), load_or_compile({str(cache_dir)!r}))
+                     comm_range=10.0, radius=0.2), load_or_compile({str(cache_dir)!r}),
+                     shortcut=False)
 res = ctl.solve(ControllerInput(v_i=np.array([1.0, 0.0]), neighbour_rel_pos=[[1.0, 1.0]],
                 neighbour_vel=[[0.0, 1.0]], neighbour_radius=[0.1]))
 assert res.status == "solved", res.status
@@ -587,7 +588,7 @@ def test_closed_loop_two_robots_never_collide(
     min_clear, slack, statuses = _simulate(r, v, cfgs, ctls, obstacles, steps, consensus)
     assert min_clear >= CONFIG.safety_margin * (1 - 1e-6), (kind, min_clear)
     assert slack == 0
-    assert statuses <= {"solved", "almost_solved"}
+    assert statuses <= {"solved", "almost_solved", "nominal"}
 
 
 @settings(max_examples=60, deadline=None)
@@ -746,4 +747,46 @@ def test_closed_loop_ring_swap(compiled, n: int) -> None:
     ctls = [SafeController(CONFIG, compiled) for _ in range(n)]
     min_clear, _, statuses = _simulate(r, v, cfgs, ctls, [], 200, consensus=False)
     assert min_clear > 0.0
-    assert statuses <= {"solved", "almost_solved"}
+    assert statuses <= {"solved", "almost_solved", "nominal"}
+
+
+def _calm_input(rng: np.random.Generator, cfg: ControllerConfig, n: int, s: int) -> ControllerInput:
+    """A swarm-like step: neighbours in range with similar velocities, objects far off."""
+    v_i = rng.uniform(0.5, 1.2, 2)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    n_rel = np.c_[np.cos(ang), np.sin(ang)] * rng.uniform(1.0, 0.6 * cfg.comm_range, n)[:, None]
+    s_ang = rng.uniform(0, 2 * np.pi, s)
+    s_rel = np.c_[np.cos(s_ang), np.sin(s_ang)] * rng.uniform(3.0, 9.0, s)[:, None]
+    return ControllerInput(
+        v_i=v_i,
+        neighbour_rel_pos=n_rel,
+        neighbour_vel=v_i + rng.normal(0, 0.3, (n, 2)),
+        neighbour_radius=np.full(n, 0.1),
+        sensed_rel_pos=s_rel,
+        sensed_vel=v_i + rng.normal(0, 0.2, (s, 2)),
+        sensed_radius=np.full(s, 0.1),
+        sensed_a_max=np.full(s, cfg.a_max),
+    )
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_shortcut_is_the_programs_solution(compiled: CompiledController, seed: int) -> None:
+    """Where the controller skips clarabel, clarabel would have returned the same point."""
+    rng = np.random.default_rng(seed)
+    fast = SafeController(PAPER, compiled)
+    full = SafeController(PAPER, compiled, shortcut=False)
+    taken = 0
+    for _ in range(150):
+        make = _calm_input if rng.random() < 0.7 else random_input
+        inp = make(rng, PAPER, int(rng.integers(0, 6)), int(rng.integers(0, 8)))
+        a, b = fast.solve(inp), full.solve(inp)
+        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-6)  # m/s², the solver tolerance
+        np.testing.assert_allclose(a.w, b.w, rtol=0, atol=1e-6)
+        assert a.slack_active == b.slack_active
+        if a.status == "nominal":
+            taken += 1
+            assert b.status in ("solved", "almost_solved")
+            np.testing.assert_allclose(a.weights, b.weights, atol=1e-4)
+            assert a.gain == pytest.approx(b.gain, abs=1e-4)  # b is pinned only weakly
+            assert max(b.safety_slack, default=0.0) == 0.0
+    assert taken > 30  # the calm inputs do take the shortcut
