@@ -47,6 +47,7 @@ SUMMARY_KEYS = (
     ("beacons_delivered", "beacons delivered", "{:d}"),
     ("observed_loss_rate", "observed loss rate", "{:.3f}"),
     ("qp_solves", "QP solves", "{:d}"),
+    ("qp_nominal", "  of which eq. 17 as is (no solve needed)", "{:d}"),
     ("qp_slack_active", "QP solves with safety slack", "{:d}"),
     ("qp_solve_ms_p50", "QP solve p50 (ms)", "{:.3f}"),
     ("qp_solve_ms_p99", "QP solve p99 (ms)", "{:.3f}"),

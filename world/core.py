@@ -92,6 +92,7 @@ class WorldCore:
         # Observability that the metrics need.
         self.qp_solve_ms: list[float] = []
         self.qp_slack_active = 0
+        self.qp_nominal = 0  # steps whose program was solved by the exact shortcut
         self.deadline_misses = 0
         self.bad_messages = 0
         self.fail_safe = 0
@@ -261,6 +262,8 @@ class WorldCore:
                 self.qp_solve_ms.append(cmd.solve_ms)
             if cmd.slack_active:
                 self.qp_slack_active += 1
+            if cmd.status == "nominal":
+                self.qp_nominal += 1
             if cmd.status.startswith("fail"):
                 self.fail_safe += 1
         self.u[~self.alive] = 0.0
@@ -354,6 +357,7 @@ class WorldCore:
             "observed_loss_rate": (c["lost"] / c["in_range"]) if c["in_range"] else None,
             "qp_solves": len(self.qp_solve_ms),
             "qp_slack_active": self.qp_slack_active,
+            "qp_nominal": self.qp_nominal,
             "qp_solve_ms_p50": float(np.percentile(ms, 50)) if ms is not None else None,
             "qp_solve_ms_p99": float(np.percentile(ms, 99)) if ms is not None else None,
             "qp_fail_safe": self.fail_safe,
