@@ -1,11 +1,12 @@
 """The agent process: one or more independent robots on one zenoh session.
 
 Each robot keeps its own :class:`agents.robot.RobotAgent` and its own subscriptions
-(`state/<id>`, `rx/<id>`, `clock`, its restart key); agents packed into one process
-share nothing but the session. Under the sim clock a robot acts when it sees tick k
-on `clock` (zenoh delivers the world's publications in order, so `state` k and
-`rx` k are already here); under the wall clock it runs its own beacon timer (period
-ΔT, random phase) and control timer (ΔT_c).
+(`state/<id>`, `rx/<id>`, its restart key); agents packed into one process share
+nothing but the session. Under the sim clock a robot acts when its odometry for tick
+k arrives (zenoh delivers the world's publications in order, and the world sends a
+robot's `rx` k before its `state` k; `clock` carries the tick for everyone else);
+under the wall clock it runs its own beacon timer (period ΔT, random phase) and
+control timer (ΔT_c).
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from agents.robot import RobotAgent
 from protocol import keys
 from protocol.messages import (
     BadMessageCounter,
-    Clock,
     RxBatch,
     Shutdown,
     State,
@@ -47,20 +47,20 @@ class AgentRunner:
         self.bad = bad
         self._state: State | None = None
         self._rx: RxBatch | None = None
-        self._pending_clock: Clock | None = None
         self._t0 = time.monotonic()
         self._state_seen = self._t0
         self._tasks: list[asyncio.Task[None]] = []
         self._fault_tick = _fault_tick(self.id)
+        self.steps = 0  # sim ticks acted on, and the time spent in the robot's logic
+        self.step_s = 0.0
+        self.step_cpu_s = 0.0
 
     def start(self) -> None:
         run, i = self.run, self.id
         self.tr.subscribe(keys.state(run, i), self._on_state)
         self.tr.subscribe(keys.rx(run, i), self._on_rx)
         self.tr.subscribe(keys.ctl(run, f"restart/{i}"), self._on_restart)
-        if self.clock == "sim":
-            self.tr.subscribe(keys.clock(run), self._on_clock)
-        else:
+        if self.clock == "realtime":
             self._tasks.append(asyncio.create_task(self._beacon_timer()))
             self._tasks.append(asyncio.create_task(self._control_timer()))
         self.tr.declare_alive(keys.alive(run, "agent", i))
@@ -84,8 +84,10 @@ class AgentRunner:
         self._state_seen = time.monotonic()
         if self.clock == "realtime":
             self.agent.on_state(st)
-        elif self._pending_clock is not None and self._pending_clock.k == st.k:
-            self._act(self._pending_clock)
+        else:
+            # Sim clock: the world publishes a robot's rx k before its state k on one
+            # session, so the odometry for tick k is this robot's cue to act.
+            self._act(st)
 
     def _on_rx(self, _key: str, payload: bytes) -> None:
         rx = decode_or_count(payload, RxBatch, self.bad, log)
@@ -105,27 +107,18 @@ class AgentRunner:
             self.agent.reset()
             self._rx = None
 
-    def _on_clock(self, _key: str, payload: bytes) -> None:
-        clk = decode_or_count(payload, Clock, self.bad, log)
-        if clk is None:
-            return
-        if self._state is not None and self._state.k == clk.k:
-            self._act(clk)
-        else:
-            # This robot got no odometry for tick k (dead, or not yet here): wait for it.
-            self._pending_clock = clk
-
     # --- sim clock --------------------------------------------------------------------
-    def _act(self, clk: Clock) -> None:
-        self._pending_clock = None
-        st = self._state
-        assert st is not None
-        rx = self._rx if (self._rx is not None and self._rx.k == clk.k) else None
+    def _act(self, st: State) -> None:
+        rx = self._rx if (self._rx is not None and self._rx.k == st.k) else None
         self._rx = None
-        if self._fault_tick is not None and clk.k >= self._fault_tick:
-            log.error("agent %d: injected fault at tick %d (LMST_SWARM_FAULT)", self.id, clk.k)
+        if self._fault_tick is not None and st.k >= self._fault_tick:
+            log.error("agent %d: injected fault at tick %d (LMST_SWARM_FAULT)", self.id, st.k)
             os._exit(3)
-        beacon, cmd = self.agent.step_sim(clk.k, clk.t, st, rx)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        beacon, cmd = self.agent.step_sim(st.k, st.t, st, rx)
+        self.step_s += time.perf_counter() - t0
+        self.step_cpu_s += time.thread_time() - c0
+        self.steps += 1
         if beacon is not None:
             self.tr.publish(keys.tx(self.run, self.id), encode(beacon))
         self.tr.publish(keys.cmd(self.run, self.id), encode(cmd))
@@ -221,4 +214,12 @@ async def run_agents(
     finally:
         for r in runners:
             await r.stop()
+            if r.steps:
+                log.info(
+                    "agent %d: %d steps, %.3f ms per step in the robot's logic (%.3f ms CPU)",
+                    r.id,
+                    r.steps,
+                    1e3 * r.step_s / r.steps,
+                    1e3 * r.step_cpu_s / r.steps,
+                )
         await tr.close()

@@ -1,12 +1,12 @@
 """The world process: drives :class:`world.core.WorldCore` over zenoh.
 
-Sim clock (lockstep): for every tick k the world publishes each live robot's
-odometry and sensed objects (`state/<id>`), the beacons the channel delivers to it
-(`rx/<id>`, only when there are some) and then the tick (`clock`); it waits until
-every live agent answered with its command (`cmd/<id>`, after its beacon on
-`tx/<id>` when one was due) or the deadline passed, then advances the physics.
-Zenoh keeps one session's publications in order, so an agent that sees `clock` k
-already holds `state` k and `rx` k.
+Sim clock (lockstep): for every tick k the world publishes, for each live robot,
+the beacons the channel delivers to it (`rx/<id>`, only when there are some) and then
+its odometry and sensed objects (`state/<id>`), and finally the tick (`clock`, for
+observers); it waits until every live agent answered with its command (`cmd/<id>`,
+after its beacon on `tx/<id>` when one was due) or the deadline passed, then
+advances the physics. Zenoh keeps one session's publications in order, so an agent
+that receives `state` k already holds `rx` k.
 
 Realtime clock: the world integrates every ΔT_c of wall time with the latest
 command of every agent, and relays beacons through the channel as they arrive.
@@ -125,9 +125,10 @@ class WorldRuntime:
         for i in core.take_restarts():
             tr.publish(keys.ctl(self.run_id, f"restart/{i}"), encode(Shutdown(reason="restart")))
         for i, (state, rx) in core.observe().items():
-            tr.publish(keys.state(self.run_id, i), state)
+            # rx before state: an agent acts on its state, so its beacons must be there.
             if rx is not None:
                 tr.publish(keys.rx(self.run_id, i), rx)
+            tr.publish(keys.state(self.run_id, i), state)
         tr.publish(keys.clock(self.run_id), encode(Clock(k=core.k, t=core.t, dt=core.setup.dt)))
 
     # --- main ------------------------------------------------------------------------
