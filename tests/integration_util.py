@@ -134,3 +134,32 @@ def processes_with_env(name: str, value: str) -> list[tuple[int, str]]:
         if needle in env and state != "Z":
             found.append((int(entry.name), cmdline))
     return found
+
+
+def start_run_until_progress(scenario: Path, out: Path, tag: str) -> subprocess.Popen[str]:
+    """Start `swarm run` (every descendant tagged LMST_SWARM_TEST_TAG=tag) and return
+    once it reports progress, i.e. the swarm is under way. The caller ends it."""
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "run",
+            "--scenario",
+            str(scenario),
+            "--out",
+            str(out),
+            "--no-figures",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "LMST_SWARM_TEST_TAG": tag},
+    )
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if line.startswith("progress:"):
+            return proc
+    proc.kill()
+    raise AssertionError(f"the run never reported progress (exit {proc.wait(timeout=30)})")

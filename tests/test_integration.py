@@ -19,6 +19,7 @@ from tests.integration_util import (
     SMALL,
     processes_mentioning,
     processes_with_env,
+    start_run_until_progress,
     swarm,
     write_scenario,
 )
@@ -182,48 +183,17 @@ def test_crashed_agent_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> No
 def test_killed_launcher_leaves_no_orphans(tmp_path: Path) -> None:
     """SIGKILL the launcher mid-run: its children notice (parent-death signal, router
     gone) and exit by themselves."""
-    import os
     import signal
-    import subprocess
-    import sys
+    import time
 
-    from tests.integration_util import REPO
-
-    sc = _small(tmp_path, seed=8, duration=120.0)
     tag = str(tmp_path)
-    out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "run",
-            "--scenario",
-            str(sc),
-            "--out",
-            str(out),
-            "--no-figures",
-        ],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "LMST_SWARM_TEST_TAG": tag},
-    )
-    # Wait until the run is under way: the launcher reports progress on stderr.
-    assert proc.stderr is not None
-    for line in proc.stderr:
-        if line.startswith("progress:"):
-            break
-    else:
-        raise AssertionError("the run never reported progress")
+    proc = start_run_until_progress(_small(tmp_path, seed=8, duration=120.0), tmp_path / "run", tag)
     assert len(processes_with_env("LMST_SWARM_TEST_TAG", tag)) >= 7  # launcher, world, 5 agents
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
+    assert proc.stderr is not None
     proc.stderr.close()
     # Children exit on their own; poll the process table until they are gone.
-    import time
-
     deadline = time.monotonic() + 30.0
     left = processes_with_env("LMST_SWARM_TEST_TAG", tag)
     while left and time.monotonic() < deadline:
@@ -296,37 +266,11 @@ def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path) -> None:
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str) -> None:
     """Ctrl-C / SIGTERM on `swarm run`: exit 130, a clear line, no process left."""
-    import os
     import signal
-    import subprocess
-    import sys
 
-    from tests.integration_util import REPO
-
-    sc = _small(tmp_path, seed=9, duration=120.0)
     tag = str(tmp_path)
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "deploy.cli",
-            "run",
-            "--scenario",
-            str(sc),
-            "--out",
-            str(tmp_path / "run"),
-            "--no-figures",
-        ],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "LMST_SWARM_TEST_TAG": tag},
-    )
+    proc = start_run_until_progress(_small(tmp_path, seed=9, duration=120.0), tmp_path / "run", tag)
     assert proc.stderr is not None
-    for line in proc.stderr:
-        if line.startswith("progress:"):
-            break
     proc.send_signal(getattr(signal, sig))
     rest = proc.stderr.read()
     assert proc.wait(timeout=60) == 130
