@@ -12,11 +12,11 @@ Iteration is always in increasing id order so that runs are reproducible.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from numbers import Integral, Real
 
 import numpy as np
+
+from agents import _checks
 
 __all__ = ["REJECT_REASONS", "NeighbourInfo", "NeighbourTable"]
 
@@ -33,30 +33,6 @@ def _vector2(value: object, name: str) -> np.ndarray:
         raise ValueError(f"{name}: expected 2 finite numbers, got {value!r}")
     vec.setflags(write=False)
     return vec
-
-
-def _number(value: object, name: str, *, positive: bool = False, nonneg: bool = False) -> float:
-    # Fast path first (beacons from the codec are plain floats): ABC checks are slow.
-    if type(value) is not float and (isinstance(value, bool) or not isinstance(value, Real)):
-        raise ValueError(f"{name}: expected a number, got {value!r}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{name}: must be finite, got {value!r}")
-    if positive and number <= 0.0:
-        raise ValueError(f"{name}: must be > 0, got {value!r}")
-    if nonneg and number < 0.0:
-        raise ValueError(f"{name}: must be >= 0, got {value!r}")
-    return number
-
-
-def _integer(value: object, name: str) -> int:
-    if type(value) is int:
-        if value < 0:
-            raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
-        return value
-    if isinstance(value, bool) or not isinstance(value, Integral) or value < 0:
-        raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,27 +68,27 @@ class NeighbourInfo:
     received_at: float
 
     def __post_init__(self) -> None:
-        sender = _integer(self.id, "id")
+        sender = _checks.count(self.id, "id")
         try:
             logical = frozenset(self.lmst)
         except TypeError as exc:
             raise ValueError(f"lmst: expected a set of ids, got {self.lmst!r}") from exc
         for j in logical:
-            _integer(j, "lmst")
+            _checks.count(j, "lmst")
         if sender in logical:
             raise ValueError(f"lmst: contains the sender's own id {sender}")
         checked = {
             "id": sender,
-            "seq": _integer(self.seq, "seq"),
-            "t": _number(self.t, "t"),
+            "seq": _checks.count(self.seq, "seq"),
+            "t": _checks.number(self.t, "t"),
             "pos": _vector2(self.pos, "pos"),
             "vel": _vector2(self.vel, "vel"),
-            "comm_range": _number(self.comm_range, "comm_range", positive=True),
-            "radius": _number(self.radius, "radius", nonneg=True),
-            "v_max": _number(self.v_max, "v_max", positive=True),
-            "a_max": _number(self.a_max, "a_max", positive=True),
+            "comm_range": _checks.number(self.comm_range, "comm_range", positive=True),
+            "radius": _checks.number(self.radius, "radius", nonneg=True),
+            "v_max": _checks.number(self.v_max, "v_max", positive=True),
+            "a_max": _checks.number(self.a_max, "a_max", positive=True),
             "lmst": frozenset(int(j) for j in logical),
-            "received_at": _number(self.received_at, "received_at"),
+            "received_at": _checks.number(self.received_at, "received_at"),
         }
         for name, value in checked.items():
             object.__setattr__(self, name, value)
@@ -136,8 +112,8 @@ class NeighbourTable:
     """
 
     def __init__(self, own_id: int, ttl: float) -> None:
-        self.own_id = _integer(own_id, "own_id")
-        self.ttl = _number(ttl, "ttl", positive=True)
+        self.own_id = _checks.count(own_id, "own_id")
+        self.ttl = _checks.number(ttl, "ttl", positive=True)
         self.counters: dict[str, int] = dict.fromkeys(("accepted", "expired", *REJECT_REASONS), 0)
         self._entries: dict[int, NeighbourInfo] = {}
         # Newest (t, seq) ever accepted per sender. It outlives expiry, so that a
@@ -180,7 +156,7 @@ class NeighbourTable:
 
     def expire(self, now: float) -> list[int]:
         """Drop entries with ``now - t > ttl``; return their ids in increasing order."""
-        now = _number(now, "now")
+        now = _checks.number(now, "now")
         dropped = [j for j in sorted(self._entries) if now - self._entries[j].t > self.ttl]
         for j in dropped:
             del self._entries[j]
@@ -196,7 +172,7 @@ class NeighbourTable:
             a timestamp ahead of ``now`` (clock skew) is not extrapolated backwards.
             Does not remove anything; :meth:`expire` does.
         """
-        now = _number(now, "now")
+        now = _checks.number(now, "now")
         result: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for j in sorted(self._entries):
             info = self._entries[j]

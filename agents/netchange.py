@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-from numbers import Integral, Real
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from agents import _checks
 
 __all__ = [
     "NetChangeEstimator",
@@ -34,25 +35,6 @@ __all__ = [
 ]
 
 
-def _number(value: object, name: str, *, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real):
-        raise ValueError(f"{name}: expected a number, got {value!r}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise ValueError(f"{name}: must be finite, got {value!r}")
-    if positive and number <= 0.0:
-        raise ValueError(f"{name}: must be > 0, got {value!r}")
-    if nonneg and number < 0.0:
-        raise ValueError(f"{name}: must be >= 0, got {value!r}")
-    return number
-
-
-def _count(value: object, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, Integral) or value < 0:
-        raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
-    return int(value)
-
-
 def lens_area(comm_range: float, r: float, x: float) -> float:
     """Area S_1 (m²) of D(A, l) ∩ D(B, r) with centres x apart, as the paper writes it.
 
@@ -61,9 +43,9 @@ def lens_area(comm_range: float, r: float, x: float) -> float:
     give 0 for disjoint disks and the smaller disk's area when one contains the other.
     """
     return _lens_area(
-        _number(comm_range, "comm_range", positive=True),
-        _number(r, "r", positive=True),
-        _number(x, "x", nonneg=True),
+        _checks.number(comm_range, "comm_range", positive=True),
+        _checks.number(r, "r", positive=True),
+        _checks.number(x, "x", nonneg=True),
     )
 
 
@@ -113,10 +95,10 @@ def entry_probability(comm_range: float, r: float, area: float, gamma: float) ->
         ValueError: bad argument, or ``area`` so small for the disks that the
             uniform-density model yields p_e > 1.
     """
-    l_r = _number(comm_range, "comm_range", positive=True)
-    disp = _number(r, "r", nonneg=True)
-    s_0 = _number(area, "area", positive=True)
-    ratio = _number(gamma, "gamma", nonneg=True)
+    l_r = _checks.number(comm_range, "comm_range", positive=True)
+    disp = _checks.number(r, "r", nonneg=True)
+    s_0 = _checks.number(area, "area", positive=True)
+    ratio = _checks.number(gamma, "gamma", nonneg=True)
     if ratio > 1.0:
         raise ValueError(f"gamma: must be in [0, 1], got {gamma!r}")
     if disp == 0.0 or ratio == 0.0:
@@ -148,14 +130,14 @@ def expected_entering(
         period: beacon period ΔT, s (> 0).
         area: S_0, m².
     """
-    total = _count(n_total, "n_total")
-    known = _count(n_neighbours, "n_neighbours")
+    total = _checks.count(n_total, "n_total")
+    known = _checks.count(n_neighbours, "n_neighbours")
     if total < 1:
         raise ValueError(f"n_total: must be >= 1, got {n_total!r}")
     if known > total - 1:
         raise ValueError(f"n_neighbours: must be <= n_total - 1 = {total - 1}, got {known}")
-    speed = _number(rel_speed_max, "rel_speed_max", nonneg=True)
-    dt = _number(period, "period", positive=True)
+    speed = _checks.number(rel_speed_max, "rel_speed_max", nonneg=True)
+    dt = _checks.number(period, "period", positive=True)
     outside = total - known - 1
     return outside * entry_probability(comm_range, speed * dt, area, outside / total)
 
@@ -193,8 +175,8 @@ def predicted_leavers(
     vel = _check_stack(neighbour_vel, "neighbour_vel")
     if pos.shape != vel.shape:
         raise ValueError(f"neighbour_vel: shape {vel.shape} differs from neighbour_pos {pos.shape}")
-    l_r = _number(comm_range, "comm_range", positive=True)
-    dt = _number(horizon, "horizon", nonneg=True)
+    l_r = _checks.number(comm_range, "comm_range", positive=True)
+    dt = _checks.number(horizon, "horizon", nonneg=True)
     ahead = pos + vel * dt - centre
     return np.hypot(ahead[:, 0], ahead[:, 1]) > l_r
 
@@ -264,13 +246,13 @@ class NetChangeEstimator:
         area: float,
         n_total: int,
     ) -> None:
-        self.n_total = _count(n_total, "n_total")
+        self.n_total = _checks.count(n_total, "n_total")
         if self.n_total < 1:
             raise ValueError(f"n_total: must be >= 1, got {n_total!r}")
-        self.comm_range = _number(comm_range, "comm_range", positive=True)
-        self.rel_speed_max = _number(rel_speed_max, "rel_speed_max", nonneg=True)
-        self.period = _number(period, "period", positive=True)
-        self.area = _number(area, "area", positive=True)
+        self.comm_range = _checks.number(comm_range, "comm_range", positive=True)
+        self.rel_speed_max = _checks.number(rel_speed_max, "rel_speed_max", nonneg=True)
+        self.period = _checks.number(period, "period", positive=True)
+        self.area = _checks.number(area, "area", positive=True)
         # Largest γ (n_i = 0) gives the largest p_e: checking it checks every n_i.
         self._p_e_per_gamma = entry_probability(
             self.comm_range, self.rel_speed_max * self.period, self.area, 1.0
@@ -281,7 +263,7 @@ class NetChangeEstimator:
 
     def entering(self, n_neighbours: int) -> float:
         """n̂^e = (N − n_i − 1) p_e with γ = (N − n_i − 1)/N; 0 if n_i >= N − 1."""
-        outside = self.n_total - _count(n_neighbours, "n_neighbours") - 1
+        outside = self.n_total - _checks.count(n_neighbours, "n_neighbours") - 1
         if outside < 0:
             self.excess_neighbour_counts += 1
             return 0.0

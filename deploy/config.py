@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
-CONTROLLERS = ("safe", "consensus", "flooding")
-LMST_VARIANTS = ("directed", "plus", "minus")
+from agents.robot import CONTROLLERS
+from agents.topology import VARIANTS as LMST_VARIANTS
+
 CLOCKS = ("sim", "realtime")
 BACKENDS = ("zenoh", "inproc")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -54,15 +54,6 @@ class WorldSetup:
     @property
     def n(self) -> int:
         return int(self.pos.shape[0])
-
-
-@dataclass
-class TickStats:
-    """What happened in one tick, for progress and logs."""
-
-    k: int
-    t: float
-    missing: list[int] = field(default_factory=list)
 
 
 class WorldCore:
@@ -119,9 +110,6 @@ class WorldCore:
             sense_range=setup.sense_range,
             obstacle_radius=setup.obstacle_radius,
         )
-        self._tick_in_range = 0
-        self._tick_delivered = 0
-        self._tick_lost = 0
         self._apply_events(-math.inf, 0.0)
 
     # --- time -----------------------------------------------------------------------
@@ -200,9 +188,6 @@ class WorldCore:
         self._commands[i] = cmd
         self._last_cmd_k[i] = cmd.k
 
-    def pending_commands(self) -> dict[int, Command]:
-        return self._commands
-
     def missing(self) -> list[int]:
         """Live robots whose command for this tick has not arrived."""
         return [i for i in self.live_ids() if i not in self._commands]
@@ -212,7 +197,7 @@ class WorldCore:
         return b is not None and b.seq == seq
 
     # --- advance ------------------------------------------------------------------------
-    def advance(self, stale_after: int | None = None) -> TickStats:
+    def advance(self, stale_after: int | None = None) -> None:
         """Send this tick's beacons, apply the commands, integrate eq. 16 over ΔT_c.
 
         Under the sim clock every live robot owes a command for this tick; under the
@@ -225,17 +210,15 @@ class WorldCore:
             missing = self.missing()
         else:
             missing = [i for i in self.live_ids() if self.k - self._last_cmd_k[i] > stale_after]
-        stats = TickStats(k=self.k, t=t, missing=missing)
         self.deadline_misses += len(missing)
 
         # Radio: beacons sent at t from the true positions at t, in id order.
-        self._tick_in_range = self._tick_delivered = self._tick_lost = 0
+        before = self.channel.totals()
         if self._beacons:
             tree = cKDTree(self.pos)
             blocked = self.events.blocked(t, self.pos) | ~self.alive
             link_ok = self.events.link_filter(t)
             for i in sorted(self._beacons):
-                before = self.channel.totals()
                 for receiver, t_deliver in self.channel.transmit(
                     i, t, self.pos, float(s.comm_range[i]), tree, blocked, link_ok
                 ):
@@ -244,10 +227,10 @@ class WorldCore:
                         self._pending, (tick, t_deliver, self._push_seq, receiver, self._beacons[i])
                     )
                     self._push_seq += 1
-                after = self.channel.totals()
-                self._tick_in_range += after["in_range"] - before["in_range"]
-                self._tick_delivered += after["delivered"] - before["delivered"]
-                self._tick_lost += after["lost"] - before["lost"]
+        after = self.channel.totals()
+        tick_in_range = after["in_range"] - before["in_range"]
+        tick_delivered = after["delivered"] - before["delivered"]
+        tick_lost = after["lost"] - before["lost"]
 
         # Commands: a missing answer holds the last command (counted as a deadline miss).
         for i, cmd in self._commands.items():
@@ -282,9 +265,9 @@ class WorldCore:
             self._logical,
             self.obs_pos,
             self.alive,
-            self._tick_in_range,
-            self._tick_delivered,
-            self._tick_lost,
+            tick_in_range,
+            tick_delivered,
+            tick_lost,
         )
         self.metrics.on_tick(
             self.k,
@@ -303,7 +286,6 @@ class WorldCore:
         self._commands.clear()
         self.k += 1
         self._apply_events(t, self.t)
-        return stats
 
     def _apply_events(self, t_prev: float, t_now: float) -> None:
         for ev in self.events.due(t_prev, t_now):

@@ -60,6 +60,10 @@ class WorldRuntime:
         self._answered = asyncio.Event()
         self._tr: Transport | None = None
         self._heard: set[int] = set()
+        # Sim clock: who still owes this tick's command, and whose announced beacon
+        # (cmd.beacon_seq) has not arrived yet — kept up to date per message, O(1).
+        self._owed: set[int] = set()
+        self._beacon_owed: dict[int, int] = {}
         #: where the world's wall time goes under the sim clock (s, summed over ticks)
         self.phase_s = {"observe_publish": 0.0, "wait_agents": 0.0, "advance": 0.0}
         self.wall_s = 0.0
@@ -73,7 +77,9 @@ class WorldRuntime:
             self.bad.count("id_mismatch")
             return
         self.core.submit_beacon(b)
-        self._check_answered()
+        if self._beacon_owed.get(b.id) == b.seq:
+            del self._beacon_owed[b.id]
+            self._check_answered()
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
         c = decode_or_count(payload, Command, self.bad, log)
@@ -89,7 +95,11 @@ class WorldRuntime:
             self._heard.add(c.id)
             log.info("first command from robot %d at tick %d (for tick %d)", c.id, self.core.k, c.k)
         self.core.submit_command(c, strict=self.clock == "sim")
-        self._check_answered()
+        if c.id in self._owed:
+            self._owed.discard(c.id)
+            if c.beacon_seq >= 0 and not self.core.has_beacon(c.id, c.beacon_seq):
+                self._beacon_owed[c.id] = c.beacon_seq
+            self._check_answered()
 
     def _on_alive(self, key: str, alive: bool) -> None:
         parts = key.split("/")
@@ -105,17 +115,13 @@ class WorldRuntime:
             log.warning("agent %d left (liveliness token dropped)", rid)
             if self.events is not None:
                 self.events.log(self.core.t, "agent_left", robot=rid)
+            self._owed.discard(rid)
+            self._beacon_owed.pop(rid, None)
             self._check_answered()
 
     def _check_answered(self) -> None:
-        core = self.core
-        waiting = [i for i in core.missing() if i in self.agents_alive]
-        if waiting:
-            return
-        for i, cmd in core.pending_commands().items():
-            if cmd.beacon_seq >= 0 and not core.has_beacon(i, cmd.beacon_seq):
-                return
-        self._answered.set()
+        if not self._owed and not self._beacon_owed:
+            self._answered.set()
 
     # --- outbound ----------------------------------------------------------------------
     def _publish_tick(self) -> None:
@@ -124,7 +130,10 @@ class WorldRuntime:
         core = self.core
         for i in core.take_restarts():
             tr.publish(keys.ctl(self.run_id, f"restart/{i}"), encode(Shutdown(reason="restart")))
-        for i, (state, rx) in core.observe().items():
+        observations = core.observe()
+        self._owed = {i for i in observations if i in self.agents_alive}
+        self._beacon_owed = {}
+        for i, (state, rx) in observations.items():
             # rx before state: an agent acts on its state, so its beacons must be there.
             if rx is not None:
                 tr.publish(keys.rx(self.run_id, i), rx)
