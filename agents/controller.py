@@ -225,6 +225,41 @@ class ControllerInput:
                 raise ValueError(f"sensed_cooperative must be a bool array of shape ({s},)")
         put(self, "sensed_cooperative", coop)
 
+    @classmethod
+    def trusted(
+        cls,
+        *,
+        v_i: FloatArray,
+        neighbour_rel_pos: FloatArray,
+        neighbour_vel: FloatArray,
+        neighbour_radius: FloatArray,
+        sensed_rel_pos: FloatArray,
+        sensed_vel: FloatArray,
+        sensed_radius: FloatArray,
+        sensed_a_max: FloatArray,
+        sensed_cooperative: NDArray[np.bool_],
+    ) -> ControllerInput:
+        """An input built from already-validated data, without re-checking it.
+
+        For the agent's step, whose arrays come from the wire codec (finite, right
+        shapes, positive radii) and the neighbour table: validation was a sixth of
+        the controller's time. Everything must already be float64 (bool for
+        ``sensed_cooperative``) with the documented shapes; other callers use the
+        checked constructor.
+        """
+        inp = object.__new__(cls)
+        put = object.__setattr__
+        put(inp, "v_i", v_i)
+        put(inp, "neighbour_rel_pos", neighbour_rel_pos.reshape(-1, 2))
+        put(inp, "neighbour_vel", neighbour_vel.reshape(-1, 2))
+        put(inp, "neighbour_radius", neighbour_radius)
+        put(inp, "sensed_rel_pos", sensed_rel_pos.reshape(-1, 2))
+        put(inp, "sensed_vel", sensed_vel.reshape(-1, 2))
+        put(inp, "sensed_radius", sensed_radius)
+        put(inp, "sensed_a_max", sensed_a_max)
+        put(inp, "sensed_cooperative", sensed_cooperative)
+        return inp
+
 
 @dataclass(frozen=True)
 class ControlResult:
@@ -690,12 +725,15 @@ def load_or_compile(
 
 
 class _Prepared(NamedTuple):
-    """Per-step data kept between filling the parameters and reading the solution."""
+    """Per-step data kept between building the rows and reading the solution."""
 
     keep_n: NDArray[np.intp] | None  # kept neighbour indices, None when all were kept
     keep_s: NDArray[np.intp] | None
     range_rows: list[tuple[float, float, float]]  # unfolded (F_x, F_y, f) per neighbour
     safety_rows: list[tuple[float, float, float]]  # unfolded (e_x, e_y, h) per object
+    vx: float  # v_i (m/s), checked against v_max
+    vy: float
+    dv: list[tuple[float, float]]  # v_j - v_i (m/s) per kept neighbour
 
 
 class SafeController:
@@ -832,14 +870,19 @@ class SafeController:
     # -- parameters --------------------------------------------------------------------
 
     def _fill_parameters(self, inp: ControllerInput) -> _Prepared:
-        """Write the flat parameter vector for ``inp`` (docs/controller.md, "Parameters").
+        """Write the flat parameter vector for ``inp`` (docs/controller.md, "Parameters")."""
+        prep = self._rows(inp)
+        self._write_parameters(prep)
+        return prep
+
+    def _rows(self, inp: ControllerInput) -> _Prepared:
+        """The range and safety rows of ``inp``: all the exact shortcut needs.
 
         Plain-float loops: with at most a dozen rows they are several times faster than
         numpy's per-call overhead (measured, docs/controller.md).
         """
         cfg = self.config
         L, S = self._L, self._S
-        p, sl = self._p, self._sl
         v_i = _check_speed(inp.v_i, cfg.v_max)
         vx, vy = float(v_i[0]), float(v_i[1])
 
@@ -849,21 +892,13 @@ class SafeController:
         if rel.shape[0] > L:
             keep_n = np.argsort(np.einsum("ij,ij->i", rel, rel), kind="stable")[:L]
             rel, vel, rad = rel[keep_n], vel[keep_n], rad[keep_n]
-        inv_a = 1.0 / cfg.a_max
         horizon = cfg.beacon_period
         inv_k = 1.0 / self._k_range
-        d_row0 = [0.0] * L
-        d_row1 = [0.0] * L
+        dv: list[tuple[float, float]] = []
         range_rows: list[tuple[float, float, float]] = []
-        sum_x = sum_y = 0.0
-        for j, ((rx, ry), (wx, wy), s_j) in enumerate(
-            zip(rel.tolist(), vel.tolist(), rad.tolist(), strict=True)
-        ):
+        for (rx, ry), (wx, wy), s_j in zip(rel.tolist(), vel.tolist(), rad.tolist(), strict=True):
             dx, dy = wx - vx, wy - vy  # v_j - v_i
-            d_row0[j] = dx * inv_a
-            d_row1[j] = dy * inv_a
-            sum_x += dx
-            sum_y += dy
+            dv.append((dx, dy))
             # ||c_j - K u~|| <= l^R + s_j + rho_j with c_j the relative position one beacon
             # period ahead, linearised at u~ = 0: -n_j . u~ <= f_j + rho_j (f_j in units K).
             px, py = rx + dx * horizon, ry + dy * horizon
@@ -872,7 +907,38 @@ class SafeController:
                 range_rows.append((-px / dist, -py / dist, (cfg.comm_range + s_j - dist) * inv_k))
             else:
                 range_rows.append((0.0, 0.0, _H_CLIP))
-        m = len(range_rows)
+
+        # Sensed objects: the s_max with the smallest clearance are kept.
+        s_rel, s_vel = inp.sensed_rel_pos, inp.sensed_vel
+        s_rad, s_acc = inp.sensed_radius, inp.sensed_a_max
+        coop = np.asarray(inp.sensed_cooperative, dtype=bool)
+        keep_s = None
+        if s_rel.shape[0] > S:
+            clearance = np.sqrt(np.einsum("ij,ij->i", s_rel, s_rel)) - s_rad
+            keep_s = np.argsort(clearance, kind="stable")[:S]
+            s_rel, s_vel, s_rad = s_rel[keep_s], s_vel[keep_s], s_rad[keep_s]
+            s_acc, coop = s_acc[keep_s], coop[keep_s]
+        safety_rows = self._escape_rows(
+            vx, vy, s_rel.tolist(), s_vel.tolist(), s_rad.tolist(), s_acc.tolist(), coop.tolist()
+        )
+        return _Prepared(keep_n, keep_s, range_rows, safety_rows, vx, vy, dv)
+
+    def _write_parameters(self, prep: _Prepared) -> None:
+        """The flat parameter vector of the program for rows ``prep`` (only when solving)."""
+        cfg = self.config
+        L, S = self._L, self._S
+        p, sl = self._p, self._sl
+        vx, vy = prep.vx, prep.vy
+        inv_a = 1.0 / cfg.a_max
+        d_row0 = [0.0] * L
+        d_row1 = [0.0] * L
+        sum_x = sum_y = 0.0
+        for j, (dx, dy) in enumerate(prep.dv):
+            d_row0[j] = dx * inv_a
+            d_row1[j] = dy * inv_a
+            sum_x += dx
+            sum_y += dy
+        m = len(prep.range_rows)
 
         # Nominal command: eq. 17 with uniform weights, saturated (t), with b_nom = t / m.
         # The tracking target is the raw average pushed out past the unit disk along its
@@ -891,26 +957,12 @@ class SafeController:
             push = 2.0 if t >= 1.0 else 1.0
             lin_b[:m] = [-mu2 * push * t / m] * m
 
-        # Sensed objects: the s_max with the smallest clearance are kept.
-        s_rel, s_vel = inp.sensed_rel_pos, inp.sensed_vel
-        s_rad, s_acc = inp.sensed_radius, inp.sensed_a_max
-        coop = np.asarray(inp.sensed_cooperative, dtype=bool)
-        keep_s = None
-        if s_rel.shape[0] > S:
-            clearance = np.sqrt(np.einsum("ij,ij->i", s_rel, s_rel)) - s_rad
-            keep_s = np.argsort(clearance, kind="stable")[:S]
-            s_rel, s_vel, s_rad = s_rel[keep_s], s_vel[keep_s], s_rad[keep_s]
-            s_acc, coop = s_acc[keep_s], coop[keep_s]
-        safety_rows = self._escape_rows(
-            vx, vy, s_rel.tolist(), s_vel.tolist(), s_rad.tolist(), s_acc.tolist(), coop.tolist()
-        )
-
         # Rows with rhs <= -1 bind for every |u~| <= 1: their slack (row . u~ - rhs) is
         # positive on the whole feasible set, so weight * slack is a linear cost plus a
         # constant with the same minimiser. Folding them keeps the data O(1).
         f_rows = [0.0] * (2 * L)
         f_rhs = [1.0] * L
-        for j, (fx, fy, rhs) in enumerate(range_rows):
+        for j, (fx, fy, rhs) in enumerate(prep.range_rows):
             if rhs <= -1.0:
                 lin_ux += cfg.weight_range * fx
                 lin_uy += cfg.weight_range * fy
@@ -918,7 +970,7 @@ class SafeController:
                 f_rows[2 * j], f_rows[2 * j + 1], f_rhs[j] = fx, fy, min(rhs, _H_CLIP)
         g_rows = [0.0] * (2 * S)
         g_rhs = [1.0] * S
-        for k, (ex, ey, rhs) in enumerate(safety_rows):
+        for k, (ex, ey, rhs) in enumerate(prep.safety_rows):
             if rhs <= -1.0:
                 lin_ux += cfg.weight_safety * ex
                 lin_uy += cfg.weight_safety * ey
@@ -933,7 +985,6 @@ class SafeController:
         p[sl["h"]] = g_rhs
         p[sl["lin_u"]] = (lin_ux, lin_uy)
         p[sl["lin_b"]] = lin_b
-        return _Prepared(keep_n, keep_s, range_rows, safety_rows)
 
     def _escape_rows(
         self,
@@ -987,10 +1038,11 @@ class SafeController:
         """One control step: the command u (m/s^2) and diagnostics for ``inp``."""
         start = time.perf_counter()
         cfg = self.config
-        prep = self._fill_parameters(inp)
+        prep = self._rows(inp)
         nominal = self._nominal_if_optimal(inp, prep, start)
         if nominal is not None:
             return nominal
+        self._write_parameters(prep)
         qba = self.compiled.evaluate_qba(self._p)
         if self._reuse:
             solver = self._solver

@@ -13,12 +13,16 @@ Iteration is always in increasing id order so that runs are reproducible.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from agents import _checks
 
-__all__ = ["REJECT_REASONS", "NeighbourInfo", "NeighbourTable"]
+if TYPE_CHECKING:
+    from protocol.messages import Beacon
+
+__all__ = ["REJECT_REASONS", "NeighbourInfo", "NeighbourTable", "Snapshot"]
 
 #: Counter keys of :attr:`NeighbourTable.counters` for rejected beacons.
 REJECT_REASONS = ("own_id", "duplicate", "out_of_order", "stale")
@@ -92,6 +96,34 @@ class NeighbourInfo:
         }
         for name, value in checked.items():
             object.__setattr__(self, name, value)
+
+    @classmethod
+    def from_beacon(cls, beacon: Beacon, received_at: float) -> NeighbourInfo:
+        """The entry for a beacon the wire codec has already validated.
+
+        :class:`protocol.messages.Beacon` guarantees every invariant checked by
+        ``__post_init__`` (ids, finite vectors, positive limits, own id not in lmst);
+        re-checking them per beacon was a tenth of an agent's step. Only the arrival
+        time, which the codec did not see, is checked.
+        """
+        info = object.__new__(cls)
+        put = object.__setattr__
+        pos = np.array(beacon.pos, dtype=np.float64)
+        vel = np.array(beacon.vel, dtype=np.float64)
+        pos.setflags(write=False)
+        vel.setflags(write=False)
+        put(info, "id", beacon.id)
+        put(info, "seq", beacon.seq)
+        put(info, "t", beacon.t)
+        put(info, "pos", pos)
+        put(info, "vel", vel)
+        put(info, "comm_range", beacon.range)
+        put(info, "radius", beacon.radius)
+        put(info, "v_max", beacon.v_max)
+        put(info, "a_max", beacon.a_max)
+        put(info, "lmst", frozenset(beacon.lmst))
+        put(info, "received_at", _checks.number(received_at, "received_at"))
+        return info
 
     @property
     def stamp(self) -> tuple[float, int]:
@@ -182,6 +214,31 @@ class NeighbourTable:
             result[j] = (info.pos + info.vel * max(age, 0.0), info.vel)
         return result
 
+    def snapshot(self, now: float) -> Snapshot:
+        """The live entries at ``now`` as arrays, rows in increasing id order.
+
+        Same dead reckoning as :meth:`predicted` (bit for bit: the same elementwise
+        operations), in one pass and without a dict of small arrays.
+        """
+        now = _checks.number(now, "now")
+        live = [
+            self._entries[j] for j in sorted(self._entries) if now - self._entries[j].t <= self.ttl
+        ]
+        n = len(live)
+        if n == 0:
+            return _EMPTY_SNAPSHOT
+        pos0 = np.array([info.pos for info in live])
+        vel = np.array([info.vel for info in live])
+        age = np.array([max(now - info.t, 0.0) for info in live])
+        return Snapshot(
+            ids=[info.id for info in live],
+            pos=pos0 + vel * age[:, None],
+            vel=vel,
+            comm_range=[info.comm_range for info in live],
+            radius=[info.radius for info in live],
+            a_max=[info.a_max for info in live],
+        )
+
     def ids(self) -> list[int]:
         """Ids of the stored entries, increasing."""
         return sorted(self._entries)
@@ -203,3 +260,21 @@ class NeighbourTable:
     def comm_ranges(self) -> dict[int, float]:
         """id -> announced l^R (m) of the stored entries, in increasing id order."""
         return {j: self._entries[j].comm_range for j in sorted(self._entries)}
+
+
+class Snapshot(NamedTuple):
+    """Live neighbours at one instant (:meth:`NeighbourTable.snapshot`), id-sorted rows.
+
+    ``pos`` (n, 2) m dead-reckoned to that instant, ``vel`` (n, 2) m/s; ``comm_range``,
+    ``radius`` (m) and ``a_max`` (m/s²) as announced, plain lists of length n.
+    """
+
+    ids: list[int]
+    pos: np.ndarray
+    vel: np.ndarray
+    comm_range: list[float]
+    radius: list[float]
+    a_max: list[float]
+
+
+_EMPTY_SNAPSHOT = Snapshot([], np.zeros((0, 2)), np.zeros((0, 2)), [], [], [])

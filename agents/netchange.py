@@ -177,8 +177,34 @@ def predicted_leavers(
         raise ValueError(f"neighbour_vel: shape {vel.shape} differs from neighbour_pos {pos.shape}")
     l_r = _checks.number(comm_range, "comm_range", positive=True)
     dt = _checks.number(horizon, "horizon", nonneg=True)
-    ahead = pos + vel * dt - centre
-    return np.hypot(ahead[:, 0], ahead[:, 1]) > l_r
+    return _leavers(centre, pos, vel, l_r, dt)
+
+
+def _leavers(
+    centre: NDArray[np.float64],
+    pos: NDArray[np.float64],
+    vel: NDArray[np.float64],
+    comm_range: float,
+    horizon: float,
+) -> NDArray[np.bool_]:
+    ahead = pos + vel * horizon - centre
+    return np.hypot(ahead[:, 0], ahead[:, 1]) > comm_range
+
+
+def count_leavers(
+    own_pos: NDArray[np.float64],
+    neighbour_pos: NDArray[np.float64],
+    neighbour_vel: NDArray[np.float64],
+    comm_range: float,
+    horizon: float,
+) -> int:
+    """:func:`expected_leaving` for arrays the caller has validated (the agent's step).
+
+    ``own_pos`` (2,), ``neighbour_pos`` and ``neighbour_vel`` (M, 2) finite float64;
+    ``comm_range`` > 0 and ``horizon`` >= 0 in m and s.
+    """
+    leaving = _leavers(own_pos, neighbour_pos, neighbour_vel, comm_range, horizon)
+    return int(np.count_nonzero(leaving))
 
 
 def expected_leaving(

@@ -10,19 +10,20 @@ object to zenoh or to direct calls, under the simulated or the wall clock.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.neighbours import NeighbourInfo, NeighbourTable
-from agents.netchange import expected_entering, expected_leaving
-from agents.topology import lmst_neighbors, local_variant, transmission_radius
+from agents.neighbours import NeighbourInfo, NeighbourTable, Snapshot
+from agents.netchange import count_leavers, expected_entering
+from agents.topology import farthest, local_tree_rows, local_variant
 from protocol.messages import Beacon, Command, RxBatch, State
 
 if TYPE_CHECKING:
-    from agents.controller import SafeController
+    from agents.controller import ControlResult, SafeController
 
 CONTROLLERS = ("safe", "consensus", "flooding")
 
@@ -109,20 +110,7 @@ class RobotAgent:
     def on_rx(self, batch: RxBatch, now: float) -> None:
         """Ingest the beacons the radio delivered (already validated by the codec)."""
         for b in batch.beacons:
-            info = NeighbourInfo(
-                id=b.id,
-                seq=b.seq,
-                t=b.t,
-                pos=np.asarray(b.pos, dtype=float),
-                vel=np.asarray(b.vel, dtype=float),
-                comm_range=b.range,
-                radius=b.radius,
-                v_max=b.v_max,
-                a_max=b.a_max,
-                lmst=frozenset(b.lmst),
-                received_at=now,
-            )
-            if not self.table.update(info):
+            if not self.table.update(NeighbourInfo.from_beacon(b, now)):
                 self.beacons_rejected += 1
 
     def on_state(self, state: State) -> None:
@@ -172,27 +160,34 @@ class RobotAgent:
         st = self._require_state()
         p = self.params
         self.table.expire(now)
-        predicted = self.table.predicted(now)
-        own_pos = np.asarray(st.pos, dtype=float)
-        own_vel = np.asarray(st.vel, dtype=float)
+        nb = self.table.snapshot(now)
+        own_pos = np.array(st.pos, dtype=float)
+        own_vel = np.array(st.vel, dtype=float)
 
-        positions: dict[int, np.ndarray] = {p.id: own_pos}
-        ranges: dict[int, float] = {p.id: p.comm_range}
-        for j, (pos_j, _vel_j) in predicted.items():
-            positions[j] = pos_j
-            ranges[j] = self.table.get(j).comm_range
-        own_ln = lmst_neighbors(p.id, positions, ranges)
+        # G_i on N_i ∪ {i}, rows in increasing id order (the LMST's tie-break order).
+        centre = bisect.bisect_left(nb.ids, p.id)
+        ids = [*nb.ids[:centre], p.id, *nb.ids[centre:]]
+        xy = np.concatenate((nb.pos[:centre], own_pos[None, :], nb.pos[centre:]))
+        ranges = np.array([*nb.comm_range[:centre], p.comm_range, *nb.comm_range[centre:]])
+        tree_rows, lmst_radius = local_tree_rows(xy, ranges, centre)
+        own_ln = {ids[r] for r in tree_rows}
         if p.lmst_variant != "directed":
-            neighbour_ln = {j: set(self.table.lmst_of(j)) for j in predicted}
-            own_ln = local_variant(p.id, set(own_ln), neighbour_ln, p.lmst_variant)
+            neighbour_ln = {j: set(self.table.lmst_of(j)) for j in nb.ids}
+            own_ln = local_variant(p.id, own_ln, neighbour_ln, p.lmst_variant)
         self.logical = frozenset(own_ln)
+        ln_sorted = sorted(own_ln)
+        # Rows of the neighbour arrays (nb.*) of the logical neighbours.
+        ln_rows = [bisect.bisect_left(nb.ids, j) for j in ln_sorted]
         # Transmission radius after topology control: the farthest neighbour this robot
         # must reach — its logical neighbours, or every physical one when flooding.
-        reach = set(predicted) if p.controller == "flooding" else set(own_ln)
-        tx_radius = transmission_radius(p.id, positions, reach)
+        if p.controller == "flooding":
+            tx_radius = farthest(xy, centre, [r for r in range(len(ids)) if r != centre])
+        elif p.lmst_variant == "directed":
+            tx_radius = lmst_radius
+        else:
+            tx_radius = farthest(xy, centre, [r + (r >= centre) for r in ln_rows])
 
-        ln_sorted = sorted(own_ln)
-        net = self.net_change(own_pos, predicted)
+        net = self.net_change(own_pos, nb)
 
         solve_ms = 0.0
         slack_active = False
@@ -200,7 +195,7 @@ class RobotAgent:
         status = p.controller
         if p.controller == "safe":
             assert self._controller is not None
-            res = self._solve_safe(own_pos, own_vel, ln_sorted, predicted, st)
+            res = self._solve_safe(own_pos, own_vel, ln_rows, nb, st)
             u = np.asarray(res.u, dtype=float)
             solve_ms = float(res.solve_ms)
             slack_active = bool(res.slack_active)
@@ -209,10 +204,9 @@ class RobotAgent:
         else:
             from agents.controller import consensus_command
 
-            ids = ln_sorted if p.controller == "consensus" else sorted(predicted)
-            vels = np.array([predicted[j][1] for j in ids]).reshape(-1, 2)
+            vels = nb.vel[ln_rows] if p.controller == "consensus" else nb.vel
             u = consensus_command(own_vel, vels, p.a_max, p.v_max, p.control_period)
-            gain = 1.0 if ids else 0.0
+            gain = 1.0 if len(vels) else 0.0
         return Command(
             id=p.id,
             k=k,
@@ -227,16 +221,14 @@ class RobotAgent:
             net_change=float(net),
         )
 
-    def net_change(
-        self, own_pos: np.ndarray, predicted: dict[int, tuple[np.ndarray, np.ndarray]]
-    ) -> float:
+    def net_change(self, own_pos: np.ndarray, nb: Snapshot) -> float:
         """Δn_i of eq. 15 over one beacon period (n̂^e cached per n_i: it depends on nothing else).
 
         S_0 is the scenario's area, but at least the disk of radius l^R + r that the
         entry model integrates over, so that p_e stays a probability in small scenarios.
         """
         p = self.params
-        n_i = min(len(predicted), p.n_robots - 1)
+        n_i = min(len(nb.ids), p.n_robots - 1)
         entering = self._entering.get(n_i)
         if entering is None:
             r = 2.0 * p.v_max * p.beacon_period
@@ -245,48 +237,42 @@ class RobotAgent:
                 p.n_robots, n_i, p.comm_range, 2.0 * p.v_max, p.beacon_period, area
             )
             self._entering[n_i] = entering
-        if not predicted:
+        if not nb.ids:
             return entering
-        ids = sorted(predicted)
-        leaving = expected_leaving(
-            own_pos,
-            np.array([predicted[j][0] for j in ids]),
-            np.array([predicted[j][1] for j in ids]),
-            p.comm_range,
-            p.beacon_period,
-        )
-        return entering - leaving
+        return entering - count_leavers(own_pos, nb.pos, nb.vel, p.comm_range, p.beacon_period)
 
-    def _solve_safe(self, own_pos, own_vel, ln_sorted, predicted, st: State):  # type: ignore[no-untyped-def]
+    def _solve_safe(
+        self,
+        own_pos: np.ndarray,
+        own_vel: np.ndarray,
+        ln_rows: list[int],
+        nb: Snapshot,
+        st: State,
+    ) -> ControlResult:
         from agents.controller import ControllerInput
 
         assert self._controller is not None
-        ln_rel = np.array([predicted[j][0] - own_pos for j in ln_sorted]).reshape(-1, 2)
-        ln_vel = np.array([predicted[j][1] for j in ln_sorted]).reshape(-1, 2)
-        ln_rad = np.array([self.table.get(j).radius for j in ln_sorted], dtype=float)
         sensed = st.sensed
-        s_rel = np.array([np.subtract(s.pos, own_pos) for s in sensed]).reshape(-1, 2)
-        s_vel = np.array([s.vel for s in sensed], dtype=float).reshape(-1, 2)
-        s_rad = np.array([s.radius for s in sensed], dtype=float)
-        s_amax = np.array(
-            [
-                (self.table.get(s.id).a_max if s.id in self.table else self.params.a_max)
-                if s.kind == "robot"
-                else 0.0
-                for s in sensed
-            ],
-            dtype=float,
-        )
-        inp = ControllerInput(
+        # a_max of a sensed robot: what its beacons announced, else this robot's own
+        # (a homogeneous swarm's best guess); obstacles are not cooperative.
+        a_max = {j: nb.a_max[r] for r, j in enumerate(nb.ids)}
+        own_a = self.params.a_max
+        inp = ControllerInput.trusted(
             v_i=own_vel,
-            neighbour_rel_pos=ln_rel,
-            neighbour_vel=ln_vel,
-            neighbour_radius=ln_rad,
-            sensed_rel_pos=s_rel,
-            sensed_vel=s_vel,
-            sensed_radius=s_rad,
-            sensed_a_max=s_amax,
-            sensed_cooperative=np.array([s.kind == "robot" for s in sensed], dtype=bool),
+            neighbour_rel_pos=nb.pos[ln_rows] - own_pos,
+            neighbour_vel=nb.vel[ln_rows],
+            neighbour_radius=np.array([nb.radius[r] for r in ln_rows], dtype=float),
+            sensed_rel_pos=sensed.pos - own_pos,
+            sensed_vel=sensed.vel,
+            sensed_radius=sensed.radius,
+            sensed_a_max=np.array(
+                [
+                    a_max.get(j, own_a) if robot else 0.0
+                    for j, robot in zip(sensed.ids, sensed.robot.tolist(), strict=True)
+                ],
+                dtype=float,
+            ),
+            sensed_cooperative=sensed.robot,
         )
         return self._controller.solve(inp)
 

@@ -162,6 +162,29 @@ def _local_tree_neighbours(
     return tree_neighbours
 
 
+def local_tree_rows(
+    xy: NDArray[np.float64], ranges: NDArray[np.float64], centre: int
+) -> tuple[list[int], float]:
+    """LMST of one robot on already-validated arrays: (tree-neighbour rows, radius).
+
+    For the agent's own step, whose inputs come from validated beacons and odometry:
+    ``xy`` (n, 2) finite, rows in increasing id order, ``ranges`` (n,) > 0, ``centre``
+    the robot's row. The radius (m) is the distance to the farthest tree neighbour,
+    as :func:`transmission_radius` computes it (0.0 without neighbours).
+    :func:`lmst_neighbors` is the checked, public form.
+    """
+    rows = _local_tree_neighbours(xy, ranges, centre)
+    return rows, farthest(xy, centre, rows)
+
+
+def farthest(xy: NDArray[np.float64], centre: int, rows: Sequence[int]) -> float:
+    """Largest distance (m) from row ``centre`` of ``xy`` to ``rows`` (0.0 if none)."""
+    if not rows:
+        return 0.0
+    far = np.asarray(rows, dtype=np.intp)
+    return float(_pair_distances(xy, np.full(far.size, centre, dtype=np.intp), far).max())
+
+
 # ------------------------------------------------------------------------ public API
 
 

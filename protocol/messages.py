@@ -26,11 +26,12 @@ import logging
 import math
 import numbers
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Final, TypeVar
 
 import msgpack
+import numpy as np
 
 __all__ = [
     "MAX_BEACONS",
@@ -52,6 +53,7 @@ __all__ = [
     "Ready",
     "RxBatch",
     "Sensed",
+    "SensedSet",
     "Shutdown",
     "State",
     "decode",
@@ -59,7 +61,7 @@ __all__ = [
     "encode",
 ]
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2  # 2: sensed objects travel as columns (docs/protocol.md)
 MAX_PAYLOAD_BYTES: Final = 1 << 20  # 1 MiB, checked before unpacking
 MAX_LMST: Final = 64  # logical neighbours listed in a beacon or command
 MAX_BEACONS: Final = 4096  # beacons in one RxBatch
@@ -85,7 +87,7 @@ _UNPACK_OPTIONS: Final[dict[str, Any]] = {
     "use_list": False,
     "strict_map_key": True,
     "max_str_len": MAX_PATH_CHARS * 4,  # UTF-8 bytes
-    "max_bin_len": 1024,
+    "max_bin_len": 16 * MAX_SENSED,  # SensedSet columns: MAX_SENSED × 2 float64
     # Twice the field limits, so that a slightly long list is reported as too_long:<field>.
     "max_array_len": 2 * max(MAX_BEACONS, MAX_SENSED),
     "max_map_len": 64,
@@ -347,50 +349,174 @@ class Sensed(Message):
         _set(self, "radius", self.radius, _positive(self.radius, "radius"))
 
 
-def _plain_vec2(v: object) -> bool:
-    """A wire 2-vector of two finite floats (the common case the fast paths accept)."""
-    return (
-        (type(v) is tuple or type(v) is list)
-        and len(v) == 2
-        and type(v[0]) is float
-        and type(v[1]) is float
-        and math.isfinite(v[0])
-        and math.isfinite(v[1])
-    )
+_F8: Final = np.dtype("<f8")
 
 
-def _sensed_from_wire_fast(wire: Mapping[str, Any]) -> Sensed:
-    """Decode one sensed object: a tight check of the common, well-formed case.
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.setflags(write=False)
+    return arr
 
-    A State carries tens of these per robot per tick, so the generic dataclass path
-    dominated the agents' decoding time. Anything unusual (ints for floats, a missing
-    or odd field) goes through the generic path, which gives the precise error.
+
+def _column(wire: Mapping[str, Any], name: str) -> Any:
+    try:
+        return wire[name]
+    except KeyError:
+        raise MessageError(f"missing_field:sensed.{name}") from None
+
+
+def _float_column(value: object, name: str, m: int, width: int) -> np.ndarray:
+    """A wire column of m × width float64 (bin, little-endian, row-major), checked."""
+    if type(value) is not bytes:
+        kind = type(value).__name__
+        raise MessageError(f"bad_type:{name}", f"expected float64 bytes, got {kind}")
+    if len(value) != 8 * m * width:
+        raise MessageError(f"bad_shape:{name}", f"{len(value)} bytes for {m} × {width} float64")
+    arr = np.frombuffer(value, dtype=_F8)
+    if not np.isfinite(arr).all():
+        raise MessageError(f"non_finite:{name}", "a value is NaN or infinite")
+    return (arr.reshape(m, width) if width > 1 else arr).astype(np.float64, copy=False)
+
+
+class SensedSet:
+    """The objects one robot senses within l^s (:attr:`State.sensed`), as columns.
+
+    ``ids`` and ``kinds`` are tuples; ``pos`` (m, 2) m, ``vel`` (m, 2) m/s and ``radius``
+    (m,) m (> 0) are read-only float64 arrays; ``robot`` (m,) bool marks the robots.
+    A robot sees tens of objects every tick: as one column per field the codec checks
+    them with a few array operations and the controller uses them without conversion.
+    Iterating yields :class:`Sensed` objects; equality compares contents.
     """
-    i = wire.get("id")
-    kind = wire.get("kind")
-    pos = wire.get("pos")
-    vel = wire.get("vel")
-    radius = wire.get("radius")
-    if (
-        type(i) is int
-        and 0 <= i <= MAX_INT
-        and kind in SENSED_KINDS
-        and _plain_vec2(pos)
-        and _plain_vec2(vel)
-        and type(radius) is float
-        and math.isfinite(radius)
-        and radius > 0.0
-    ):
-        obj = object.__new__(Sensed)
+
+    __slots__ = ("ids", "kinds", "pos", "radius", "robot", "vel")
+    ids: tuple[int, ...]
+    kinds: tuple[str, ...]
+    pos: np.ndarray
+    vel: np.ndarray
+    radius: np.ndarray
+    robot: np.ndarray
+
+    def __init__(self, items: Iterable[Sensed] = ()) -> None:
+        objects = _sequence(items, "sensed", MAX_SENSED)
+        for item in objects:
+            if not isinstance(item, Sensed):
+                raise MessageError("bad_type:sensed", f"item is {type(item).__name__}")
+        self._fill(
+            tuple(o.id for o in objects),
+            tuple(o.kind for o in objects),
+            np.array([o.pos for o in objects], dtype=np.float64).reshape(-1, 2),
+            np.array([o.vel for o in objects], dtype=np.float64).reshape(-1, 2),
+            np.array([o.radius for o in objects], dtype=np.float64),
+        )
+
+    def _fill(
+        self,
+        ids: tuple[int, ...],
+        kinds: tuple[str, ...],
+        pos: np.ndarray,
+        vel: np.ndarray,
+        radius: np.ndarray,
+    ) -> None:
         put = object.__setattr__
-        put(obj, "id", i)
-        put(obj, "kind", kind)
-        put(obj, "pos", pos if type(pos) is tuple else (pos[0], pos[1]))  # type: ignore[index]
-        put(obj, "vel", vel if type(vel) is tuple else (vel[0], vel[1]))  # type: ignore[index]
-        put(obj, "radius", radius)
-        return obj
-    result: Sensed = Sensed.from_wire(wire)
-    return result
+        put(self, "ids", ids)
+        put(self, "kinds", kinds)
+        put(self, "pos", _frozen(pos))
+        put(self, "vel", _frozen(vel))
+        put(self, "radius", _frozen(radius))
+        put(self, "robot", _frozen(np.array([kind == ROBOT for kind in kinds], dtype=bool)))
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError(f"SensedSet is immutable (tried to set {name!r})")
+
+    # Immutable: copies are the object itself; pickling rebuilds it from its objects.
+    def __copy__(self) -> SensedSet:
+        return self
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> SensedSet:
+        return self
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (SensedSet, (tuple(self),))
+
+    @classmethod
+    def from_wire(cls, wire: object) -> SensedSet:
+        """Build (and so validate) from the wire map of columns (docs/protocol.md)."""
+        if type(wire) is not dict:
+            raise MessageError("bad_type:sensed", f"expected map, got {type(wire).__name__}")
+        ids = _sequence(_column(wire, "id"), "sensed.id", MAX_SENSED)
+        m = len(ids)
+        if not all(type(i) is int for i in ids):
+            ids = tuple(_int(i, "sensed.id") for i in ids)
+        if m and (min(ids) < 0 or max(ids) > MAX_INT):
+            raise MessageError("out_of_range:sensed.id", f"not in [0, {MAX_INT}]")
+        kinds = _sequence(_column(wire, "kind"), "sensed.kind", MAX_SENSED)
+        if len(kinds) != m:
+            raise MessageError("bad_shape:sensed.kind", f"{len(kinds)} kinds for {m} ids")
+        if not SENSED_KINDS.issuperset(kinds):
+            bad = next(k for k in kinds if k not in SENSED_KINDS)
+            raise MessageError("bad_value:sensed.kind", f"{bad!r} not in {sorted(SENSED_KINDS)}")
+        radius = _float_column(_column(wire, "radius"), "sensed.radius", m, 1)
+        if m and radius.min() <= 0.0:
+            raise MessageError("out_of_range:sensed.radius", "a radius is <= 0")
+        result = object.__new__(cls)
+        result._fill(
+            ids,
+            kinds,
+            _float_column(_column(wire, "pos"), "sensed.pos", m, 2),
+            _float_column(_column(wire, "vel"), "sensed.vel", m, 2),
+            radius,
+        )
+        return result
+
+    def to_wire(self) -> dict[str, Any]:
+        return sensed_columns(self.ids, self.kinds, self.pos, self.vel, self.radius)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __getitem__(self, m: int) -> Sensed:
+        return Sensed(
+            self.ids[m],
+            self.kinds[m],
+            (float(self.pos[m, 0]), float(self.pos[m, 1])),
+            (float(self.vel[m, 0]), float(self.vel[m, 1])),
+            float(self.radius[m]),
+        )
+
+    def __iter__(self) -> Iterator[Sensed]:
+        return (self[m] for m in range(len(self.ids)))
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, tuple | list):
+            return tuple(self) == tuple(other)
+        if not isinstance(other, SensedSet):
+            return NotImplemented
+        return (
+            self.ids == other.ids
+            and self.kinds == other.kinds
+            and np.array_equal(self.pos, other.pos)
+            and np.array_equal(self.vel, other.vel)
+            and np.array_equal(self.radius, other.radius)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.ids, self.kinds, self.pos.tobytes(), self.vel.tobytes()))
+
+    def __repr__(self) -> str:
+        return f"SensedSet({list(self)!r})"
+
+
+def sensed_columns(ids: Any, kinds: Any, pos: Any, vel: Any, radius: Any) -> dict[str, Any]:
+    """The wire map of a set of sensed objects (the one definition of that format)."""
+    return {
+        "id": [int(x) for x in ids],
+        "kind": [str(x) for x in kinds],
+        "pos": np.ascontiguousarray(pos, dtype=_F8).tobytes(),
+        "vel": np.ascontiguousarray(vel, dtype=_F8).tobytes(),
+        "radius": np.ascontiguousarray(radius, dtype=_F8).tobytes(),
+    }
+
+
+_NO_SENSED: Final = SensedSet()
 
 
 @dataclass(frozen=True, slots=True)
@@ -398,7 +524,8 @@ class State(Message):
     """World → robot ``id`` at tick ``k`` / time ``t`` (key state/<id>).
 
     Own odometry pos (m) and vel (m/s), navigation frame, and the objects sensed
-    within l^s (at most :data:`MAX_SENSED`; never the robot itself).
+    within l^s (at most :data:`MAX_SENSED`; never the robot itself), given as a
+    :class:`SensedSet` or any sequence of :class:`Sensed` (stored as a SensedSet).
     """
 
     id: int
@@ -406,7 +533,7 @@ class State(Message):
     t: float
     pos: Vec2
     vel: Vec2
-    sensed: tuple[Sensed, ...] = ()
+    sensed: SensedSet = _NO_SENSED
     _fields: ClassVar[tuple[str, ...]] = ("id", "k", "t", "pos", "vel", "sensed")
 
     def __post_init__(self) -> None:
@@ -416,12 +543,11 @@ class State(Message):
         _set(self, "t", self.t, _nonneg(self.t, "t"))
         _set(self, "pos", self.pos, _vec2(self.pos, "pos"))
         _set(self, "vel", self.vel, _vec2(self.vel, "vel"))
-        sensed = _sequence(self.sensed, "sensed", MAX_SENSED)
-        for item in sensed:
-            if not isinstance(item, Sensed):
-                raise MessageError("bad_type:sensed", f"item is {type(item).__name__}")
-            if item.kind == ROBOT and item.id == own:
-                raise MessageError("bad_value:sensed", f"robot {own} senses itself")
+        sensed = self.sensed if isinstance(self.sensed, SensedSet) else SensedSet(self.sensed)
+        if own in sensed.ids:
+            for item_id, is_robot in zip(sensed.ids, sensed.robot.tolist(), strict=True):
+                if is_robot and item_id == own:
+                    raise MessageError("bad_value:sensed", f"robot {own} senses itself")
         _set(self, "sensed", self.sensed, sensed)
 
     def to_wire(self) -> dict[str, Any]:
@@ -431,15 +557,13 @@ class State(Message):
             "t": self.t,
             "pos": self.pos,
             "vel": self.vel,
-            "sensed": [item.to_wire() for item in self.sensed],
+            "sensed": self.sensed.to_wire(),
         }
 
     @classmethod
     def from_wire(cls, wire: Mapping[str, Any]) -> State:
         robot_id, k, t, pos, vel, raw = (_get(wire, name) for name in cls._fields)
-        raw = _sequence(raw, "sensed", MAX_SENSED)
-        sensed = tuple(_sensed_from_wire_fast(_nested_map(item, "sensed")) for item in raw)
-        return cls(robot_id, k, t, pos, vel, sensed)
+        return cls(robot_id, k, t, pos, vel, SensedSet.from_wire(raw))
 
 
 @dataclass(frozen=True, slots=True)
@@ -633,21 +757,13 @@ def encode_state_arrays(
     own finite arrays) and yields byte-identical payloads (tested); receivers still
     decode and validate everything.
     """
-    ids = [int(x) for x in sensed_ids]
-    kinds = [str(x) for x in sensed_kinds]
-    p = sensed_pos.tolist() if hasattr(sensed_pos, "tolist") else list(sensed_pos)
-    v = sensed_vel.tolist() if hasattr(sensed_vel, "tolist") else list(sensed_vel)
-    r = sensed_radius.tolist() if hasattr(sensed_radius, "tolist") else list(sensed_radius)
     wire = {
         "id": int(robot_id),
         "k": int(k),
         "t": float(t),
         "pos": [float(pos[0]), float(pos[1])],
         "vel": [float(vel[0]), float(vel[1])],
-        "sensed": [
-            {"id": ids[m], "kind": kinds[m], "pos": p[m], "vel": v[m], "radius": r[m]}
-            for m in range(len(ids))
-        ],
+        "sensed": sensed_columns(sensed_ids, sensed_kinds, sensed_pos, sensed_vel, sensed_radius),
         "v": SCHEMA_VERSION,
     }
     packed: bytes = msgpack.packb(wire, use_bin_type=True)

@@ -790,3 +790,26 @@ def test_shortcut_is_the_programs_solution(compiled: CompiledController, seed: i
             assert a.gain == pytest.approx(b.gain, abs=1e-4)  # b is pinned only weakly
             assert max(b.safety_slack, default=0.0) == 0.0
     assert taken > 30  # the calm inputs do take the shortcut
+
+
+def test_trusted_input_solves_exactly_like_the_checked_one(
+    paper_controller: SafeController,
+) -> None:
+    """ControllerInput.trusted (the agent's path) skips checks, never changes the result."""
+    rng = np.random.default_rng(11)
+    for trial in range(40):
+        checked = random_input(rng, PAPER, int(rng.integers(0, 10)), int(rng.integers(0, 14)))
+        trusted = ControllerInput.trusted(
+            v_i=checked.v_i,
+            neighbour_rel_pos=checked.neighbour_rel_pos,
+            neighbour_vel=checked.neighbour_vel,
+            neighbour_radius=checked.neighbour_radius,
+            sensed_rel_pos=checked.sensed_rel_pos,
+            sensed_vel=checked.sensed_vel,
+            sensed_radius=checked.sensed_radius,
+            sensed_a_max=checked.sensed_a_max,
+            sensed_cooperative=np.asarray(checked.sensed_cooperative),
+        )
+        a, b = paper_controller.solve(checked), paper_controller.solve(trusted)
+        assert a.u.tolist() == b.u.tolist(), trial
+        assert (a.status, a.gain, a.slack_active) == (b.status, b.gain, b.slack_active)

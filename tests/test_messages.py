@@ -152,7 +152,7 @@ def test_beacon_wire_map_has_exactly_the_spec_fields() -> None:
     assert set(wire) == {
         "v", "id", "seq", "t", "pos", "vel", "range", "radius", "v_max", "a_max", "lmst",
     }  # fmt: skip
-    assert wire["v"] == SCHEMA_VERSION == 1
+    assert wire["v"] == SCHEMA_VERSION == 2
     assert wire["pos"] == [1.25, -3.5]
     assert wire["lmst"] == [1, 7, 12]
 
@@ -304,11 +304,29 @@ def beacon_wire(**changes: Any) -> bytes:
 
 
 def raw(**fields: Any) -> bytes:
-    """A hand-made payload with version 1."""
-    return pack({"v": 1, **fields})
+    """A hand-made payload with the current schema version."""
+    return pack({"v": SCHEMA_VERSION, **fields})
 
 
 CMD, RX, EMPTY_RX, SENSED, STATE, CLOCK = (SAMPLES[i] for i in (7, 2, 3, 4, 6, 9))
+F8 = struct.pack("<d", 1.0)
+
+
+def f8(*values: float) -> bytes:
+    return struct.pack(f"<{len(values)}d", *values)
+
+
+def sensed_wire(**changes: Any) -> bytes:
+    """The payload of STATE with some columns of its sensed objects replaced (or DELETEd)."""
+    wire = wire_of(STATE)
+    for name, value in changes.items():
+        if value is DELETE:
+            del wire["sensed"][name]
+        else:
+            wire["sensed"][name] = value
+    return pack(wire)
+
+
 BAD_BEACON = {**wire_of(BEACON), "vel": [0.0, math.inf]}
 MANY_BEACONS = [wire_of(BEACON)] * (MAX_BEACONS + 1)
 BIG_CHANNEL = {f"k{i}": i for i in range(33)}
@@ -330,7 +348,8 @@ HOSTILE: list[tuple[str, bytes, type[Message], str]] = [
     ("-inf", beacon_wire(t=-math.inf), Beacon, "non_finite:t"),
     ("missing field", beacon_wire(pos=DELETE), Beacon, "missing_field:pos"),
     ("missing version", beacon_wire(v=DELETE), Beacon, "missing_field:v"),
-    ("wrong version", beacon_wire(v=2), Beacon, "bad_version"),
+    ("wrong version", beacon_wire(v=SCHEMA_VERSION + 1), Beacon, "bad_version"),
+    ("previous version", beacon_wire(v=1), Beacon, "bad_version"),
     ("str version", beacon_wire(v="1"), Beacon, "bad_version"),
     ("bool version", beacon_wire(v=True), Beacon, "bad_version"),
     ("negative id", beacon_wire(id=-1), Beacon, "out_of_range:id"),
@@ -370,7 +389,17 @@ HOSTILE: list[tuple[str, bytes, type[Message], str]] = [
     ("too many beacons", patched(EMPTY_RX, beacons=MANY_BEACONS), RxBatch, "too_long:beacons"),
     ("unknown kind", patched(SENSED, kind="tree"), Sensed, "bad_value:kind"),
     ("robot senses itself", patched(STATE, id=2), State, "bad_value:sensed"),
-    ("sensed not a list", patched(STATE, sensed={"a": 1}), State, "bad_type:sensed"),
+    ("sensed not a map", patched(STATE, sensed=[1, 2]), State, "bad_type:sensed"),
+    ("sensed column missing", sensed_wire(vel=DELETE), State, "missing_field:sensed.vel"),
+    ("sensed ids of bools", sensed_wire(id=[True, 4]), State, "bad_type:sensed.id"),
+    ("sensed negative id", sensed_wire(id=[-1, 4]), State, "out_of_range:sensed.id"),
+    ("sensed ids not a list", sensed_wire(id=3), State, "bad_type:sensed.id"),
+    ("sensed kinds short", sensed_wire(kind=["robot"]), State, "bad_shape:sensed.kind"),
+    ("sensed unknown kind", sensed_wire(kind=["robot", "tree"]), State, "bad_value:sensed.kind"),
+    ("sensed pos as list", sensed_wire(pos=[1.0, 2.0, 0.0, 0.0]), State, "bad_type:sensed.pos"),
+    ("sensed pos short", sensed_wire(pos=F8 * 3), State, "bad_shape:sensed.pos"),
+    ("sensed vel NaN", sensed_wire(vel=f8(0.0, math.nan, 0, 0)), State, "non_finite:sensed.vel"),
+    ("sensed zero radius", sensed_wire(radius=f8(0.1, 0.0)), State, "out_of_range:sensed.radius"),
     ("zero dt", patched(CLOCK, dt=0.0), Clock, "out_of_range:dt"),
     ("unknown role", raw(role="god", id=0), Ready, "bad_value:role"),
     ("channel not a map", raw(t=1.0, channel=[1, 2]), ChannelChange, "bad_type:channel"),
@@ -408,7 +437,7 @@ def test_bad_version_says_which_version_was_seen() -> None:
         decode(beacon_wire(v=7), Beacon)
     assert info.value.reason == "bad_version"
     assert "7" in str(info.value)
-    assert "expected 1" in str(info.value)
+    assert f"expected {SCHEMA_VERSION}" in str(info.value)
 
 
 def test_decode_error_is_a_value_error() -> None:
@@ -716,8 +745,13 @@ def test_state_fast_path_is_byte_identical(n: int, seed: int) -> None:
             pos=tuple(own_p),
             vel=tuple(own_v),
             sensed=tuple(
-                Sensed(id=int(ids[m]), kind=kinds[m], pos=tuple(pos[m]), vel=tuple(vel[m]),
-                       radius=float(rad[m]))
+                Sensed(
+                    id=int(ids[m]),
+                    kind=kinds[m],
+                    pos=tuple(pos[m]),
+                    vel=tuple(vel[m]),
+                    radius=float(rad[m]),
+                )
                 for m in range(n)
             ),
         )
@@ -725,3 +759,31 @@ def test_state_fast_path_is_byte_identical(n: int, seed: int) -> None:
     fast = encode_state_arrays(3, 7, 0.7, own_p, own_v, ids, kinds, pos, vel, rad)
     assert fast == slow
     assert decode(fast, State).sensed == decode(slow, State).sensed
+
+
+def test_sensed_objects_travel_as_columns_and_come_back_as_objects() -> None:
+    objects = tuple(STATE.sensed)
+    assert objects == (
+        Sensed(2, "robot", (1.0, 2.0), (0.0, 1.0), 0.1),
+        Sensed(4, "obstacle", (0.0, 0.0), (0.0, 0.0), 2.0),
+    )
+    columns = wire_of(STATE)["sensed"]
+    assert columns["id"] == [2, 4]
+    assert columns["kind"] == ["robot", "obstacle"]
+    assert columns["pos"] == f8(1.0, 2.0, 0.0, 0.0)
+    assert columns["radius"] == f8(0.1, 2.0)
+    back = decode(encode(STATE), State).sensed
+    assert back == STATE.sensed == objects
+    assert back.robot.tolist() == [True, False]
+    assert back.pos.shape == (2, 2) and back.radius.shape == (2,)
+    with pytest.raises(ValueError):
+        back.pos[0, 0] = 5.0  # read-only: a message never changes
+    with pytest.raises(AttributeError):
+        back.ids = (1,)  # type: ignore[misc]
+
+
+def test_state_without_sensed_objects_has_empty_columns() -> None:
+    st = decode(encode(State(1, 0, 0.0, (0.0, 0.0), (0.0, 0.0))), State)
+    assert len(st.sensed) == 0
+    assert st.sensed.pos.shape == (0, 2)
+    assert st.sensed == ()

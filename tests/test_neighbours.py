@@ -181,3 +181,36 @@ def test_table_keeps_the_newest_fresh_beacon(stream):
             seen[s] = stamp
             accepted += 1
     assert table.counters["accepted"] == accepted
+
+
+def test_snapshot_is_predicted_as_arrays_and_from_beacon_is_the_checked_entry() -> None:
+    from protocol.messages import Beacon
+
+    rng = np.random.default_rng(5)
+    table = NeighbourTable(own_id=0, ttl=1.5)
+    for j in (7, 3, 9, 4):
+        b = Beacon(
+            id=j, seq=2, t=float(rng.uniform(0, 1)), pos=tuple(rng.normal(size=2)),
+            vel=tuple(rng.normal(size=2)), range=8.0, radius=0.1 * j, v_max=2.0, a_max=0.05 * j,
+            lmst=(0,),
+        )  # fmt: skip
+        fast = NeighbourInfo.from_beacon(b, received_at=1.0)
+        slow = NeighbourInfo(
+            id=b.id, seq=b.seq, t=b.t, pos=b.pos, vel=b.vel, comm_range=b.range, radius=b.radius,
+            v_max=b.v_max, a_max=b.a_max, lmst=frozenset(b.lmst), received_at=1.0,
+        )  # fmt: skip
+        for name in ("id", "seq", "t", "comm_range", "radius", "v_max", "a_max", "lmst"):
+            assert getattr(fast, name) == getattr(slow, name)
+        assert fast.pos.tolist() == slow.pos.tolist() and not fast.pos.flags.writeable
+        assert table.update(fast)
+    with pytest.raises(ValueError, match="received_at"):
+        NeighbourInfo.from_beacon(b, received_at=float("nan"))
+    now = 2.2  # some entries are past the TTL
+    snap = table.snapshot(now)
+    predicted = table.predicted(now)
+    assert snap.ids == list(predicted)
+    assert snap.pos.tolist() == [p.tolist() for p, _ in predicted.values()]
+    assert snap.vel.tolist() == [v.tolist() for _, v in predicted.values()]
+    assert snap.radius == [table.get(j).radius for j in snap.ids]
+    assert snap.a_max == [table.get(j).a_max for j in snap.ids]
+    assert table.snapshot(100.0).ids == []

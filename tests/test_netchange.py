@@ -53,7 +53,8 @@ def test_lens_area_is_the_standard_formula(comm_range, r, frac):
         x = 1e-9
     scale = max(comm_range, r) ** 2
     assert lens_area(comm_range, r, x) == pytest.approx(
-        standard_lens(comm_range, r, x), abs=1e-6 * scale  # acos near ±1 at tangency
+        standard_lens(comm_range, r, x),
+        abs=1e-6 * scale,  # acos near ±1 at tangency
     )
 
 
@@ -260,3 +261,15 @@ def test_estimator_validates_once_and_tolerates_a_too_small_n():
 def test_bad_input_raises(call, field):
     with pytest.raises(ValueError, match=field):
         call()
+
+
+def test_count_leavers_equals_expected_leaving() -> None:
+    from agents.netchange import count_leavers, expected_leaving
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        m = int(rng.integers(0, 12))
+        own = rng.uniform(-5, 5, 2)
+        pos = rng.uniform(-10, 10, (m, 2))
+        vel = rng.uniform(-2, 2, (m, 2))
+        assert count_leavers(own, pos, vel, 8.0, 0.5) == expected_leaving(own, pos, vel, 8.0, 0.5)

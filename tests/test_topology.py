@@ -404,3 +404,20 @@ def test_heterogeneous_range_blocks_edge():
 def test_bad_input_raises_value_error(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 25))
+def test_local_tree_rows_equal_lmst_neighbors(seed: int, n: int) -> None:
+    """The agent's unchecked entry point gives the public function's LN_i and radius."""
+    from agents.topology import local_tree_rows, transmission_radius
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0.0, 20.0, (n, 2))
+    ranges = rng.uniform(4.0, 12.0, n)
+    centre = int(rng.integers(n))
+    positions = {k: xy[k] for k in range(n)}
+    expected = lmst_neighbors(centre, positions, {k: float(ranges[k]) for k in range(n)})
+    rows, radius = local_tree_rows(xy, ranges, centre)
+    assert set(rows) == expected
+    assert radius == transmission_radius(centre, positions, expected)
