@@ -22,6 +22,7 @@ This module imports neither zenoh nor asyncio.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import numbers
@@ -281,6 +282,72 @@ class Beacon(Message):
         _set(self, "a_max", self.a_max, _positive(self.a_max, "a_max"))
         _set(self, "lmst", self.lmst, _neighbour_ids(self.lmst, "lmst", own))
 
+    @classmethod
+    def from_wire(cls, wire: Mapping[str, Any]) -> Beacon:
+        return _beacon_from_wire(wire)
+
+
+def _finite_pair(v: object) -> bool:
+    return (
+        type(v) is tuple
+        and len(v) == 2
+        and type(v[0]) is float
+        and type(v[1]) is float
+        and math.isfinite(v[0])
+        and math.isfinite(v[1])
+    )
+
+
+def _plain_ids(ids: object, own: int) -> bool:
+    """Wire neighbour ids already as the codec normalises them: sorted, unique, not own."""
+    return (
+        type(ids) is tuple
+        and len(ids) <= MAX_LMST
+        and all(type(j) is int and 0 <= j <= MAX_INT for j in ids)
+        and all(a < b for a, b in itertools.pairwise(ids))
+        and own not in ids
+    )
+
+
+def _positive_float(v: object) -> bool:
+    return type(v) is float and math.isfinite(v) and v > 0.0
+
+
+def _beacon_from_wire(wire: Mapping[str, Any]) -> Beacon:
+    """Decode one beacon of a batch: a tight check of the common, well-formed case.
+
+    Every robot decodes a few beacons per tick; the generic field-by-field path was
+    most of that. Anything unusual (ints for floats, unsorted lmst, a missing field)
+    takes the generic path, which gives the precise error.
+    """
+    i, seq, t, lmst = wire.get("id"), wire.get("seq"), wire.get("t"), wire.get("lmst")
+    pos, vel = wire.get("pos"), wire.get("vel")
+    rng, radius, v_max, a_max = (wire.get(n) for n in ("range", "radius", "v_max", "a_max"))
+    if (
+        type(i) is int
+        and 0 <= i <= MAX_INT
+        and type(seq) is int
+        and 0 <= seq <= MAX_INT
+        and type(t) is float
+        and math.isfinite(t)
+        and t >= 0.0
+        and _finite_pair(pos)
+        and _finite_pair(vel)
+        and _positive_float(rng)
+        and _positive_float(radius)
+        and _positive_float(v_max)
+        and _positive_float(a_max)
+        and _plain_ids(lmst, i)
+    ):
+        beacon = object.__new__(Beacon)
+        for name, value in (
+            ("id", i), ("seq", seq), ("t", t), ("pos", pos), ("vel", vel), ("range", rng),
+            ("radius", radius), ("v_max", v_max), ("a_max", a_max), ("lmst", lmst),
+        ):  # fmt: skip
+            object.__setattr__(beacon, name, value)
+        return beacon
+    return Beacon(*[_get(wire, name) for name in Beacon._fields])
+
 
 @dataclass(frozen=True, slots=True)
 class RxBatch(Message):
@@ -320,7 +387,7 @@ class RxBatch(Message):
     def from_wire(cls, wire: Mapping[str, Any]) -> RxBatch:
         robot_id, k, t, raw = (_get(wire, name) for name in cls._fields)
         raw = _sequence(raw, "beacons", MAX_BEACONS)
-        beacons = tuple(Beacon.from_wire(_nested_map(item, "beacons")) for item in raw)
+        beacons = tuple(_beacon_from_wire(_nested_map(item, "beacons")) for item in raw)
         return cls(robot_id, k, t, beacons)
 
 
@@ -609,6 +676,47 @@ class Command(Message):
             raise MessageError("out_of_range:gain", f"{gain} > {GAIN_MAX}")
         _set(self, "gain", self.gain, gain)
         _set(self, "net_change", self.net_change, _float(self.net_change, "net_change"))
+
+    @classmethod
+    def from_wire(cls, wire: Mapping[str, Any]) -> Command:
+        """The world decodes every robot's command every tick: the well-formed case
+        is checked in one expression, anything else takes the field-by-field path."""
+        i, k, u, seq, lmst = (wire.get(n) for n in ("id", "k", "u", "beacon_seq", "lmst"))
+        radius, solve_ms, slack = (
+            wire.get("tx_radius"),
+            wire.get("solve_ms"),
+            wire.get("slack_active"),
+        )
+        status, gain, net = wire.get("status"), wire.get("gain"), wire.get("net_change")
+        if (
+            type(i) is int
+            and 0 <= i <= MAX_INT
+            and type(k) is int
+            and 0 <= k <= MAX_INT
+            and _finite_pair(u)
+            and type(seq) is int
+            and -1 <= seq <= MAX_INT
+            and _plain_ids(lmst, i)
+            and type(radius) is float
+            and math.isfinite(radius)
+            and radius >= 0.0
+            and type(solve_ms) is float
+            and math.isfinite(solve_ms)
+            and solve_ms >= 0.0
+            and type(slack) is bool
+            and type(status) is str
+            and len(status) <= MAX_STATUS_CHARS
+            and type(gain) is float
+            and 0.0 <= gain <= GAIN_MAX
+            and type(net) is float
+            and math.isfinite(net)
+        ):
+            cmd = object.__new__(cls)
+            values = (i, k, u, seq, lmst, radius, solve_ms, slack, status, gain, net)
+            for name, value in zip(cls._fields, values, strict=True):
+                object.__setattr__(cmd, name, value)
+            return cmd
+        return cls(*[_get(wire, name) for name in cls._fields])
 
 
 @dataclass(frozen=True, slots=True)
