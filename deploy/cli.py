@@ -153,23 +153,31 @@ def _install_sigterm() -> None:
 
 # --- roles ---------------------------------------------------------------------------
 def cmd_run(args: argparse.Namespace) -> int:
+    from deploy.launcher import Zygote
     from deploy.rundir import run_swarm
 
+    # The zygote's imports (~0.6 s) run while this process resolves the configuration.
+    zygote = Zygote.start() if args.backend != "inproc" else None
     try:
-        cfg = config_from_args(args)
-    except ConfigError as exc:
-        print(f"swarm run: invalid configuration: {exc}", file=sys.stderr)
-        return 2
-    out = Path(args.out) if args.out else Path("runs") / cfg.run_id
-    connect = args.connect.split(",") if args.connect else None
-    return run_swarm(
-        cfg,
-        out,
-        connect=connect,
-        figures=not args.no_figures,
-        quiet=args.quiet,
-        progress=ProgressBar(not args.quiet),
-    )
+        try:
+            cfg = config_from_args(args)
+        except ConfigError as exc:
+            print(f"swarm run: invalid configuration: {exc}", file=sys.stderr)
+            return 2
+        out = Path(args.out) if args.out else Path("runs") / cfg.run_id
+        connect = args.connect.split(",") if args.connect else None
+        return run_swarm(
+            cfg,
+            out,
+            connect=connect,
+            figures=not args.no_figures,
+            quiet=args.quiet,
+            progress=ProgressBar(not args.quiet),
+            zygote=zygote,
+        )
+    finally:
+        if zygote is not None:
+            zygote.stop()  # a no-op once the run has ended it
 
 
 def cmd_world(args: argparse.Namespace) -> int:

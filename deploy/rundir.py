@@ -18,9 +18,12 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from deploy.config import SwarmConfig
+
+if TYPE_CHECKING:
+    from deploy.launcher import Zygote
 
 log = logging.getLogger("swarm.run")
 
@@ -92,8 +95,12 @@ def run_swarm(
     figures: bool = True,
     quiet: bool = False,
     progress: Callable[[int, int, float], None] | None = None,
+    zygote: Zygote | None = None,
 ) -> int:
-    """`swarm run`: returns the exit status (0 ok, 1 the run failed)."""
+    """`swarm run`: returns the exit status (0 ok, 1 the run failed).
+
+    ``zygote``: one already started (deploy.launcher.Zygote), for the zenoh backend.
+    """
     from deploy.launcher import Interrupted, RunFailed, launch
 
     out.mkdir(parents=True, exist_ok=True)
@@ -113,9 +120,11 @@ def run_swarm(
 
             compiled_controller(cfg)
         if cfg.backend == "inproc":
+            if zygote is not None:
+                zygote.stop()  # not needed after all (the scenario chose inproc)
             metrics = _run_inproc(cfg, out, progress)
         else:
-            metrics = asyncio.run(launch(cfg, out, connect, on_progress=progress))
+            metrics = asyncio.run(launch(cfg, out, connect, on_progress=progress, zygote=zygote))
     except Interrupted as exc:
         print(f"swarm run: {exc}; all processes stopped", file=sys.stderr)
         return 130
