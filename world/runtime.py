@@ -67,6 +67,7 @@ class WorldRuntime:
         #: where the world's wall time goes under the sim clock (s, summed over ticks)
         self.phase_s = {"observe_publish": 0.0, "wait_agents": 0.0, "advance": 0.0}
         self.wall_s = 0.0
+        self._over = False  # the last tick is done: agents leaving now is expected
 
     # --- inbound (run on the event loop by the transport bridge) --------------------
     def _on_tx(self, key: str, payload: bytes) -> None:
@@ -103,7 +104,7 @@ class WorldRuntime:
 
     def _on_alive(self, key: str, alive: bool) -> None:
         parts = key.split("/")
-        if len(parts) < 2 or parts[-2] != "agent":
+        if len(parts) < 2 or parts[-2] != "agent" or self._over:
             return
         rid = keys.id_from_key(key)
         if alive:
@@ -150,9 +151,10 @@ class WorldRuntime:
     ) -> dict:
         """Wait for the agents, run every tick, hand the metrics to `on_finished`.
 
-        `on_finished` writes the outputs while the session is still open; then the
-        launcher is told (`ctl/done`, with the failure reason if anything raised) and
-        the agents are told to shut down.
+        After the last tick the agents are told to shut down (so that they exit while
+        the world summarises); `on_finished` writes the outputs while the session is
+        still open; then the launcher is told (`ctl/done`, with the failure reason if
+        anything raised). On failure, shutdown and done go out together.
         """
         tr = await Transport.open(connect)
         self._tr = tr
@@ -176,6 +178,7 @@ class WorldRuntime:
             else:
                 await self._run_realtime(progress_every)
             self.wall_s = time.perf_counter() - t0
+            self._shutdown_agents("done")
             self.core.finish()
             metrics = self.core.summary(self.wall_s, bad_messages=self.bad.total)
             metrics["bad_message_reasons"] = self.bad.as_dict()
@@ -195,9 +198,15 @@ class WorldRuntime:
                 tr.publish(
                     keys.ctl(self.run_id, "done"), encode(Done(ok=ok, reason=reason, out_dir=""))
                 )
-                tr.publish(keys.ctl(self.run_id, "shutdown"), encode(Shutdown(reason=reason)))
+                self._shutdown_agents(reason)
             finally:
                 await tr.close()
+
+    def _shutdown_agents(self, reason: str) -> None:
+        if not self._over:
+            self._over = True
+            assert self._tr is not None
+            self._tr.publish(keys.ctl(self.run_id, "shutdown"), encode(Shutdown(reason=reason)))
 
     def _progress(self, every: int) -> None:
         core = self.core
