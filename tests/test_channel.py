@@ -299,3 +299,152 @@ def test_transmit_validates_arguments() -> None:
     with pytest.raises(ValueError, match="n_robots"):
         Channel(ChannelConfig(), 0, np.random.default_rng())
     assert ch.totals()["sent"] == 0  # rejected calls change nothing
+
+
+# --- transmit_many: the world's one-pass form, against the previous per-beacon channel ------
+
+
+class _ReferenceChannel:
+    """The channel as it was before transmit_many: one beacon per call, written out plainly.
+
+    Kept as the oracle that the one-pass form must match bit for bit (deliveries, counters,
+    Gilbert–Elliott states and the random stream).
+    """
+
+    def __init__(self, config: ChannelConfig, n: int, rng: np.random.Generator) -> None:
+        self.config, self.n, self.rng = config, n, rng
+        self.sent = np.zeros(n, dtype=np.int64)
+        self.in_range = np.zeros((n, n), dtype=np.int64)
+        self.lost = np.zeros((n, n), dtype=np.int64)
+        self.delivered = np.zeros((n, n), dtype=np.int64)
+        self.ge_bad = np.zeros((n, n), dtype=bool)
+        self.totals = {"sent": 0, "in_range": 0, "lost": 0, "lost_blocked": 0, "delivered": 0}
+
+    def transmit(self, sender, t_send, positions, r_tx, tree, blocked=None, link_ok=None):  # type: ignore[no-untyped-def]
+        self.sent[sender] += 1
+        self.totals["sent"] += 1
+        origin = positions[sender]
+        near = tree.query_ball_point(origin, r_tx * (1.0 + 1e-9) + 1e-12, return_sorted=True)
+        cand = np.asarray(near, dtype=np.intp)
+        diff = positions[cand] - origin
+        dist = np.hypot(diff[:, 0], diff[:, 1])
+        keep = (dist <= r_tx) & (cand != sender)
+        cand, dist = cand[keep], dist[keep]
+        k = cand.size
+        if k == 0:
+            return []
+        if blocked is None:
+            open_link = np.ones(k, dtype=bool)
+        elif blocked[sender]:
+            open_link = np.zeros(k, dtype=bool)
+        else:
+            open_link = ~blocked[cand]
+        if link_ok is not None:
+            open_link &= np.asarray(link_ok(sender, cand), dtype=bool)
+        loss = self.config.loss
+        if isinstance(loss, NoLoss):
+            lost = np.zeros(k, dtype=bool)
+        else:
+            u = self.rng.random(k)
+            if isinstance(loss, Bernoulli):
+                lost = u < loss.p
+            elif isinstance(loss, DistanceLoss):
+                lost = u < loss.probability(dist, r_tx)
+            else:
+                bad = self.ge_bad[sender, cand]
+                lost = u < np.where(bad, loss.loss_bad, loss.loss_good)
+                flip = (self.rng.random(k) < np.where(bad, loss.p_bg, loss.p_gb)) & open_link
+                self.ge_bad[sender, cand] = bad ^ flip
+        delivered = open_link & ~lost
+        receivers = cand[delivered]
+        self.totals["in_range"] += k
+        self.totals["delivered"] += receivers.size
+        self.totals["lost"] += k - receivers.size
+        self.totals["lost_blocked"] += k - int(np.count_nonzero(open_link))
+        self.in_range[sender, cand] += 1
+        self.delivered[sender, receivers] += 1
+        self.lost[sender, cand[~delivered]] += 1
+        delay = self.config.delay
+        t_fixed = t_send + delay.fixed_s
+        if delay.jitter_s > 0.0:
+            times = t_fixed + self.rng.random(k)[delivered] * delay.jitter_s
+            return list(zip(receivers.tolist(), times.tolist(), strict=True))
+        return [(j, t_fixed) for j in receivers.tolist()]
+
+
+_MODELS = [
+    {"loss": "none"},
+    {"loss": "none", "delay_s": 0.05, "jitter_s": 0.2},
+    {"loss": "bernoulli", "p": 0.3},
+    {"loss": "bernoulli", "p": 0.3, "jitter_s": 0.1},
+    {"loss": "distance", "p0": 0.05, "p1": 0.9, "exponent": 1.7},
+    {"loss": "distance", "p0": 0.0, "p1": 0.6, "jitter_s": 0.05},
+    {"loss": "gilbert_elliott", "p_gb": 0.2, "p_bg": 0.3, "loss_good": 0.1, "loss_bad": 0.9},
+    {"loss": "gilbert_elliott", "p_gb": 0.1, "p_bg": 0.4, "jitter_s": 0.3, "delay_s": 0.1},
+]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    model=st.sampled_from(_MODELS),
+    n=st.integers(1, 40),
+    with_blocked=st.booleans(),
+    with_partition=st.booleans(),
+)
+def test_transmit_many_matches_per_beacon_reference(
+    seed: int, model: dict[str, object], n: int, with_blocked: bool, with_partition: bool
+) -> None:
+    rng = np.random.default_rng(seed)
+    config = ChannelConfig.from_dict(model)
+    fast = Channel(config, n, np.random.default_rng(seed + 1))
+    ref = _ReferenceChannel(config, n, np.random.default_rng(seed + 1))
+    tx_range = rng.choice([1.5, 3.0, 5.0], size=n)
+    groups = rng.integers(0, 3, size=n)
+
+    def link_ok(sender: int, receivers: np.ndarray) -> np.ndarray:
+        return groups[receivers] == groups[sender]
+
+    for tick in range(6):  # several ticks, so Gilbert–Elliott states carry over
+        pos = rng.uniform(0.0, 8.0, size=(n, 2))
+        if tick % 3 == 2 and n > 1:
+            pos[1] = pos[0]  # coincident robots
+        tree = cKDTree(pos)
+        blocked = rng.random(n) < 0.2 if with_blocked else None
+        filt = link_ok if with_partition else None
+        senders = sorted(rng.choice(n, size=int(rng.integers(0, n + 1)), replace=False).tolist())
+        t = 0.1 * tick
+        expect = [
+            (i, j, tj)
+            for i in senders
+            for j, tj in ref.transmit(i, t, pos, float(tx_range[i]), tree, blocked, filt)
+        ]
+        src, receivers, times = fast.transmit_many(
+            senders, t, pos, tx_range[senders], tree, blocked, filt
+        )
+        got = list(zip(src.tolist(), receivers.tolist(), times.tolist(), strict=True))
+        assert got == expect
+    assert fast.totals() == ref.totals
+    assert np.array_equal(fast.sent, ref.sent)
+    for name in ("in_range", "lost", "delivered"):
+        assert np.array_equal(getattr(fast, name), getattr(ref, name))
+    assert fast._rng.random() == ref.rng.random()  # the same stream, to the last draw
+
+
+def test_transmit_many_validates_arguments() -> None:
+    pos = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    tree = cKDTree(pos)
+    ch = _channel(n=3)
+    with pytest.raises(ValueError, match="distinct"):
+        ch.transmit_many([0, 0], 0.0, pos, [1.0, 1.0], tree)
+    with pytest.raises(ValueError, match="tx_range"):
+        ch.transmit_many([0, 1], 0.0, pos, [1.0], tree)
+    with pytest.raises(ValueError, match="tx_range"):
+        ch.transmit_many([0, 1], 0.0, pos, [1.0, 0.0], tree)
+    with pytest.raises(ValueError, match="sender"):
+        ch.transmit_many([0, 3], 0.0, pos, [1.0, 1.0], tree)
+    with pytest.raises(ValueError, match="sender"):
+        ch.transmit_many(np.array([0.0, 1.0]), 0.0, pos, [1.0, 1.0], tree)
+    src, receivers, times = ch.transmit_many([], 0.0, pos, [], tree)
+    assert src.size == receivers.size == times.size == 0
+    assert ch.totals()["sent"] == 0

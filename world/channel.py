@@ -8,8 +8,9 @@ delay model (s). Every random draw comes from the `numpy.random.Generator` hande
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -138,8 +139,10 @@ class DistanceLoss:
     def params(self) -> dict[str, float]:
         return {"p0": self.p0, "p1": self.p1, "exponent": self.exponent}
 
-    def probability(self, dist: NDArray[np.float64], tx_range: float) -> NDArray[np.float64]:
-        """p(d) for distances dist (m) from a sender of range tx_range (m) > 0."""
+    def probability(
+        self, dist: NDArray[np.float64], tx_range: float | NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """p(d) for distances dist (m) from senders of range tx_range (m) > 0 (scalar or per d)."""
         frac = np.asarray(dist, dtype=np.float64) / tx_range
         return np.clip(self.p0 + (self.p1 - self.p0) * frac**self.exponent, 0.0, 1.0)
 
@@ -346,10 +349,45 @@ class Channel:
         uniforms (same count, only when jitter_s > 0).
         """
         sender_i = self._check_sender(sender)
-        t_send = _real("send_time", send_time)
+        _real("send_time", send_time)
         r_tx = _real("tx_range", tx_range)
         if r_tx <= 0.0:
             raise ValueError(f"tx_range: must be > 0, got {r_tx}")
+        _, receivers, times = self.transmit_many(
+            [sender_i], send_time, positions, [r_tx], tree, blocked, link_ok
+        )
+        return list(zip(receivers.tolist(), times.tolist(), strict=True))
+
+    def transmit_many(
+        self,
+        senders: Sequence[int] | NDArray[np.integer],
+        send_time: float,
+        positions: NDArray[np.float64],
+        tx_range: Sequence[float] | NDArray[np.float64],
+        tree: cKDTree,
+        blocked: NDArray[np.bool_] | None = None,
+        link_ok: LinkFilter | None = None,
+    ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+        """One beacon from each of `senders` (S distinct ids) at `send_time` (s), in one pass.
+
+        Exactly as if :meth:`transmit` were called for each sender in the given order, with
+        tx_range[s] (m) the range of senders[s]: the same counters, Gilbert–Elliott states
+        and random draws (all the uniforms those calls would draw, drawn at once and laid out
+        call after call). The world sends a tick's beacons this way: one call per beacon
+        cost more in argument checks and small numpy operations than the channel's work.
+        Returns (sender, receiver, delivery time (s)), arrays (D,) in the order the calls
+        would have returned them: senders in the given order, each one's receivers by id.
+        """
+        items = senders.tolist() if isinstance(senders, np.ndarray) else list(senders)
+        send = np.array([self._check_sender(s) for s in items], dtype=np.intp)
+        if send.size > 1 and np.unique(send).size != send.size:
+            raise ValueError("senders: ids must be distinct (one beacon per sender)")
+        t_send = _real("send_time", send_time)
+        r_tx = np.asarray(tx_range, dtype=np.float64).reshape(-1)
+        if r_tx.shape != send.shape:
+            raise ValueError(f"tx_range: expected {send.size} ranges, got {r_tx.size}")
+        if not (np.isfinite(r_tx).all() and (r_tx > 0.0).all()):
+            raise ValueError(f"tx_range: every range must be finite and > 0, got {r_tx}")
         if positions.shape != (self._n, 2):
             raise ValueError(f"positions: expected shape ({self._n}, 2), got {positions.shape}")
         if tree.n != self._n:
@@ -358,38 +396,68 @@ class Channel:
             blocked = np.asarray(blocked, dtype=np.bool_)
             if blocked.shape != (self._n,):
                 raise ValueError(f"blocked: expected shape ({self._n},), got {blocked.shape}")
-        origin = positions[sender_i]
-        if not (math.isfinite(float(origin[0])) and math.isfinite(float(origin[1]))):
-            raise ValueError(f"positions: sender {sender_i} has a non-finite position")
+        origins = positions[send]
+        finite = np.isfinite(origins).all(axis=1)
+        if not finite.all():
+            bad = int(send[np.argmin(finite)])
+            raise ValueError(f"positions: sender {bad} has a non-finite position")
 
-        self._sent[sender_i] += 1
-        self._totals["sent"] += 1
+        self._sent[send] += 1
+        self._totals["sent"] += int(send.size)
+        nobody = (np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0, np.float64))
+        if send.size == 0:
+            return nobody
 
-        # The tree answers with a tiny margin; the exact test below is the definition.
-        near = tree.query_ball_point(origin, r_tx * (1.0 + 1e-9) + 1e-12, return_sorted=True)
-        cand = np.asarray(near, dtype=np.intp)
-        diff = positions[cand] - origin
+        # Candidates of every sender, by receiver id. The tree answers with a tiny margin;
+        # the exact test below is the definition.
+        near = tree.query_ball_point(origins, r_tx * (1.0 + 1e-9) + 1e-12, return_sorted=True)
+        sizes = np.fromiter((len(c) for c in near), dtype=np.intp, count=send.size)
+        cand = np.fromiter(
+            itertools.chain.from_iterable(near), dtype=np.intp, count=int(sizes.sum())
+        )
+        call = np.repeat(np.arange(send.size), sizes)  # which call each candidate belongs to
+        src = send[call]
+        diff = positions[cand] - positions[src]
         dist = np.hypot(diff[:, 0], diff[:, 1])
-        keep = (dist <= r_tx) & (cand != sender_i)
-        cand = cand[keep]
-        dist = dist[keep]
+        keep = (dist <= r_tx[call]) & (cand != src)
+        cand, dist, call, src = cand[keep], dist[keep], call[keep], src[keep]
         k = cand.size
         if k == 0:
-            return []
+            return nobody
+        per_call = np.bincount(call, minlength=send.size)  # in-range receivers of each call
+        first = np.concatenate(([0], np.cumsum(per_call)[:-1]))[call]  # its call's first row
+        count = per_call[call]
 
         if blocked is None:
             open_link = np.ones(k, dtype=np.bool_)
-        elif blocked[sender_i]:
-            open_link = np.zeros(k, dtype=np.bool_)
         else:
-            open_link = ~blocked[cand]
+            open_link = ~blocked[cand] & ~blocked[src]
         if link_ok is not None:
-            mask = np.asarray(link_ok(sender_i, cand), dtype=np.bool_)
-            if mask.shape != (k,):
-                raise ValueError(f"link_ok: returned shape {mask.shape}, expected ({k},)")
-            open_link &= mask
+            lo = 0
+            for s, c in zip(send.tolist(), per_call.tolist(), strict=True):
+                if c == 0:
+                    continue  # a call without receivers returns before the filter
+                mask = np.asarray(link_ok(s, cand[lo : lo + c]), dtype=np.bool_)
+                if mask.shape != (c,):
+                    raise ValueError(f"link_ok: returned shape {mask.shape}, expected ({c},)")
+                open_link[lo : lo + c] &= mask
+                lo += c
 
-        delivered = open_link & ~self._draw_loss(sender_i, cand, dist, r_tx, open_link)
+        # Call j draws its uniforms in blocks of per_call[j]: loss, G–E transitions, jitter
+        # (each only when the model uses it). With `blocks` of them per call, call j's draws
+        # start at blocks * (its first row), and row r's draw in block b is at that start
+        # + b * count + (r − first).
+        loss = self._config.loss
+        delay = self._config.delay
+        blocks = (
+            int(not isinstance(loss, NoLoss))
+            + int(isinstance(loss, GilbertElliott))
+            + int(delay.jitter_s > 0.0)
+        )
+        u = self._rng.random(blocks * k) if blocks else np.zeros(0)
+        slot = np.arange(k) + (blocks - 1) * first
+        lost = self._draw_loss(src, cand, dist, r_tx[call], open_link, u, slot, count)
+        delivered = open_link & ~lost
         receivers = cand[delivered]
         n_delivered = receivers.size
         self._totals["in_range"] += k
@@ -397,16 +465,18 @@ class Channel:
         self._totals["lost"] += k - n_delivered
         self._totals["lost_blocked"] += k - int(np.count_nonzero(open_link))
         if self._link is not None:
-            self._link["in_range"][sender_i, cand] += 1
-            self._link["delivered"][sender_i, receivers] += 1
-            self._link["lost"][sender_i, cand[~delivered]] += 1
+            # (sender, receiver) pairs are distinct, so fancy-index += counts each once.
+            self._link["in_range"][src, cand] += 1
+            self._link["delivered"][src[delivered], receivers] += 1
+            self._link["lost"][src[~delivered], cand[~delivered]] += 1
 
-        delay = self._config.delay
         t_fixed = t_send + delay.fixed_s
         if delay.jitter_s > 0.0:
-            times = t_fixed + self._rng.random(k)[delivered] * delay.jitter_s
-            return list(zip(receivers.tolist(), times.tolist(), strict=True))
-        return [(j, t_fixed) for j in receivers.tolist()]
+            jitter = u[slot + (blocks - 1) * count]
+            times = t_fixed + jitter[delivered] * delay.jitter_s
+        else:
+            times = np.full(n_delivered, t_fixed)
+        return src[delivered], receivers, times
 
     def _check_sender(self, sender: int) -> int:
         if isinstance(sender, bool) or not isinstance(sender, int | np.integer):
@@ -417,26 +487,33 @@ class Channel:
 
     def _draw_loss(
         self,
-        sender: int,
+        sender: NDArray[np.intp],
         cand: NDArray[np.intp],
         dist: NDArray[np.float64],
-        tx_range: float,
+        tx_range: NDArray[np.float64],
         open_link: NDArray[np.bool_],
+        u: NDArray[np.float64],
+        slot: NDArray[np.intp],
+        count: NDArray[np.intp],
     ) -> NDArray[np.bool_]:
-        """(K,) True where the loss model drops the beacon; advances G–E states on open links."""
+        """(K,) True where the loss model drops the beacon; advances G–E states on open links.
+
+        Row r is the link sender[r] → cand[r]; its loss uniform is u[slot[r]] and its G–E
+        transition uniform u[slot[r] + count[r]] (see :meth:`transmit_many`).
+        """
         loss = self._config.loss
         k = cand.size
         if isinstance(loss, NoLoss):
             return np.zeros(k, dtype=np.bool_)
-        u = self._rng.random(k)
+        draw = u[slot]
         if isinstance(loss, Bernoulli):
-            return u < loss.p
+            return draw < loss.p
         if isinstance(loss, DistanceLoss):
-            return u < loss.probability(dist, tx_range)
+            return draw < loss.probability(dist, tx_range)
         if self._ge_bad is None:
             self._ge_bad = np.zeros((self._n, self._n), dtype=np.bool_)
         bad = self._ge_bad[sender, cand]
-        lost = u < np.where(bad, loss.loss_bad, loss.loss_good)
-        flip = (self._rng.random(k) < np.where(bad, loss.p_bg, loss.p_gb)) & open_link
+        lost = draw < np.where(bad, loss.loss_bad, loss.loss_good)
+        flip = (u[slot + count] < np.where(bad, loss.p_bg, loss.p_gb)) & open_link
         self._ge_bad[sender, cand] = bad ^ flip
         return lost
