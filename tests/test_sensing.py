@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial import cKDTree
 
-from world.sensing import SensedSet, sense
+from world.sensing import SensedBatch, SensedSet, Sensors, sense
 
 
 def _reference(pos, vel, radii, srange, opos, ovel, orad, alive, oids):  # type: ignore[no-untyped-def]
@@ -108,3 +111,61 @@ def test_bad_inputs() -> None:
         sense(np.array([[np.nan, 0.0]]), np.zeros((1, 2)), [1.0], [1.0], z, z, np.ones(2))
     with pytest.raises(ValueError, match="alive"):
         sense(z, z, np.ones(2), np.ones(2), z, z, np.ones(2), alive=np.ones(3, dtype=bool))
+
+
+def _split_views(batch: SensedBatch) -> list[SensedSet]:
+    """The batch cut into per-robot sets the way the world reads it (slices, kind_names)."""
+    kinds = batch.kind_names()
+    bounds = batch.start.tolist()
+    return [
+        SensedSet(
+            ids=batch.ids[lo:hi],
+            kinds=np.array(kinds[lo:hi], dtype="<U8").reshape(-1),
+            pos=batch.pos[lo:hi],
+            vel=batch.vel[lo:hi],
+            radius=batch.radius[lo:hi],
+        )
+        for lo, hi in itertools.pairwise(bounds)
+    ]
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    n=st.integers(1, 25),
+    m=st.integers(0, 4),
+    seed=st.integers(0, 2**32 - 1),
+    share_tree=st.booleans(),
+    with_dead=st.booleans(),
+)
+def test_sensors_batch_matches_brute_force(
+    n: int, m: int, seed: int, share_tree: bool, with_dead: bool
+) -> None:
+    rng = np.random.default_rng(seed)
+    radii = rng.uniform(0.05, 0.3, size=n)
+    srange = rng.integers(1, 4, size=n).astype(float)
+    orad = rng.uniform(0.1, 1.0, size=m)
+    oids = rng.permutation(50)[:m]
+    sensors = Sensors(radii, srange, orad, obstacle_ids=oids)
+    for _ in range(3):  # one Sensors object serves tick after tick
+        pos = rng.integers(0, 5, size=(n, 2)).astype(float)  # many exact boundary cases
+        vel = rng.normal(size=(n, 2))
+        opos = rng.uniform(0, 5, size=(m, 2))
+        ovel = rng.normal(size=(m, 2))
+        alive = rng.random(n) > 0.3 if with_dead else None
+        live = np.ones(n, dtype=bool) if alive is None else alive
+        tree = cKDTree(pos) if share_tree else None
+        batch = sensors.sense_all(pos, vel, opos, ovel, alive, tree=tree)
+        ref = _reference(pos, vel, radii, srange, opos, ovel, orad, live, oids)
+        _assert_matches(batch.split(), ref)
+        _assert_matches(_split_views(batch), ref)
+
+
+def test_sensors_bad_inputs() -> None:
+    sensors = Sensors(np.full(3, 0.1), np.full(3, 2.0), np.zeros(0))
+    pos = np.zeros((3, 2))
+    with pytest.raises(ValueError, match="positions"):
+        sensors.sense_all(np.zeros((2, 2)), pos, np.zeros((0, 2)), np.zeros((0, 2)))
+    with pytest.raises(ValueError, match="tree"):
+        sensors.sense_all(pos, pos, np.zeros((0, 2)), np.zeros((0, 2)), tree=cKDTree(pos[:2]))
+    with pytest.raises(ValueError, match="sense_range"):
+        Sensors(np.full(3, 0.1), np.zeros(3), np.zeros(0))

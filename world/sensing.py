@@ -6,13 +6,14 @@ own centre (||r_j − r_i|| <= l^s_i, navigation frame, m). Spatial queries use 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-__all__ = ["KIND_OBSTACLE", "KIND_ROBOT", "SensedSet", "sense"]
+__all__ = ["KIND_OBSTACLE", "KIND_ROBOT", "SensedBatch", "SensedSet", "Sensors", "sense"]
 
 KIND_ROBOT = "robot"
 KIND_OBSTACLE = "obstacle"
@@ -44,7 +45,7 @@ def _vectors(name: str, value: ArrayLike, n: int | None) -> NDArray[np.float64]:
     if arr.ndim != 2 or arr.shape[1] != 2 or (n is not None and arr.shape[0] != n):
         want = "(N, 2)" if n is None else f"({n}, 2)"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name}: contains non-finite values")
     return arr
 
@@ -55,7 +56,7 @@ def _scalars(name: str, value: ArrayLike, n: int, positive: bool) -> NDArray[np.
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or (positive and np.any(arr == 0.0)):
+    if not np.isfinite(arr).all() or (arr < 0.0).any() or (positive and (arr == 0.0).any()):
         raise ValueError(f"{name}: must be finite and {'> 0' if positive else '>= 0'}")
     return arr
 
@@ -97,22 +98,145 @@ def sense(
     m = opos.shape[0]
     ovel = _vectors("obstacles_vel", obstacles_vel, m)
     orad = _scalars("obstacles_radius", obstacles_radius, m, positive=False)
+    live = _alive(alive, n)
+    oids = _obstacle_ids(obstacle_ids, m)
+    if n == 0:
+        return []
+    return _sense(pos, vel, rad, rng_s, opos, ovel, orad, live, oids, None).split()
+
+
+@dataclass(frozen=True)
+class SensedBatch:
+    """What every robot senses, in flat arrays: robot i's objects are rows start[i]:start[i+1].
+
+    Each robot's rows are sorted as in its :class:`SensedSet` (by kind, then id). start (N+1,)
+    int; ids (K,) int64; is_robot (K,) bool (False: obstacle); pos (K, 2) m; vel (K, 2) m/s;
+    radius (K,) m.
+    """
+
+    start: NDArray[np.intp]
+    ids: NDArray[np.int64]
+    is_robot: NDArray[np.bool_]
+    pos: NDArray[np.float64]
+    vel: NDArray[np.float64]
+    radius: NDArray[np.float64]
+
+    def kind_names(self) -> list[str]:
+        """(K,) KIND_ROBOT / KIND_OBSTACLE per row, as Python strings."""
+        if self.is_robot.all():
+            return [KIND_ROBOT] * self.is_robot.size  # no obstacles in sight (the usual case)
+        return [KIND_ROBOT if r else KIND_OBSTACLE for r in self.is_robot.tolist()]
+
+    def split(self) -> list[SensedSet]:
+        """One SensedSet (own copies of the arrays) per robot."""
+        kinds = np.where(self.is_robot, KIND_ROBOT, KIND_OBSTACLE).astype(_KIND_DTYPE)
+        bounds = self.start.tolist()
+        out: list[SensedSet] = []
+        for lo, hi in itertools.pairwise(bounds):
+            out.append(
+                SensedSet(
+                    ids=self.ids[lo:hi].copy(),
+                    kinds=kinds[lo:hi].copy(),
+                    pos=self.pos[lo:hi].copy(),
+                    vel=self.vel[lo:hi].copy(),
+                    radius=self.radius[lo:hi].copy(),
+                )
+            )
+        return out
+
+
+class Sensors:
+    """The on-board sensors of N robots, and the M obstacles they can see.
+
+    For a caller that senses every tick (the world): the per-robot radii s_i and ranges
+    l^s_i (N,) m, obstacle radii (M,) m and obstacle ids (M,) are checked once here, and
+    :meth:`sense_all` checks only what moves. Same results as :func:`sense`.
+    """
+
+    def __init__(
+        self,
+        radii: ArrayLike,
+        sense_range: ArrayLike,
+        obstacles_radius: ArrayLike,
+        obstacle_ids: ArrayLike | None = None,
+    ) -> None:
+        rad = np.asarray(radii, dtype=np.float64)
+        if rad.ndim != 1:
+            raise ValueError(f"radii: expected shape (N,), got {rad.shape}")
+        self.n = rad.shape[0]
+        self._rad = _scalars("radii", rad, self.n, positive=False)
+        self._range = _scalars("sense_range", sense_range, self.n, positive=True)
+        orad = np.asarray(obstacles_radius, dtype=np.float64).reshape(-1)
+        self.m = orad.shape[0]
+        self._orad = _scalars("obstacles_radius", orad, self.m, positive=False)
+        self._oids = _obstacle_ids(obstacle_ids, self.m)
+
+    def sense_all(
+        self,
+        positions: ArrayLike,
+        velocities: ArrayLike,
+        obstacles_pos: ArrayLike,
+        obstacles_vel: ArrayLike,
+        alive: ArrayLike | None = None,
+        tree: cKDTree | None = None,
+    ) -> SensedBatch:
+        """What every robot senses: positions, velocities (N, 2), obstacles (M, 2) (m, m/s).
+
+        `tree`, if given, is a cKDTree the caller built over `positions` (to share it).
+        """
+        pos = _vectors("positions", positions, self.n)
+        vel = _vectors("velocities", velocities, self.n)
+        opos = _vectors("obstacles_pos", obstacles_pos, self.m)
+        ovel = _vectors("obstacles_vel", obstacles_vel, self.m)
+        live = _alive(alive, self.n)
+        if tree is not None and tree.n != self.n:
+            raise ValueError(f"tree: built over {tree.n} points, expected {self.n}")
+        args = (self._rad, self._range, opos, ovel, self._orad, live, self._oids, tree)
+        return _sense(pos, vel, *args)
+
+
+def _alive(alive: ArrayLike | None, n: int) -> NDArray[np.bool_]:
     live = np.ones(n, dtype=np.bool_) if alive is None else np.asarray(alive, dtype=np.bool_)
     if live.shape != (n,):
         raise ValueError(f"alive: expected shape ({n},), got {live.shape}")
+    return live
+
+
+def _obstacle_ids(obstacle_ids: ArrayLike | None, m: int) -> NDArray[np.int64]:
     if obstacle_ids is None:
-        oids = np.arange(m, dtype=np.int64)
-    else:
-        oids = np.asarray(obstacle_ids, dtype=np.int64).reshape(-1)
-        if oids.shape != (m,):
-            raise ValueError(f"obstacle_ids: expected shape ({m},), got {oids.shape}")
-        if np.unique(oids).size != m:
-            raise ValueError("obstacle_ids: ids must be unique")
+        return np.arange(m, dtype=np.int64)
+    oids = np.asarray(obstacle_ids, dtype=np.int64).reshape(-1)
+    if oids.shape != (m,):
+        raise ValueError(f"obstacle_ids: expected shape ({m},), got {oids.shape}")
+    if np.unique(oids).size != m:
+        raise ValueError("obstacle_ids: ids must be unique")
+    return oids
+
+
+def _sense(
+    pos: NDArray[np.float64],
+    vel: NDArray[np.float64],
+    rad: NDArray[np.float64],
+    rng_s: NDArray[np.float64],
+    opos: NDArray[np.float64],
+    ovel: NDArray[np.float64],
+    orad: NDArray[np.float64],
+    live: NDArray[np.bool_],
+    oids: NDArray[np.int64],
+    tree: cKDTree | None,
+) -> SensedBatch:
+    """The sensed objects of every robot, from checked arrays (see :func:`sense`)."""
+    n, m = pos.shape[0], opos.shape[0]
     if n == 0:
-        return []
+        empty = np.zeros(0)
+        return SensedBatch(
+            np.zeros(1, np.intp), np.zeros(0, np.int64), np.zeros(0, np.bool_),
+            empty.reshape(0, 2), empty.reshape(0, 2), empty,
+        )  # fmt: skip
 
     # Robot-robot: unordered candidate pairs, both directions, exact per-observer range.
-    tree = cKDTree(pos)
+    if tree is None:
+        tree = cKDTree(pos)
     r_max = float(rng_s.max())
     pairs = tree.query_pairs(_margin(r_max), output_type="ndarray").astype(np.int64)
     obs_i = np.concatenate([pairs[:, 0], pairs[:, 1]])
@@ -130,35 +254,25 @@ def sense(
         od = _pair_distance(pos[oi], opos[oj])
         ok_o = (od <= rng_s[oi]) & live[oi]
         oi, oj = oi[ok_o], oj[ok_o]
+        # Sort every observer's hits by (kind, id): "obstacle" < "robot".
+        observer = np.concatenate([oi, obs_i])
+        is_robot = np.concatenate([np.zeros(oi.size, np.bool_), np.ones(obs_i.size, np.bool_)])
+        index = np.concatenate([oj, tgt_j])  # obstacle row or robot id
+        ident = np.concatenate([oids[oj], tgt_j])
+        order = np.lexsort((ident, is_robot, observer))
+        observer, is_robot, index = observer[order], is_robot[order], index[order]
+        ident = ident[order]
+        # One lookup table: rows 0..M-1 are obstacles, rows M..M+N-1 robots.
+        row = np.where(is_robot, m + index, index)
+        all_pos = np.concatenate([opos, pos])[row]
+        all_vel = np.concatenate([ovel, vel])[row]
+        all_rad = np.concatenate([orad, rad])[row]
     else:
-        oi = oj = np.zeros(0, dtype=np.int64)
+        # Robots only (the usual case): the same order, by (observer, id), and fewer copies.
+        order = np.lexsort((tgt_j, obs_i))
+        observer, ident = obs_i[order], tgt_j[order]
+        is_robot = np.ones(ident.size, np.bool_)
+        all_pos, all_vel, all_rad = pos[ident], vel[ident], rad[ident]
 
-    # Sort every observer's hits by (kind, id): "obstacle" < "robot".
-    observer = np.concatenate([oi, obs_i])
-    is_robot = np.concatenate([np.zeros(oi.size, np.bool_), np.ones(obs_i.size, np.bool_)])
-    index = np.concatenate([oj, tgt_j])  # obstacle row or robot id
-    ident = np.concatenate([oids[oj], tgt_j])
-    order = np.lexsort((ident, is_robot, observer))
-    observer, is_robot, index, ident = observer[order], is_robot[order], index[order], ident[order]
-
-    # One lookup table: rows 0..M-1 are obstacles, rows M..M+N-1 robots.
-    row = np.where(is_robot, m + index, index)
-    all_pos = np.concatenate([opos, pos])[row]
-    all_vel = np.concatenate([ovel, vel])[row]
-    all_rad = np.concatenate([orad, rad])[row]
-    kinds = np.where(is_robot, KIND_ROBOT, KIND_OBSTACLE).astype(_KIND_DTYPE)
-
-    bounds = np.searchsorted(observer, np.arange(n + 1))
-    out: list[SensedSet] = []
-    for i in range(n):
-        lo, hi = int(bounds[i]), int(bounds[i + 1])
-        out.append(
-            SensedSet(
-                ids=ident[lo:hi].copy(),
-                kinds=kinds[lo:hi].copy(),
-                pos=all_pos[lo:hi].copy(),
-                vel=all_vel[lo:hi].copy(),
-                radius=all_rad[lo:hi].copy(),
-            )
-        )
-    return out
+    start = np.searchsorted(observer, np.arange(n + 1)).astype(np.intp)
+    return SensedBatch(start, ident, is_robot, all_pos, all_vel, all_rad)
