@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
+import functools
 import logging
 import os
 import signal
@@ -11,24 +11,21 @@ import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from deploy.config import (
-    BACKENDS,
-    CLOCKS,
-    CONTROLLERS,
-    LMST_VARIANTS,
-    ConfigError,
-    SwarmConfig,
-    config_from_json,
-    load_scenario,
-    resolve,
-    with_overrides,
-)
+if TYPE_CHECKING:
+    from deploy.config import SwarmConfig
+    from deploy.launcher import Zygote
+
+# deploy.config (numpy, the agent code) and asyncio are imported where they are
+# needed: `swarm run` starts its zygote before paying for them (see main).
 
 log = logging.getLogger("swarm")
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    from deploy.config import BACKENDS, CLOCKS, CONTROLLERS, LMST_VARIANTS
+
     g = p.add_argument_group("scenario (override the scenario file)")
     g.add_argument("--scenario", help="scenario TOML file, or a shipped name (default: paper)")
     g.add_argument("--config", help="a resolved config.json of a run (instead of --scenario)")
@@ -61,6 +58,8 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> SwarmConfig:
     """The resolved config of these arguments (the one place that builds it)."""
+    from deploy.config import config_from_json, load_scenario, resolve, with_overrides
+
     if getattr(args, "config", None):
         cfg = config_from_json(Path(args.config).read_text())
         return cfg
@@ -152,37 +151,34 @@ def _install_sigterm() -> None:
 
 
 # --- roles ---------------------------------------------------------------------------
-def cmd_run(args: argparse.Namespace) -> int:
-    from deploy.launcher import Zygote
+def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
+    """`swarm run`; ``zygote``: one started already (main starts it first thing)."""
+    from deploy.config import ConfigError
     from deploy.rundir import run_swarm
 
-    # The zygote's imports (~0.6 s) run while this process resolves the configuration.
-    zygote = Zygote.start() if args.backend != "inproc" else None
     try:
-        try:
-            cfg = config_from_args(args)
-        except ConfigError as exc:
-            print(f"swarm run: invalid configuration: {exc}", file=sys.stderr)
-            return 2
-        out = Path(args.out) if args.out else Path("runs") / cfg.run_id
-        connect = args.connect.split(",") if args.connect else None
-        return run_swarm(
-            cfg,
-            out,
-            connect=connect,
-            figures=not args.no_figures,
-            quiet=args.quiet,
-            progress=ProgressBar(not args.quiet),
-            zygote=zygote,
-        )
-    finally:
-        if zygote is not None:
-            zygote.stop()  # a no-op once the run has ended it
+        cfg = config_from_args(args)
+    except ConfigError as exc:
+        print(f"swarm run: invalid configuration: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("runs") / cfg.run_id
+    connect = args.connect.split(",") if args.connect else None
+    return run_swarm(
+        cfg,
+        out,
+        connect=connect,
+        figures=not args.no_figures,
+        quiet=args.quiet,
+        progress=ProgressBar(not args.quiet),
+        zygote=zygote,
+    )
 
 
 def cmd_world(args: argparse.Namespace) -> int:
     _watch_parent()
     _install_sigterm()
+    import asyncio
+
     from deploy.rundir import write_world_outputs
     from world.core import setup_from_config
     from world.recorder import EventLog
@@ -217,12 +213,14 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     _watch_parent()
     _install_sigterm()
+    import asyncio
+
     from agents.runtime import run_agents
-    from deploy.build import compiled_controller, make_agent
+    from deploy.build import make_agent
 
     cfg = config_from_args(args)
     ids = _parse_ids(args.ids, len(cfg.robots))
-    compiled = compiled_controller(cfg) if cfg.agent.controller == "safe" else None
+    compiled = agent_program(cfg) if cfg.agent.controller == "safe" else None
     agents = [make_agent(cfg, i, compiled) for i in ids]
     bad = asyncio.run(
         run_agents(
@@ -336,17 +334,49 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_NO_ZYGOTE_ARGS = frozenset({"-h", "--help", "inproc", "--backend=inproc"})
+
+
+def _wants_zygote(argv: list[str]) -> bool:
+    """Whether ``argv`` (normalised by main) is a `swarm run` that will fork processes."""
+    words = [a for a in argv if a not in ("-v", "--verbose")]
+    return (not words or words[0] == "run") and _NO_ZYGOTE_ARGS.isdisjoint(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "-v", "--verbose")):
         argv = ["run", *argv]
-    parser = build_parser()
+    zygote = None
+    if _wants_zygote(argv):
+        # First thing, before this process imports numpy and the config code: the
+        # zygote's own imports (~0.6 s) then overlap with ours.
+        from deploy.zygote import spawn
+
+        proc = spawn()
+        if proc is not None:
+            from deploy.launcher import Zygote
+
+            zygote = Zygote(proc)
+    try:
+        return _main(argv, zygote)
+    finally:
+        if zygote is not None:
+            zygote.stop()  # a no-op once the run has ended it
+
+
+def _main(argv: list[str], zygote: Zygote | None) -> int:
+    from deploy.config import ConfigError
+
+    parser = _parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         args = parser.parse_args(["run", *argv])
     _setup_logging(args.verbose, args.command, quiet=bool(getattr(args, "quiet", False)))
     t0 = time.perf_counter()
     try:
+        if args.func is cmd_run:
+            return cmd_run(args, zygote)
         return int(args.func(args))
     except ConfigError as exc:
         print(f"swarm {args.command}: invalid configuration: {exc}", file=sys.stderr)
@@ -357,6 +387,31 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
+
+
+@functools.cache
+def _parser() -> argparse.ArgumentParser:
+    # Built once per process: a zygote builds it before forking, its children reuse it.
+    return build_parser()
+
+
+#: compiled programs loaded by this process, by (l_max, s_max) (see agent_program)
+_programs: dict[tuple[int, int], Any] = {}
+
+
+def agent_program(cfg: SwarmConfig) -> Any:
+    """The compiled convex program of ``cfg``'s agents, loaded once per process.
+
+    Read-only data, shared by the agents of a process; a zygote that loaded it hands
+    it to every agent it forks (the program depends on l_max and s_max only).
+    """
+    key = (cfg.agent.l_max, cfg.agent.s_max)
+    program = _programs.get(key)
+    if program is None:
+        from deploy.build import compiled_controller
+
+        program = _programs[key] = compiled_controller(cfg)
+    return program
 
 
 if __name__ == "__main__":

@@ -24,8 +24,10 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from deploy.config import SwarmConfig
+if TYPE_CHECKING:
+    from deploy.config import SwarmConfig
 
 log = logging.getLogger("swarm.launcher")
 
@@ -146,18 +148,10 @@ class Zygote(Child):
     @classmethod
     def start(cls) -> Zygote | None:
         """Start the zygote (None where processes cannot fork)."""
-        if not hasattr(os, "fork"):
-            return None
-        env = dict(os.environ)
-        env["LMST_SWARM_PARENT"] = str(os.getpid())
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.zygote"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            env=env,
-            start_new_session=True,
-        )
-        return cls(proc)
+        from deploy.zygote import spawn
+
+        proc = spawn()
+        return cls(proc) if proc is not None else None
 
     def stop(self) -> None:
         """End the zygote now if it still runs (SIGTERM, then SIGKILL); close its pipes."""

@@ -38,6 +38,7 @@ import json
 import os
 import selectors
 import signal
+import subprocess
 import sys
 import time
 import traceback
@@ -67,6 +68,25 @@ PRELOAD = (
 
 
 KILL_AFTER_S = 5.0  # after SIGTERM, children still alive get SIGKILL
+
+
+def spawn() -> subprocess.Popen[bytes] | None:
+    """Start a zygote process (None where processes cannot fork).
+
+    Cheap to import and call: `swarm run` does it first thing. The launcher drives it
+    through deploy.launcher.Zygote; its stdin and stdout are the command pipes.
+    """
+    if not hasattr(os, "fork"):
+        return None
+    env = dict(os.environ)
+    env["LMST_SWARM_PARENT"] = str(os.getpid())
+    return subprocess.Popen(
+        [sys.executable, "-m", "deploy.zygote"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        env=env,
+        start_new_session=True,
+    )
 
 
 def _write_event(event: dict[str, Any]) -> None:
@@ -100,13 +120,15 @@ def _log_to(path: str) -> None:
 
 def _warm_up(config_path: str) -> None:
     """Pay the agents' one-off costs here, once, instead of in every forked agent."""
-    from deploy.build import compiled_controller, make_agent
+    from deploy.build import make_agent
+    from deploy.cli import _parser, agent_program
     from deploy.config import config_from_json
 
     t0 = time.perf_counter()
     try:
+        _parser()  # built once, here, for every child
         cfg = config_from_json(Path(config_path).read_text())
-        compiled = compiled_controller(cfg) if cfg.agent.controller == "safe" else None
+        compiled = agent_program(cfg) if cfg.agent.controller == "safe" else None
         make_agent(cfg, cfg.robots[0].id, compiled).warm_up()
     except Exception:
         # Not fatal here: every agent meets the same error and reports it in its log.
