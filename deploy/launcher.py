@@ -283,11 +283,6 @@ class Zygote(Child):
             self._done.set_result(status)
 
 
-def _child_env() -> dict[str, str]:
-    """Environment added for the world and the agents (what the user set wins)."""
-    return {"PYTHONUNBUFFERED": "1"}
-
-
 def _signal(child: Child, sig: int) -> None:
     """Signal the child's process group (the child itself if it has none yet)."""
     if child.pid is None:
@@ -333,15 +328,19 @@ async def launch(
     """
     from protocol import keys
     from protocol.messages import BadMessageCounter, Done, Progress, decode_or_count
-    from protocol.transport import EmbeddedRouter, Transport
+    from protocol.transport import EmbeddedRouter, Transport, lean_runtime_env
 
     t_start = time.perf_counter()
     log_dir = out_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     config_path = out_dir / "config.json"
-    env = dict(os.environ)
-    env["LMST_SWARM_PARENT"] = str(os.getpid())
-    env.update(_child_env())
+    # What the world and the agents get on top of the zygote's (the launcher's)
+    # environment: the lean zenoh runtime, unless the user chose one. This process
+    # takes it too, for its router and session, which have not been opened yet.
+    runtime = lean_runtime_env()
+    os.environ.update(runtime)
+    child_env = {"PYTHONUNBUFFERED": "1", **runtime}
+    env = {**os.environ, **child_env, "LMST_SWARM_PARENT": str(os.getpid())}
 
     children: list[Child] = []
     if zygote is not None and not fork_agents:
@@ -411,7 +410,7 @@ async def launch(
             )
         for name, args in roles:
             if zygote is not None:
-                children.append(zygote.fork(name, args, log_dir, _child_env()))
+                children.append(zygote.fork(name, args, log_dir, child_env))
                 if name == "world":  # the world starts while the zygote warms up
                     zygote.warm_up(config_path)
             else:

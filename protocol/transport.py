@@ -30,11 +30,12 @@ import contextlib
 import json
 import logging
 import math
+import os
 import re
 import socket
 import threading
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Final, Self, TypeVar
@@ -44,6 +45,7 @@ import zenoh
 __all__ = [
     "DEFAULT_CLOSE_TIMEOUT_S",
     "DEFAULT_CONNECT_TIMEOUT_S",
+    "LEAN_RUNTIME",
     "AliveToken",
     "EmbeddedRouter",
     "Subscription",
@@ -54,6 +56,7 @@ __all__ = [
     "TransportStats",
     "client_config",
     "free_loopback_port",
+    "lean_runtime_env",
     "router_config",
 ]
 
@@ -61,6 +64,16 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CONNECT_TIMEOUT_S: Final = 5.0
 DEFAULT_CLOSE_TIMEOUT_S: Final = 5.0
+
+#: zenoh's runtime for the swarm's processes, in ZENOH_RUNTIME syntax: one worker
+#: thread that also does the rx, network and accept work ("handover") and one tx
+#: thread, instead of zenoh's default pools (rx-0, rx-1, tx-0, app-0, acc-0, net-0,
+#: ...). 31 processes with one session each share 2 cores: fewer threads, fewer
+#: wake-ups and context switches per message (docs/performance.md).
+LEAN_RUNTIME: Final = (
+    "(rx: (handover: app), net: (handover: app), acc: (handover: app), "
+    "app: (worker_threads: 1), tx: (worker_threads: 1))"
+)
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
 
 DataHandler = Callable[[str, bytes], None]
@@ -136,6 +149,16 @@ def client_config(
             "scouting": _no_discovery(),
         }
     )
+
+
+def lean_runtime_env(environ: Mapping[str, str] = os.environ) -> dict[str, str]:
+    """``{"ZENOH_RUNTIME": LEAN_RUNTIME}``, or ``{}`` if ``environ`` sets ZENOH_RUNTIME.
+
+    zenoh reads ZENOH_RUNTIME once per process, when its first session opens (not at
+    import): set it before that. A process that has only imported zenoh, such as
+    the zygote, still takes it; one that has opened a session keeps its runtime.
+    """
+    return {} if "ZENOH_RUNTIME" in environ else {"ZENOH_RUNTIME": LEAN_RUNTIME}
 
 
 def _check_timeout(timeout_s: float, name: str) -> float:

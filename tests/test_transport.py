@@ -483,3 +483,60 @@ def test_sync_open_fails_fast_without_router() -> None:
     with pytest.raises(TransportError, match="could not connect"):
         SyncTransport.open([f"tcp/127.0.0.1:{port}"], timeout_s=0.3)
     assert time.monotonic() - started < 0.3 + 1.5
+
+
+# ----------------------------------------------------------------------- runtime
+
+_THREADS_AFTER_OPEN = """
+import json, os, sys
+import zenoh  # imported first, as the zygote does before it forks
+from protocol.transport import EmbeddedRouter, SyncTransport, lean_runtime_env
+when = sys.argv[1]
+if when == "before_first_session":
+    os.environ.update(lean_runtime_env({}))
+router = EmbeddedRouter().open()
+if when == "after_first_session":
+    os.environ.update(lean_runtime_env({}))
+client = SyncTransport.open([router.endpoint])
+tasks = os.listdir("/proc/self/task")
+names = sorted(open(f"/proc/self/task/{t}/comm").read().strip() for t in tasks)
+client.close()
+router.close()
+print(json.dumps(names))
+"""
+
+
+def test_lean_runtime_env_respects_the_users_choice() -> None:
+    from protocol.transport import LEAN_RUNTIME, lean_runtime_env
+
+    assert lean_runtime_env({}) == {"ZENOH_RUNTIME": LEAN_RUNTIME}
+    assert lean_runtime_env({"ZENOH_RUNTIME": "(app: (worker_threads: 2))"}) == {}
+    assert lean_runtime_env({"ZENOH_RUNTIME": ""}) == {}
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread names from /proc")
+@pytest.mark.parametrize(
+    ("when", "lean"), [("before_first_session", True), ("after_first_session", False)]
+)
+def test_lean_runtime_applies_if_set_before_the_first_session(when: str, lean: bool) -> None:
+    """zenoh reads ZENOH_RUNTIME when the process's first session opens, not at import."""
+    import json
+    import os
+    import subprocess
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    out = subprocess.run(
+        [sys.executable, "-c", _THREADS_AFTER_OPEN, when],
+        cwd=Path(__file__).resolve().parents[1],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
+    )
+    names = json.loads(out.stdout)
+    pools = {name.rstrip("0123456789").rstrip("-") for name in names}
+    # Default pools include rx, net and acc threads; the lean runtime hands them over
+    # to the single app worker.
+    assert ({"rx", "net", "acc"} & pools == set()) is lean, names
