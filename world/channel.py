@@ -379,9 +379,10 @@ class Channel:
         would have returned them: senders in the given order, each one's receivers by id.
         """
         items = senders.tolist() if isinstance(senders, np.ndarray) else list(senders)
-        send = np.array([self._check_sender(s) for s in items], dtype=np.intp)
-        if send.size > 1 and np.unique(send).size != send.size:
+        ids = [self._check_sender(s) for s in items]
+        if len(set(ids)) != len(ids):
             raise ValueError("senders: ids must be distinct (one beacon per sender)")
+        send = np.array(ids, dtype=np.intp)
         t_send = _real("send_time", send_time)
         r_tx = np.asarray(tx_range, dtype=np.float64).reshape(-1)
         if r_tx.shape != send.shape:
@@ -425,13 +426,11 @@ class Channel:
         if k == 0:
             return nobody
         per_call = np.bincount(call, minlength=send.size)  # in-range receivers of each call
-        first = np.concatenate(([0], np.cumsum(per_call)[:-1]))[call]  # its call's first row
-        count = per_call[call]
 
         if blocked is None:
             open_link = np.ones(k, dtype=np.bool_)
         else:
-            open_link = ~blocked[cand] & ~blocked[src]
+            open_link = ~(blocked[cand] | blocked[src])
         if link_ok is not None:
             lo = 0
             for s, c in zip(send.tolist(), per_call.tolist(), strict=True):
@@ -454,10 +453,16 @@ class Channel:
             + int(isinstance(loss, GilbertElliott))
             + int(delay.jitter_s > 0.0)
         )
-        u = self._rng.random(blocks * k) if blocks else np.zeros(0)
-        slot = np.arange(k) + (blocks - 1) * first
-        lost = self._draw_loss(src, cand, dist, r_tx[call], open_link, u, slot, count)
-        delivered = open_link & ~lost
+        if blocks:
+            u = self._rng.random(blocks * k)
+            first = np.concatenate(([0], np.cumsum(per_call)[:-1]))[call]  # its call's 1st row
+            count = per_call[call]
+            slot = np.arange(k) + (blocks - 1) * first
+            delivered = open_link & ~self._draw_loss(
+                src, cand, dist, r_tx[call], open_link, u, slot, count
+            )
+        else:
+            delivered = open_link
         receivers = cand[delivered]
         n_delivered = receivers.size
         self._totals["in_range"] += k
@@ -465,10 +470,12 @@ class Channel:
         self._totals["lost"] += k - n_delivered
         self._totals["lost_blocked"] += k - int(np.count_nonzero(open_link))
         if self._link is not None:
-            # (sender, receiver) pairs are distinct, so fancy-index += counts each once.
-            self._link["in_range"][src, cand] += 1
-            self._link["delivered"][src[delivered], receivers] += 1
-            self._link["lost"][src[~delivered], cand[~delivered]] += 1
+            # Flat link index; (sender, receiver) pairs are distinct, so += counts each once.
+            link = src * self._n + cand
+            self._link["in_range"].reshape(-1)[link] += 1
+            self._link["delivered"].reshape(-1)[link[delivered]] += 1
+            if n_delivered < k:
+                self._link["lost"].reshape(-1)[link[~delivered]] += 1
 
         t_fixed = t_send + delay.fixed_s
         if delay.jitter_s > 0.0:
