@@ -345,6 +345,35 @@ def test_graph_metrics_match_networkx(n: int, seed: int) -> None:
     assert out["max_logical_degree"] == max_deg
 
 
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(1, 20), m=st.integers(0, 3), seed=st.integers(0, 2**32 - 1))
+def test_shared_tree_gives_the_same_metrics(n: int, m: int, seed: int) -> None:
+    """The world hands on_tick its own cKDTree over the positions; nothing may change."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    kw = {
+        "radii": rng.uniform(0.1, 0.6, n),
+        "sense_range": rng.uniform(1.0, 3.0, n),
+        "a_max": rng.uniform(0.05, 1.0, n),
+        "obstacle_radius": rng.uniform(0.1, 0.5, m),
+    }
+    own, shared = _acc(n, m, **kw), _acc(n, m, **kw)
+    for k in range(6):
+        pos = rng.uniform(0, 4, (n, 2))  # crowded: contacts and unsafe views
+        vel = rng.uniform(-1.4, 1.4, (n, 2))
+        u = rng.normal(size=(n, 2))
+        opos, ovel = rng.uniform(0, 4, (m, 2)), rng.uniform(-0.5, 0.5, (m, 2))
+        alive = rng.random(n) > 0.2
+        logical = [set(map(int, rng.choice(n, size=min(n, 2), replace=False))) for _ in range(n)]
+        args = (k, 0.1 * k, pos, vel, u, logical, opos, ovel, alive)
+        own.on_tick(*args)
+        shared.on_tick(*args, tree=cKDTree(pos))
+    assert json.dumps(own.computed()) == json.dumps(shared.computed())
+    with pytest.raises(ValueError, match="tree"):
+        shared.on_tick(6, 0.6, pos, vel, u, logical, opos, ovel, alive, tree=cKDTree(pos[:0]))
+
+
 def test_speed_and_accel_maxima() -> None:
     acc = _acc(2)
     _tick(

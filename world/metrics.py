@@ -114,7 +114,7 @@ def _per_robot(name: str, value: ArrayLike, n: int, positive: bool) -> NDArray[n
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or (positive and np.any(arr == 0.0)):
+    if not np.isfinite(arr).all() or (arr < 0.0).any() or (positive and (arr == 0.0).any()):
         raise ValueError(f"{name}: must be finite and {'> 0' if positive else '>= 0'}")
     return arr
 
@@ -125,7 +125,7 @@ def _vectors(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
         arr = arr.reshape(0, 2)
     if arr.shape != (n, 2):
         raise ValueError(f"{name}: expected shape ({n}, 2), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name}: contains non-finite values")
     return arr
 
@@ -146,7 +146,7 @@ def _is_connected(n: int, alive: NDArray[np.bool_], a: NDArray[Any], b: NDArray[
     if a.size < n_alive - 1:
         return False
     degree = np.bincount(a, minlength=n) + np.bincount(b, minlength=n)
-    if np.any(degree[alive] == 0):
+    if (degree[alive] == 0).any():
         return False
     if a.size > _UNION_FIND_MAX_EDGES:
         graph = coo_array((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n)).tocsr()
@@ -286,10 +286,13 @@ class MetricsAccumulator:
         obstacles_pos: ArrayLike,
         obstacles_vel: ArrayLike,
         alive: ArrayLike | None = None,
+        *,
+        tree: cKDTree | None = None,
     ) -> None:
         """Account for tick k at time t (s): state before the step, u_applied of the step.
 
         logical[i] is LN_i as reported by robot i's agent (ids of its logical neighbours).
+        `tree`, if given, is a cKDTree the caller built over `pos` (to share it).
         """
         if self._finished:
             raise RuntimeError("metrics: on_tick after finish")
@@ -304,13 +307,15 @@ class MetricsAccumulator:
         if len(logical) != n:
             raise ValueError(f"logical: expected {n} sets, got {len(logical)}")
 
-        near = self._geometry(t, p, v, live, obstacles_pos, obstacles_vel)
+        if tree is not None and tree.n != n:
+            raise ValueError(f"tree: built over {tree.n} points, expected {n}")
+
+        a, b, d, both = self._geometry(t, p, v, live, obstacles_pos, obstacles_vel, tree)
         self._max_accel = max(self._max_accel, float(_norms(u).max()))
         self._record_spread(t, v, live)
 
         # Physical graph: edge iff d <= min(l_a, l_b), between live robots.
-        a, b, d = near
-        ok = (d <= np.minimum(self._comm[a], self._comm[b])) & live[a] & live[b]
+        ok = (d <= np.minimum(self._comm[a], self._comm[b])) & both
         pa, pb = a[ok], b[ok]
         phys = _is_connected(n, live, pa, pb)
 
@@ -404,34 +409,44 @@ class MetricsAccumulator:
         live: NDArray[np.bool_],
         obstacles_pos: ArrayLike,
         obstacles_vel: ArrayLike,
-    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
-        """Contacts, separation, safety region and speed; returns the near robot pairs."""
+        tree: cKDTree | None = None,
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+        """Contacts, separation, safety region and speed.
+
+        Returns the near robot pairs (a, b), their distances and whether both ends are live.
+        """
         n, m = self._n, self._m
         op = _vectors("obstacles_pos", obstacles_pos, m)
         ov = _vectors("obstacles_vel", obstacles_vel, m)
         self._max_speed = max(self._max_speed, float(_norms(v).max()))
         s, ls = self._radii, self._sense
 
-        tree = cKDTree(p)
+        if tree is None:
+            tree = cKDTree(p)
         pairs = tree.query_pairs(self._r_pairs, output_type="ndarray").astype(np.int64)
         a, b = pairs[:, 0], pairs[:, 1]
         d = _norms(p[b] - p[a])
         gap = d - s[a] - s[b]
         self._min_gap = min(self._min_gap, self._min_robot_gap(tree, p, gap))
-        self._count_contacts(t, self._contacts_rr, a * n + b, gap < 0.0, a, b, "robot")
+        touching = gap < 0.0
+        if touching.any():
+            ta, tb = a[touching], b[touching]
+            self._count_contacts(t, self._contacts_rr, ta * n + tb, ta, tb, "robot")
+        elif self._contacts_rr:
+            self._contacts_rr.clear()
 
         # Safety region (eq. 10) per view "robot i senses object j". A robot pair counts once
         # if either robot, sensing the other, finds it outside X^S (the views differ only in
         # a_max and in who senses whom); all views are evaluated in one vectorised call.
         both = live[a] & live[b]
-        view_a = np.flatnonzero(both & (d <= ls[a]))
-        view_b = np.flatnonzero(both & (d <= ls[b]))
-        obs_i = [a[view_a], b[view_b]]
-        tgt_p = [p[b[view_a]], p[a[view_b]]]
-        tgt_v = [v[b[view_a]], v[a[view_b]]]
-        l_pair = [s[a[view_a]] + s[b[view_a]], s[a[view_b]] + s[b[view_b]]]
-        v_tgt = [self._v_max[b[view_a]], self._v_max[a[view_b]]]
-        group = [view_a, view_b]  # robot pairs are groups 0..P-1, obstacle views P, P+1, ...
+        a_sees_b = both & (d <= ls[a])
+        b_sees_a = both & (d <= ls[b])
+        obs = [a[a_sees_b], b[b_sees_a]]  # the robot that senses
+        tgt = np.concatenate([b[a_sees_b], a[b_sees_a]])  # the robot it senses
+        # Robot pairs are groups 0..P-1, obstacle views P, P+1, ...
+        group = [np.flatnonzero(a_sees_b), np.flatnonzero(b_sees_a)]
+        tgt_p, tgt_v = [p[tgt]], [v[tgt]]
+        tgt_s, tgt_vmax = [s[tgt]], [self._v_max[tgt]]
 
         if m:
             otree = cKDTree(op)
@@ -440,31 +455,37 @@ class MetricsAccumulator:
             od = _norms(op[oj] - p[ri])
             ogap = od - s[ri] - self._orad[oj]
             self._min_gap = min(self._min_gap, self._min_obstacle_gap(tree, otree, p, ogap))
-            self._count_contacts(t, self._contacts_ro, ri * m + oj, ogap < 0.0, ri, oj, "obstacle")
-            view_o = np.flatnonzero(live[ri] & (od <= ls[ri]))
-            obs_i.append(ri[view_o])
-            tgt_p.append(op[oj[view_o]])
-            tgt_v.append(ov[oj[view_o]])
-            l_pair.append(s[ri[view_o]] + self._orad[oj[view_o]])
-            v_tgt.append(_norms(ov[oj[view_o]]))  # obstacles: their actual speed
-            group.append(a.size + np.arange(view_o.size))
+            otouch = ogap < 0.0
+            self._count_contacts(
+                t, self._contacts_ro, ri[otouch] * m + oj[otouch], ri[otouch], oj[otouch],
+                "obstacle",
+            )  # fmt: skip
+            view_o = live[ri] & (od <= ls[ri])
+            seen = oj[view_o]
+            obs.append(ri[view_o])
+            tgt_p.append(op[seen])
+            tgt_v.append(ov[seen])
+            tgt_s.append(self._orad[seen])
+            tgt_vmax.append(_norms(ov[seen]))  # obstacles: their actual speed
+            group.append(a.size + np.arange(seen.size))
 
-        obs = np.concatenate(obs_i)
-        if obs.size:
+        viewer = np.concatenate(obs)
+        if viewer.size:
             dist, rate, theta, _ = pair_geometry(
-                p[obs], v[obs], np.concatenate(tgt_p), np.concatenate(tgt_v)
+                p[viewer], v[viewer], np.concatenate(tgt_p), np.concatenate(tgt_v)
             )
             safe = in_safety_region(
                 dist,
                 rate,
                 theta,
-                np.concatenate(l_pair),
-                self._a_max[obs],
-                self._v_max[obs] + np.concatenate(v_tgt),
+                s[viewer] + np.concatenate(tgt_s),
+                self._a_max[viewer],
+                self._v_max[viewer] + np.concatenate(tgt_vmax),
             )
-            unsafe_groups = np.concatenate(group)[~np.asarray(safe, dtype=np.bool_)]
-            self._violations += int(np.unique(unsafe_groups).size)
-        return a, b, d
+            unsafe = ~np.asarray(safe, dtype=np.bool_)
+            if unsafe.any():
+                self._violations += int(np.unique(np.concatenate(group)[unsafe]).size)
+        return a, b, d, both
 
     def _min_robot_gap(
         self, tree: cKDTree, p: NDArray[np.float64], gap: NDArray[np.float64]
@@ -507,20 +528,22 @@ class MetricsAccumulator:
         t: float,
         current: set[int],
         keys: NDArray[np.int64],
-        touching: NDArray[np.bool_],
         first: NDArray[np.int64],
         second: NDArray[np.int64],
         kind: str,
     ) -> None:
-        """A contact event is a pair whose gap becomes negative; it counts once while it lasts."""
-        now = set(keys[touching].tolist())
+        """A contact event is a pair whose gap becomes negative; it counts once while it lasts.
+
+        keys, first, second: the pairs in contact now (key = first · size + second).
+        """
+        now = set(keys.tolist())
         new = sorted(now - current)
         if new:
             self._collisions += len(new)
             lookup = dict(
                 zip(
-                    keys[touching].tolist(),
-                    zip(first[touching].tolist(), second[touching].tolist(), strict=True),
+                    keys.tolist(),
+                    zip(first.tolist(), second.tolist(), strict=True),
                     strict=True,
                 )
             )
