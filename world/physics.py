@@ -41,7 +41,7 @@ def _as_vectors(name: str, value: ArrayLike, n: int | None = None) -> FloatArray
         raise ValueError(f"{name}: expected shape (N, 2), got {arr.shape}")
     if n is not None and arr.shape[0] != n:
         raise ValueError(f"{name}: expected {n} rows, got {arr.shape[0]}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name}: contains non-finite values")
     return arr
 
@@ -52,7 +52,7 @@ def _as_limits(name: str, value: ArrayLike, n: int) -> FloatArray:
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},) or a scalar, got {arr.shape}")
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
+    if not np.isfinite(arr).all() or (arr <= 0.0).any():
         raise ValueError(f"{name}: every limit must be finite and > 0")
     return arr
 
@@ -73,14 +73,14 @@ def clip_norm(vectors: FloatArray, bound: FloatArray) -> tuple[FloatArray, BoolA
     """
     norm = np.hypot(vectors[:, 0], vectors[:, 1])
     over = norm > bound
-    if not np.any(over):
+    if not over.any():
         return vectors.copy(), over
     out = vectors.copy()
     out[over] *= (bound[over] / norm[over])[:, None]
     # bound / norm * x can round to a norm one ulp above bound; shrink those rows a hair.
     for _ in range(8):
         still = np.hypot(out[:, 0], out[:, 1]) > bound
-        if not np.any(still):
+        if not still.any():
             break
         out[still] *= 1.0 - 4.0 * np.finfo(np.float64).eps
     return out, over

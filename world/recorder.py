@@ -65,7 +65,7 @@ def _static(name: str, value: ArrayLike | None, size: int) -> NDArray[np.float64
     arr = np.asarray(value, dtype=np.float64)
     if arr.ndim == 0:
         arr = np.full(size, float(arr))
-    if arr.shape != (size,) or not np.all(np.isfinite(arr)):
+    if arr.shape != (size,) or not np.isfinite(arr).all():
         raise ValueError(f"{name}: expected ({size},) finite values, got shape {arr.shape}")
     return arr
 
