@@ -14,9 +14,9 @@ the receiver's batch of the first tick k' > k with k'·ΔT_c >= t + delay.
 
 from __future__ import annotations
 
-import heapq
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -27,7 +27,7 @@ from world.events import ChannelChange, EventSchedule, Kill, Restart
 from world.metrics import MetricsAccumulator
 from world.physics import step, step_obstacles
 from world.recorder import EventLog, Recorder
-from world.sensing import sense
+from world.sensing import Sensors
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ class WorldCore:
 
     def __init__(self, setup: WorldSetup, event_log: EventLog | None = None) -> None:
         self.setup = setup
-        n = setup.n
+        n = self._n = setup.n
         self.k = 0
         self.pos = np.array(setup.pos, dtype=float)
         self.vel = np.array(setup.vel, dtype=float)
@@ -73,13 +73,17 @@ class WorldCore:
         self.events = setup.events
         self.log = event_log
         self.restarted: set[int] = set()
-        self._pending: list[tuple[int, float, int, int, Beacon]] = []  # heap by tick
+        # Beacons in flight, by delivery tick: (delivery time, push seq, receiver, beacon).
+        self._pending: dict[int, list[tuple[float, int, int, Beacon]]] = {}
         self._beacons: dict[int, Beacon] = {}
         self._commands: dict[int, Command] = {}
         self._logical: list[set[int]] = [set() for _ in range(n)]
         self._tx_radius = np.zeros(n)
         self._last_cmd_k = np.zeros(n, dtype=np.int64)
         self._push_seq = 0
+        self._sensors = Sensors(setup.radius, setup.sense_range, setup.obstacle_radius)
+        self._tree_of: np.ndarray | None = None  # the positions array the cached tree is over
+        self._tree_cache: cKDTree | None = None
         # Observability that the metrics need.
         self.qp_solve_ms: list[float] = []
         self.qp_slack_active = 0
@@ -122,7 +126,17 @@ class WorldCore:
         return self.k >= self.setup.ticks
 
     def live_ids(self) -> list[int]:
-        return [int(i) for i in np.flatnonzero(self.alive)]
+        return np.flatnonzero(self.alive).tolist()
+
+    def _tree(self) -> cKDTree:
+        """cKDTree over the robots' positions at this tick, shared by sensing, radio, metrics.
+
+        advance() replaces `pos` with a new array, which is what invalidates the tree.
+        """
+        if self._tree_of is not self.pos or self._tree_cache is None:
+            self._tree_cache = cKDTree(self.pos)
+            self._tree_of = self.pos
+        return self._tree_cache
 
     # --- observation ------------------------------------------------------------------
     def observe(self) -> dict[int, tuple[bytes, bytes | None]]:
@@ -133,40 +147,39 @@ class WorldCore:
         objects: the zenoh runtime publishes them as they are and the in-process
         backend decodes them, so both feed agents exactly the same bytes.
         """
-        s = self.setup
-        sensed = sense(
-            self.pos,
-            self.vel,
-            s.radius,
-            s.sense_range,
-            self.obs_pos,
-            self.obs_vel,
-            s.obstacle_radius,
-            None,  # killed robots are still bodies that sensors see
+        # Killed robots are still bodies that sensors see (alive=None).
+        sensed = self._sensors.sense_all(
+            self.pos, self.vel, self.obs_pos, self.obs_vel, None, tree=self._tree()
         )
         deliveries: dict[int, list[Beacon]] = {}
-        while self._pending and self._pending[0][0] <= self.k:
-            _tick, _t, _seq, receiver, beacon = heapq.heappop(self._pending)
-            if self.alive[receiver]:
-                deliveries.setdefault(receiver, []).append(beacon)
-        t = self.t
+        alive = self.alive.tolist()
+        for tick in sorted(tick for tick in self._pending if tick <= self.k):
+            # In (tick, delivery time, push seq) order; seq is unique, beacons never compared.
+            for _t, _seq, receiver, beacon in sorted(self._pending.pop(tick)):
+                if alive[receiver]:
+                    deliveries.setdefault(receiver, []).append(beacon)
+        k, t = self.k, self.t
+        # Robot i's objects are rows start[i]:start[i+1] of the flat arrays: slices, no copies.
+        start = sensed.start.tolist()
+        kinds = sensed.kind_names()
+        ids, pos, vel, radius = sensed.ids, sensed.pos, sensed.vel, sensed.radius
         out: dict[int, tuple[bytes, bytes | None]] = {}
         for i in self.live_ids():
-            ss = sensed[i]
+            lo, hi = start[i], start[i + 1]
             state = encode_state_arrays(
                 i,
-                self.k,
+                k,
                 t,
                 self.pos[i],
                 self.vel[i],
-                ss.ids,
-                ss.kinds,
-                ss.pos,
-                ss.vel,
-                ss.radius,
+                ids[lo:hi],
+                kinds[lo:hi],
+                pos[lo:hi],
+                vel[lo:hi],
+                radius[lo:hi],
             )
             got = deliveries.get(i)
-            rx = encode(RxBatch(id=i, k=self.k, t=t, beacons=tuple(got))) if got else None
+            rx = encode(RxBatch(id=i, k=k, t=t, beacons=tuple(got))) if got else None
             out[i] = (state, rx)
         return out
 
@@ -174,7 +187,7 @@ class WorldCore:
     def submit_beacon(self, beacon: Beacon) -> None:
         """A hello beacon robot `beacon.id` sent at this tick."""
         i = beacon.id
-        if not (0 <= i < self.setup.n) or not self.alive[i]:
+        if not (0 <= i < self._n) or not self.alive[i]:
             self.bad_messages += 1
             return
         self._beacons[i] = beacon
@@ -182,7 +195,7 @@ class WorldCore:
     def submit_command(self, cmd: Command, strict: bool = True) -> None:
         """A robot's command; under the sim clock (`strict`) it must be for this tick."""
         i = cmd.id
-        if not (0 <= i < self.setup.n) or (strict and cmd.k != self.k):
+        if not (0 <= i < self._n) or (strict and cmd.k != self.k):
             self.bad_messages += 1
             return
         self._commands[i] = cmd
@@ -215,30 +228,35 @@ class WorldCore:
         # Radio: beacons sent at t from the true positions at t, in id order.
         before = self.channel.totals()
         if self._beacons:
-            tree = cKDTree(self.pos)
+            senders = sorted(self._beacons)
             blocked = self.events.blocked(t, self.pos) | ~self.alive
             link_ok = self.events.link_filter(t)
-            for i in sorted(self._beacons):
-                for receiver, t_deliver in self.channel.transmit(
-                    i, t, self.pos, float(s.comm_range[i]), tree, blocked, link_ok
-                ):
-                    tick = max(self.k + 1, math.ceil(t_deliver / s.dt - 1e-9))
-                    heapq.heappush(
-                        self._pending, (tick, t_deliver, self._push_seq, receiver, self._beacons[i])
-                    )
-                    self._push_seq += 1
+            src, receivers, t_deliver = self.channel.transmit_many(
+                senders, t, self.pos, s.comm_range[senders], self._tree(), blocked, link_ok
+            )
+            # Delivered in the first tick k' > k with k'·ΔT_c >= t_deliver (the same float
+            # operations as math.ceil(t_deliver / dt - 1e-9), element by element).
+            due = np.maximum(np.ceil(t_deliver / s.dt - 1e-9), self.k + 1).astype(np.int64)
+            seq = range(self._push_seq, self._push_seq + due.size)
+            self._push_seq += due.size
+            for tick, t_d, n, receiver, i in zip(
+                due.tolist(), t_deliver.tolist(), seq, receivers.tolist(), src.tolist(), strict=True
+            ):
+                self._pending.setdefault(tick, []).append((t_d, n, receiver, self._beacons[i]))
         after = self.channel.totals()
         tick_in_range = after["in_range"] - before["in_range"]
         tick_delivered = after["delivered"] - before["delivered"]
         tick_lost = after["lost"] - before["lost"]
 
         # Commands: a missing answer holds the last command (counted as a deadline miss).
-        for i, cmd in self._commands.items():
-            if not self.alive[i]:
-                continue
-            self.u[i] = cmd.u
+        alive = self.alive.tolist()
+        applied = [(i, cmd) for i, cmd in self._commands.items() if alive[i]]
+        if applied:
+            ids = [i for i, _ in applied]
+            self.u[ids] = [cmd.u for _, cmd in applied]
+            self._tx_radius[ids] = [cmd.tx_radius for _, cmd in applied]
+        for i, cmd in applied:
             self._logical[i] = set(cmd.lmst)
-            self._tx_radius[i] = cmd.tx_radius
             self.net_change_sum += cmd.net_change
             self.commands_applied += 1
             if cmd.solve_ms > 0:
@@ -279,6 +297,7 @@ class WorldCore:
             self.obs_pos,
             self.obs_vel,
             self.alive,
+            tree=self._tree(),
         )
         self.pos, self.vel = res.pos, res.vel
         self.obs_pos = step_obstacles(self.obs_pos, self.obs_vel, s.dt)
@@ -355,7 +374,7 @@ class WorldCore:
         return self.metrics.result(extra)
 
 
-def setup_from_config(cfg) -> WorldSetup:  # type: ignore[no-untyped-def]
+def setup_from_config(cfg: Any) -> WorldSetup:
     """Build a :class:`WorldSetup` from a resolved `deploy.config.SwarmConfig`."""
     from world.events import parse_events
 
