@@ -188,7 +188,7 @@ class Sensors:
         vel = _vectors("velocities", velocities, self.n)
         opos = _vectors("obstacles_pos", obstacles_pos, self.m)
         ovel = _vectors("obstacles_vel", obstacles_vel, self.m)
-        live = _alive(alive, self.n)
+        live = None if alive is None else _alive(alive, self.n)
         if tree is not None and tree.n != self.n:
             raise ValueError(f"tree: built over {tree.n} points, expected {self.n}")
         args = (self._rad, self._range, opos, ovel, self._orad, live, self._oids, tree)
@@ -221,11 +221,14 @@ def _sense(
     opos: NDArray[np.float64],
     ovel: NDArray[np.float64],
     orad: NDArray[np.float64],
-    live: NDArray[np.bool_],
+    live: NDArray[np.bool_] | None,
     oids: NDArray[np.int64],
     tree: cKDTree | None,
 ) -> SensedBatch:
-    """The sensed objects of every robot, from checked arrays (see :func:`sense`)."""
+    """The sensed objects of every robot, from checked arrays (see :func:`sense`).
+
+    live None: every robot is alive.
+    """
     n, m = pos.shape[0], opos.shape[0]
     if n == 0:
         empty = np.zeros(0)
@@ -239,11 +242,15 @@ def _sense(
         tree = cKDTree(pos)
     r_max = float(rng_s.max())
     pairs = tree.query_pairs(_margin(r_max), output_type="ndarray").astype(np.int64)
-    obs_i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    tgt_j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    d = _pair_distance(pos[obs_i], pos[tgt_j])
-    ok = (d <= rng_s[obs_i]) & live[obs_i] & live[tgt_j]
-    obs_i, tgt_j = obs_i[ok], tgt_j[ok]
+    a, b = pairs[:, 0], pairs[:, 1]
+    d = _pair_distance(pos[a], pos[b])  # hypot(r_b − r_a): bit for bit the same both ways
+    a_sees, b_sees = d <= rng_s[a], d <= rng_s[b]
+    if live is not None:
+        both = live[a] & live[b]
+        a_sees &= both
+        b_sees &= both
+    obs_i = np.concatenate([a[a_sees], b[b_sees]])
+    tgt_j = np.concatenate([b[a_sees], a[b_sees]])
 
     # Robot-obstacle.
     if m > 0:
@@ -252,7 +259,9 @@ def _sense(
         oi = sdm["i"].astype(np.int64)
         oj = sdm["j"].astype(np.int64)
         od = _pair_distance(pos[oi], opos[oj])
-        ok_o = (od <= rng_s[oi]) & live[oi]
+        ok_o = od <= rng_s[oi]
+        if live is not None:
+            ok_o &= live[oi]
         oi, oj = oi[ok_o], oj[ok_o]
         # Sort every observer's hits by (kind, id): "obstacle" < "robot".
         observer = np.concatenate([oi, obs_i])
@@ -268,9 +277,11 @@ def _sense(
         all_vel = np.concatenate([ovel, vel])[row]
         all_rad = np.concatenate([orad, rad])[row]
     else:
-        # Robots only (the usual case): the same order, by (observer, id), and fewer copies.
-        order = np.lexsort((tgt_j, obs_i))
-        observer, ident = obs_i[order], tgt_j[order]
+        # Robots only (the usual case): the same order, by (observer, id), from one sort of
+        # unique integer keys.
+        key = obs_i * n + tgt_j
+        key.sort()
+        observer, ident = np.divmod(key, n)
         is_robot = np.ones(ident.size, np.bool_)
         all_pos, all_vel, all_rad = pos[ident], vel[ident], rad[ident]
 
