@@ -174,7 +174,7 @@ class Zygote(Child):
     # -- Child
     @property
     def returncode(self) -> int | None:
-        return self.proc.returncode
+        return self.proc.poll()  # also before its end of output has been read
 
     async def wait(self) -> int:
         if self.proc.returncode is not None:
@@ -281,6 +281,13 @@ class Zygote(Child):
         self._unforked.clear()
         if self._done is not None and not self._done.done():
             self._done.set_result(status)
+
+
+def _exited_early(child: Child) -> str:
+    return (
+        f"{child.name} exited with status {child.returncode} before the run finished; "
+        f"last lines of {child.log_path}:\n{child.tail()}"
+    )
 
 
 def _signal(child: Child, sig: int) -> None:
@@ -429,13 +436,15 @@ async def launch(
                 if c.returncode == 0 and essential:
                     # A clean exit: the world's `done` may still be on its way.
                     await asyncio.wait({done}, timeout=DONE_GRACE_S)
-                if not done.done() and (c.returncode != 0 or essential):
-                    raise RunFailed(
-                        f"{c.name} exited with status {c.returncode} before the run "
-                        f"finished; last lines of {c.log_path}:\n{c.tail()}"
-                    )
+                if c.returncode != 0 or (essential and not done.done()):
+                    raise RunFailed(_exited_early(c))
         d = done.result()
         if not d.ok:
+            # A child that died (the zygote, say) is the cause; the world's reason
+            # would only be what that did to it.
+            dead = [c for c in children if c.returncode not in (None, 0)]
+            if dead:
+                raise RunFailed(_exited_early(dead[0]))
             raise RunFailed(f"world: {d.reason} (see {log_dir / 'world.log'})")
         # Normal end: the world published shutdown; let everyone exit by themselves.
         remaining = [asyncio.create_task(c.wait()) for c in children if c.returncode is None]

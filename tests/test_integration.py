@@ -277,3 +277,33 @@ def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str) -> None:
     proc.stderr.close()
     assert f"interrupted by {sig}" in rest
     assert processes_with_env("LMST_SWARM_TEST_TAG", tag) == []
+
+
+def test_killed_zygote_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> None:
+    """SIGKILL the zygote mid-run: the launcher names it, ends its children, exits 1."""
+    import os
+    import signal
+
+    tag = str(tmp_path)
+    scenario = _small(tmp_path, seed=10, duration=120.0)
+    proc = start_run_until_progress(scenario, tmp_path / "run", tag)
+    zygotes = [
+        pid
+        for pid, cmdline in processes_with_env("LMST_SWARM_TEST_TAG", tag)
+        if "deploy.zygote" in cmdline and _parent(pid) == proc.pid
+    ]
+    assert len(zygotes) == 1, zygotes
+    os.kill(zygotes[0], signal.SIGKILL)
+    assert proc.stderr is not None
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 1
+    proc.stderr.close()
+    assert "zygote exited with status -9" in rest, rest
+    assert processes_with_env("LMST_SWARM_TEST_TAG", tag) == []
+
+
+def _parent(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("PPid:"):
+            return int(line.split()[1])
+    raise AssertionError(f"no PPid for {pid}")
