@@ -441,12 +441,10 @@ class MetricsAccumulator:
         both = live[a] & live[b]
         a_sees_b = both & (d <= ls[a])
         b_sees_a = both & (d <= ls[b])
-        obs = [a[a_sees_b], b[b_sees_a]]  # the robot that senses
+        viewer = np.concatenate([a[a_sees_b], b[b_sees_a]])  # the robot that senses
         tgt = np.concatenate([b[a_sees_b], a[b_sees_a]])  # the robot it senses
-        # Robot pairs are groups 0..P-1, obstacle views P, P+1, ...
-        group = [np.flatnonzero(a_sees_b), np.flatnonzero(b_sees_a)]
-        tgt_p, tgt_v = [p[tgt]], [v[tgt]]
-        tgt_s, tgt_vmax = [s[tgt]], [self._v_max[tgt]]
+        tgt_p, tgt_v, tgt_s, tgt_vmax = p[tgt], v[tgt], s[tgt], self._v_max[tgt]
+        seen = None  # the obstacles in sight, if there are obstacles
 
         if m:
             otree = cKDTree(op)
@@ -462,28 +460,28 @@ class MetricsAccumulator:
             )  # fmt: skip
             view_o = live[ri] & (od <= ls[ri])
             seen = oj[view_o]
-            obs.append(ri[view_o])
-            tgt_p.append(op[seen])
-            tgt_v.append(ov[seen])
-            tgt_s.append(self._orad[seen])
-            tgt_vmax.append(_norms(ov[seen]))  # obstacles: their actual speed
-            group.append(a.size + np.arange(seen.size))
+            viewer = np.concatenate([viewer, ri[view_o]])
+            tgt_p = np.concatenate([tgt_p, op[seen]])
+            tgt_v = np.concatenate([tgt_v, ov[seen]])
+            tgt_s = np.concatenate([tgt_s, self._orad[seen]])
+            tgt_vmax = np.concatenate([tgt_vmax, _norms(ov[seen])])  # obstacles: actual speed
 
-        viewer = np.concatenate(obs)
         if viewer.size:
-            dist, rate, theta, _ = pair_geometry(
-                p[viewer], v[viewer], np.concatenate(tgt_p), np.concatenate(tgt_v)
-            )
+            dist, rate, theta, _ = pair_geometry(p[viewer], v[viewer], tgt_p, tgt_v)
             safe = in_safety_region(
                 dist,
                 rate,
                 theta,
-                s[viewer] + np.concatenate(tgt_s),
+                s[viewer] + tgt_s,
                 self._a_max[viewer],
-                self._v_max[viewer] + np.concatenate(tgt_vmax),
+                self._v_max[viewer] + tgt_vmax,
             )
             unsafe = ~np.asarray(safe, dtype=np.bool_)
             if unsafe.any():
+                # Robot pairs are groups 0..P-1 (both of a pair's views), obstacle views P, P+1, ...
+                group = [np.flatnonzero(a_sees_b), np.flatnonzero(b_sees_a)]
+                if seen is not None:
+                    group.append(a.size + np.arange(seen.size))
                 self._violations += int(np.unique(np.concatenate(group)[unsafe]).size)
         return a, b, d, both
 
