@@ -124,12 +124,43 @@ def test_min_separation_matches_brute_force(n: int, m: int, seed: int, spread: f
         comm_range=np.full(n, 1.0),
     )
     expect = math.inf
+    prev = None
     for k in range(3):
         pos = rng.uniform(0, spread, (n, 2))
         opos = rng.uniform(0, spread, (m, 2))
         _tick(acc, k, pos, opos=opos)
         expect = min(expect, _brute_min_gap(pos, radii, opos, orad))
+        if prev is not None:
+            expect = min(expect, _brute_swept_gap(*prev, pos, opos, radii, orad))
+        prev = (pos, opos)
     assert acc.computed()["min_separation_m"] == pytest.approx(expect, rel=1e-12, abs=1e-12)
+
+
+def _brute_swept_gap(pos0, opos0, pos1, opos1, radii, orad):  # type: ignore[no-untyped-def]
+    """Min gap over every pair along the straight moves from one state to the next."""
+    from world.swept import segment_min_distance
+
+    best = math.inf
+    for i, j in itertools.combinations(range(len(pos0)), 2):
+        d = segment_min_distance((pos0[j] - pos0[i])[None], (pos1[j] - pos1[i])[None])[0]
+        best = min(best, d - radii[i] - radii[j])
+    for i in range(len(pos0)):
+        for o in range(len(opos0)):
+            d = segment_min_distance((opos0[o] - pos0[i])[None], (opos1[o] - pos1[i])[None])[0]
+            best = min(best, d - radii[i] - orad[o])
+    return best
+
+
+def test_robots_passing_through_each_other_between_ticks_collide() -> None:
+    """Eq. 16 moves robots in straight lines: a crossing inside one step is a contact."""
+    acc = _acc(2)
+    _tick(acc, 0, [[0.0, 0.0], [1.0, 0.02]])
+    _tick(acc, 1, [[1.0, 0.0], [0.0, 0.02]])  # swapped places: 1 m apart at both ticks
+    _tick(acc, 2, [[2.0, 0.0], [-1.0, 0.02]])
+    out = acc.computed()
+    assert out["collisions"] == 1
+    assert [(c["i"], c["j"], c["t"]) for c in out["collision_pairs"]] == [(0, 1, 0.1)]
+    assert out["min_separation_m"] == pytest.approx(0.02 - 0.2)
 
 
 def test_safety_region_violation_cases() -> None:

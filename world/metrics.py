@@ -18,6 +18,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from agents.safety import in_safety_region, pair_geometry
+from world.swept import swept_obstacle_gaps, swept_robot_gaps
 
 __all__ = [
     "COMPUTED_KEYS",
@@ -252,11 +253,12 @@ class MetricsAccumulator:
         self._ticks = 0
         self._t_last: float | None = None
         self._finished = False
-        self._contacts_rr: set[int] = set()
-        self._contacts_ro: set[int] = set()
         self._collisions = 0
         self._collision_pairs: list[dict[str, Any]] = []
         self._min_gap = math.inf
+        # Positions of the last state seen, for the swept check of the step since then.
+        self._prev_pos: NDArray[np.float64] | None = None
+        self._prev_obs: NDArray[np.float64] | None = None
         self._violations = 0
         self._max_speed = 0.0
         self._max_accel = 0.0
@@ -415,7 +417,7 @@ class MetricsAccumulator:
 
         Returns the near robot pairs (a, b), their distances and whether both ends are live.
         """
-        n, m = self._n, self._m
+        m = self._m
         op = _vectors("obstacles_pos", obstacles_pos, m)
         ov = _vectors("obstacles_vel", obstacles_vel, m)
         self._max_speed = max(self._max_speed, float(_norms(v).max()))
@@ -428,12 +430,24 @@ class MetricsAccumulator:
         d = _norms(p[b] - p[a])
         gap = d - s[a] - s[b]
         self._min_gap = min(self._min_gap, self._min_robot_gap(tree, p, gap))
-        touching = gap < 0.0
-        if touching.any():
-            ta, tb = a[touching], b[touching]
-            self._count_contacts(t, self._contacts_rr, ta * n + tb, ta, tb, "robot")
-        elif self._contacts_rr:
-            self._contacts_rr.clear()
+        prev = self._prev_pos
+        if prev is None:
+            # The first state: every pair touching now starts a contact.
+            touching = gap < 0.0
+            self._record_contacts(t, a[touching], b[touching], "robot")
+        else:
+            # The whole step since the last state, not only its ends (world/swept.py). On a
+            # straight segment the distance is convex, so a pair touches during one interval
+            # of the step: a new contact iff it touches and did not at the step's start.
+            # Pairs closer than the best gap so far at some instant: the exact minimum.
+            reach = max(self._min_gap, 0.0) if math.isfinite(self._min_gap) else 0.0
+            sa, sb, sgap = swept_robot_gaps(prev, p, s, reach=reach)
+            if sgap.size:
+                self._min_gap = min(self._min_gap, float(sgap.min()))
+                start_gap = _norms(prev[sb] - prev[sa]) - s[sa] - s[sb]
+                new = (sgap < 0.0) & (start_gap >= 0.0)
+                self._record_contacts(t, sa[new], sb[new], "robot")
+        self._prev_pos = p.copy()
 
         # Safety region (eq. 10) per view "robot i senses object j". A robot pair counts once
         # if either robot, sensing the other, finds it outside X^S (the views differ only in
@@ -453,11 +467,19 @@ class MetricsAccumulator:
             od = _norms(op[oj] - p[ri])
             ogap = od - s[ri] - self._orad[oj]
             self._min_gap = min(self._min_gap, self._min_obstacle_gap(tree, otree, p, ogap))
-            otouch = ogap < 0.0
-            self._count_contacts(
-                t, self._contacts_ro, ri[otouch] * m + oj[otouch], ri[otouch], oj[otouch],
-                "obstacle",
-            )  # fmt: skip
+            if prev is None or self._prev_obs is None:
+                otouch = ogap < 0.0
+                self._record_contacts(t, ri[otouch], oj[otouch], "obstacle")
+            else:
+                reach = max(self._min_gap, 0.0) if math.isfinite(self._min_gap) else 0.0
+                oprev = self._prev_obs
+                si, sj, sgap = swept_obstacle_gaps(prev, p, s, oprev, op, self._orad, reach)
+                if sgap.size:
+                    self._min_gap = min(self._min_gap, float(sgap.min()))
+                    start_gap = _norms(oprev[sj] - prev[si]) - s[si] - self._orad[sj]
+                    new = (sgap < 0.0) & (start_gap >= 0.0)
+                    self._record_contacts(t, si[new], sj[new], "obstacle")
+            self._prev_obs = op.copy()
             view_o = live[ri] & (od <= ls[ri])
             seen = oj[view_o]
             viewer = np.concatenate([viewer, ri[view_o]])
@@ -521,38 +543,21 @@ class MetricsAccumulator:
             bound = min(bound, float(np.min(od - self._radii[ri] - self._orad[oj])))
         return bound
 
-    def _count_contacts(
-        self,
-        t: float,
-        current: set[int],
-        keys: NDArray[np.int64],
-        first: NDArray[np.int64],
-        second: NDArray[np.int64],
-        kind: str,
+    def _record_contacts(
+        self, t: float, first: NDArray[np.intp], second: NDArray[np.intp], kind: str
     ) -> None:
-        """A contact event is a pair whose gap becomes negative; it counts once while it lasts.
+        """Count contact events that start in the step ending at t (pairs first, second).
 
-        keys, first, second: the pairs in contact now (key = first · size + second).
+        A contact event is a pair whose gap becomes negative; it counts once while it lasts.
         """
-        now = set(keys.tolist())
-        new = sorted(now - current)
-        if new:
-            self._collisions += len(new)
-            lookup = dict(
-                zip(
-                    keys.tolist(),
-                    zip(first.tolist(), second.tolist(), strict=True),
-                    strict=True,
-                )
-            )
-            for key in new:
-                if len(self._collision_pairs) >= MAX_COLLISION_RECORDS:
-                    break
-                i, j = lookup[key]
-                other = int(self._oids[j]) if kind == "obstacle" else j
-                self._collision_pairs.append({"t": t, "kind": kind, "i": i, "j": other})
-        current.clear()
-        current.update(now)
+        if first.size == 0:
+            return
+        self._collisions += int(first.size)
+        for i, j in zip(first.tolist(), second.tolist(), strict=True):
+            if len(self._collision_pairs) >= MAX_COLLISION_RECORDS:
+                break
+            other = int(self._oids[j]) if kind == "obstacle" else j
+            self._collision_pairs.append({"t": t, "kind": kind, "i": i, "j": other})
 
     # -- results -------------------------------------------------------------------------
 
