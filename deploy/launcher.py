@@ -106,8 +106,11 @@ def _chunks(ids: list[int], k: int) -> list[list[int]]:
 class _ZygoteChild(Child):
     """A world or agent process forked by the zygote; it reaps it and reports the status."""
 
-    def __init__(self, name: str, log_path: Path, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(
+        self, name: str, log_path: Path, loop: asyncio.AbstractEventLoop, zygote: Zygote
+    ) -> None:
         super().__init__(name, None, log_path)
+        self.zygote = zygote
         self._status: int | None = None
         self._done: asyncio.Future[int] = loop.create_future()
 
@@ -201,7 +204,7 @@ class Zygote(Child):
     def fork(self, name: str, args: list[str], log_dir: Path, env: dict[str, str]) -> Child:
         """Fork ``swarm ARGS`` as child ``name`` (its pid is known once it is forked)."""
         assert self._loop is not None, "attach() first"
-        child = _ZygoteChild(name, log_dir / f"{name}.log", self._loop)
+        child = _ZygoteChild(name, log_dir / f"{name}.log", self._loop, self)
         self._unforked[name] = child
         self._send(
             {"op": "fork", "name": name, "argv": args, "log": str(child.log_path), "env": env}
@@ -304,11 +307,13 @@ def _signal(child: Child, sig: int) -> None:
 async def _terminate(children: list[Child], grace: float = 5.0) -> None:
     """SIGTERM every live child's process group, then SIGKILL what is left.
 
-    The zygote, on SIGTERM, forks nothing more and reports its children's ends.
+    The zygote, on SIGTERM, forks nothing more and passes the SIGTERM on to its
+    children (so they get one, not two), then reports their ends.
     """
     live = [c for c in children if c.returncode is None]
     for c in live:
-        _signal(c, signal.SIGTERM)
+        if not (isinstance(c, _ZygoteChild) and c.zygote.returncode is None):
+            _signal(c, signal.SIGTERM)
     if not live:
         return
     _, pending = await asyncio.wait([asyncio.create_task(c.wait()) for c in live], timeout=grace)
