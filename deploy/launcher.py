@@ -438,7 +438,14 @@ async def launch(
             for task in finished & waits.keys():
                 c = waits[task]
                 essential = c.name in ("world", "zygote")
-                if c.returncode == 0 and essential:
+                if c.name == "world" and c.returncode == 0 and not done.done():
+                    # The world exits 0 only after a complete run with its outputs written;
+                    # its `done`, published just before its session closed, can be lost
+                    # with it (zenoh does not flush on close). The exit status is the record.
+                    if (out_dir / "metrics.json").exists():
+                        log.info("world exited 0 with its outputs written (no `done` seen)")
+                        done.set_result(Done(ok=True, reason="done", out_dir=""))
+                elif c.returncode == 0 and essential:
                     # A clean exit: the world's `done` may still be on its way.
                     await asyncio.wait({done}, timeout=DONE_GRACE_S)
                 if c.returncode != 0 or (essential and not done.done()):
