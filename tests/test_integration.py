@@ -180,6 +180,19 @@ def test_crashed_agent_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> No
     assert processes_with_env("LMST_SWARM_TEST_TAG", str(tmp_path)) == []
 
 
+def test_lost_done_message_still_ends_the_run_cleanly(tmp_path: Path) -> None:
+    """The world's last message can be lost as its session closes: its exit status 0
+    (after writing its outputs) is what the launcher goes by."""
+    res = swarm(
+        ["run", "--scenario", str(_small(tmp_path, seed=6, duration=2.0)), "--no-figures"],
+        tmp_path / "nodone",
+        env={"LMST_SWARM_FAULT": "world:no-done", "LMST_SWARM_TEST_TAG": str(tmp_path)},
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads((tmp_path / "nodone" / "metrics.json").read_text())["collisions"] == 0
+    assert processes_with_env("LMST_SWARM_TEST_TAG", str(tmp_path)) == []
+
+
 def test_killed_launcher_leaves_no_orphans(tmp_path: Path) -> None:
     """SIGKILL the launcher mid-run: its children notice (parent-death signal, router
     gone) and exit by themselves."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from collections.abc import Callable
 
@@ -195,9 +196,13 @@ class WorldRuntime:
             raise
         finally:
             try:
-                tr.publish(
-                    keys.ctl(self.run_id, "done"), encode(Done(ok=ok, reason=reason, out_dir=""))
-                )
+                # LMST_SWARM_FAULT=world:no-done (tests): the `done` is lost, as it can be
+                # when the session closes right after it.
+                if os.environ.get("LMST_SWARM_FAULT") != "world:no-done":
+                    tr.publish(
+                        keys.ctl(self.run_id, "done"),
+                        encode(Done(ok=ok, reason=reason, out_dir="")),
+                    )
                 self._shutdown_agents(reason)
             finally:
                 await tr.close()
