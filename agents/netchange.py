@@ -65,17 +65,37 @@ def _lens_area(l_r: float, r: float, x: float) -> float:
 @lru_cache(maxsize=1024)
 def _entry_mass(comm_range: float, r: float) -> float:
     """h(l, r) = S_0 p_e / γ (m²): p_e without the density 1/S_0 and the ratio γ."""
-    from scipy.integrate import quad  # lazy: import cost paid once, on first use
-
-    def integrand(x: float) -> float:
-        return 2.0 * x * _lens_area(comm_range, r, x) / (r * r)
-
     if r < 2.0 * comm_range:
-        lens, _ = quad(integrand, comm_range, comm_range + r)
-        return float(lens)
+        return _integral(comm_range, r, comm_range, comm_range + r)
     inside = math.pi * comm_range**2 * (r - 2.0 * comm_range) / r
-    lens, _ = quad(integrand, r - comm_range, r + comm_range)
-    return float(inside + lens)
+    return inside + _integral(comm_range, r, r - comm_range, r + comm_range)
+
+
+#: Gauss–Legendre nodes on θ ∈ [0, π] (substituted below), computed once.
+_QUADRATURE_NODES = 128
+
+
+@lru_cache(maxsize=1)
+def _nodes() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    from numpy.polynomial.legendre import leggauss
+
+    theta, weight = leggauss(_QUADRATURE_NODES)
+    return (theta + 1.0) * (math.pi / 2.0), weight * (math.pi / 2.0)
+
+
+def _integral(comm_range: float, r: float, a: float, b: float) -> float:
+    """∫_a^b 2 x S_1(x) / r² dx by Gauss–Legendre after x = a + (b − a)(1 − cos θ)/2.
+
+    The lens area vanishes like a power 3/2 at tangency (both ends of the interval);
+    the cosine substitution smooths that, so a fixed rule matches adaptive quadrature
+    (scipy's quad) to ~1e-10 for r ≥ 1e-2 l (tested) — without importing
+    scipy.integrate (0.2 s) in every process that starts a robot.
+    """
+    theta, weight = _nodes()
+    x = a + (b - a) * (1.0 - np.cos(theta)) / 2.0
+    dx = (b - a) / 2.0 * np.sin(theta)
+    values = np.array([2.0 * xi * _lens_area(comm_range, r, xi) for xi in x.tolist()]) / (r * r)
+    return float(np.sum(weight * values * dx))
 
 
 def entry_probability(comm_range: float, r: float, area: float, gamma: float) -> float:

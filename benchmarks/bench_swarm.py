@@ -5,8 +5,9 @@
 Runs the paper scenario with the zenoh backend (router, world, one process per
 robot) and with the in-process backend (the baseline: the same agent and world code
 without messaging), both timed from the command's start (start-up included), and
-prints JSON: wall times, real-time factors, the messaging overhead ratio, and the
-target checks of the README (0 collisions, bounds, final spread, LMST degree).
+prints JSON for the median run (by distributed wall time) — wall times, real-time
+factors, the messaging overhead ratio, and the target checks of the README (0
+collisions, bounds, final spread, LMST degree) — plus the real-time factors of all runs.
 """
 
 from __future__ import annotations
@@ -66,7 +67,9 @@ def main() -> None:
                 Path(tmp) / f"zenoh-{rep}",
             )
             rows.append((wall_i, wall_z, m_i, m_z))
-    wall_i, wall_z, m_i, m_z = min(rows, key=lambda r: r[1])
+    all_z = sorted(r[1] for r in rows)
+    all_i = sorted(r[0] for r in rows)
+    wall_i, wall_z, m_i, m_z = sorted(rows, key=lambda r: r[1])[len(rows) // 2]  # the median run
     keys = (
         "collisions",
         "max_speed",
@@ -89,6 +92,9 @@ def main() -> None:
         "inproc_real_time_factor": round(a.duration / wall_i, 2),
         "zenoh_real_time_factor": round(a.duration / wall_z, 2),
         "messaging_overhead_ratio": round(wall_z / wall_i, 2),
+        "zenoh_real_time_factor_all_runs": [round(a.duration / w, 2) for w in all_z],
+        "inproc_real_time_factor_all_runs": [round(a.duration / w, 2) for w in all_i],
+        "zenoh_world_tick_ms": {k: round(v, 2) for k, v in m_z.get("world_tick_ms", {}).items()},
         "zenoh_tick_loop_s": round(m_z["wall_s"], 3),
         "same_trajectory_metrics": all(m_i[k] == m_z[k] for k in keys if "qp_solve" not in k),
         "zenoh": {k: m_z.get(k) for k in keys},

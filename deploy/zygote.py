@@ -50,7 +50,6 @@ from typing import Any
 PRELOAD = (
     "numpy",
     "scipy.sparse",
-    "scipy.integrate",
     "scipy.spatial",
     "clarabel",
     "msgpack",

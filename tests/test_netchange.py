@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.integrate import quad
+from scipy.integrate import IntegrationWarning, quad
 
 from agents import netchange
 from agents.netchange import (
@@ -54,7 +55,9 @@ def test_lens_area_is_the_standard_formula(comm_range, r, frac):
     scale = max(comm_range, r) ** 2
     assert lens_area(comm_range, r, x) == pytest.approx(
         standard_lens(comm_range, r, x),
-        abs=1e-6 * scale,  # acos near ±1 at tangency
+        # acos near ±1 at tangency amplifies rounding to ~sqrt(eps · l / x) rad: a few
+        # 1e-6 of the scale when the disks are nearly internally tangent (x ~ 1e-5 l).
+        abs=1e-5 * scale,
     )
 
 
@@ -273,3 +276,27 @@ def test_count_leavers_equals_expected_leaving() -> None:
         pos = rng.uniform(-10, 10, (m, 2))
         vel = rng.uniform(-2, 2, (m, 2))
         assert count_leavers(own, pos, vel, 8.0, 0.5) == expected_leaving(own, pos, vel, 8.0, 0.5)
+
+
+@pytest.mark.parametrize("comm_range", [0.5, 1.0, 8.0, 50.0])
+@pytest.mark.parametrize("ratio", [0.01, 0.1, 0.25, 0.9, 1.0, 1.5, 1.999, 2.0, 2.001, 5.0, 100.0])
+def test_entry_mass_matches_adaptive_quadrature(comm_range: float, ratio: float) -> None:
+    """The fixed Gauss–Legendre rule (no scipy.integrate at run time) against quad."""
+    from agents.netchange import _entry_mass, _lens_area
+
+    r = ratio * comm_range
+
+    def integrand(x: float) -> float:
+        return 2.0 * x * _lens_area(comm_range, r, x) / (r * r)
+
+    with warnings.catch_warnings():
+        # At small r/l the lens-area formula itself is only ~1e-9 exact (acos near ±1):
+        # quad notices the round-off; the reference is still good to the tolerance.
+        warnings.simplefilter("ignore", IntegrationWarning)
+        if r < 2.0 * comm_range:
+            expected, _ = quad(integrand, comm_range, comm_range + r, limit=200, epsrel=1e-11)
+        else:
+            lens, _ = quad(integrand, r - comm_range, r + comm_range, limit=200, epsrel=1e-11)
+            expected = math.pi * comm_range**2 * (r - 2.0 * comm_range) / r + lens
+    tolerance = 1e-9 if ratio >= 0.1 else 1e-7
+    assert _entry_mass.__wrapped__(comm_range, r) == pytest.approx(expected, rel=tolerance)

@@ -12,11 +12,13 @@ import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
+
+if TYPE_CHECKING:  # the caller builds the tree; importing scipy here cost the launcher 0.27 s
+    from scipy.spatial import cKDTree
 
 __all__ = [
     "MAX_LINK_COUNTER_ROBOTS",
