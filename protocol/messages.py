@@ -300,52 +300,74 @@ def _finite_pair(v: object) -> bool:
 
 def _plain_ids(ids: object, own: int) -> bool:
     """Wire neighbour ids already as the codec normalises them: sorted, unique, not own."""
+    if type(ids) is not tuple:
+        return False
+    if len(ids) <= 1:  # the usual LMST degree is 1-3
+        return not ids or (type(ids[0]) is int and 0 <= ids[0] <= MAX_INT and ids[0] != own)
     return (
-        type(ids) is tuple
-        and len(ids) <= MAX_LMST
+        len(ids) <= MAX_LMST
         and all(type(j) is int and 0 <= j <= MAX_INT for j in ids)
         and all(a < b for a, b in itertools.pairwise(ids))
         and own not in ids
     )
 
 
-def _positive_float(v: object) -> bool:
-    return type(v) is float and math.isfinite(v) and v > 0.0
-
-
 def _beacon_from_wire(wire: Mapping[str, Any]) -> Beacon:
     """Decode one beacon of a batch: a tight check of the common, well-formed case.
 
-    Every robot decodes a few beacons per tick; the generic field-by-field path was
+    Every robot decodes tens of beacons per tick; the generic field-by-field path was
     most of that. Anything unusual (ints for floats, unsorted lmst, a missing field)
     takes the generic path, which gives the precise error.
     """
-    i, seq, t, lmst = wire.get("id"), wire.get("seq"), wire.get("t"), wire.get("lmst")
-    pos, vel = wire.get("pos"), wire.get("vel")
-    rng, radius, v_max, a_max = (wire.get(n) for n in ("range", "radius", "v_max", "a_max"))
+    get = wire.get
+    i, seq, t, pos, vel = get("id"), get("seq"), get("t"), get("pos"), get("vel")
+    rng, radius, v_max, a_max = get("range"), get("radius"), get("v_max"), get("a_max")
+    lmst = get("lmst")
     if (
-        type(i) is int
-        and 0 <= i <= MAX_INT
+        type(pos) is tuple
+        and type(vel) is tuple
+        and len(pos) == 2
+        and len(vel) == 2
+        and type(i) is int
         and type(seq) is int
-        and 0 <= seq <= MAX_INT
         and type(t) is float
-        and math.isfinite(t)
-        and t >= 0.0
-        and _finite_pair(pos)
-        and _finite_pair(vel)
-        and _positive_float(rng)
-        and _positive_float(radius)
-        and _positive_float(v_max)
-        and _positive_float(a_max)
-        and _plain_ids(lmst, i)
+        and type(rng) is float
+        and type(radius) is float
+        and type(v_max) is float
+        and type(a_max) is float
     ):
-        beacon = object.__new__(Beacon)
-        for name, value in (
-            ("id", i), ("seq", seq), ("t", t), ("pos", pos), ("vel", vel), ("range", rng),
-            ("radius", radius), ("v_max", v_max), ("a_max", a_max), ("lmst", lmst),
-        ):  # fmt: skip
-            object.__setattr__(beacon, name, value)
-        return beacon
+        px, py = pos
+        vx, vy = vel
+        if (
+            type(px) is float
+            and type(py) is float
+            and type(vx) is float
+            and type(vy) is float
+            # A finite sum means finite terms (NaN and ±inf propagate; an overflow to
+            # inf only sends a valid beacon down the generic path).
+            and math.isfinite(px + py + vx + vy + t + rng + radius + v_max + a_max)
+            and 0 <= i <= MAX_INT
+            and 0 <= seq <= MAX_INT
+            and t >= 0.0
+            and rng > 0.0
+            and radius > 0.0
+            and v_max > 0.0
+            and a_max > 0.0
+            and _plain_ids(lmst, i)
+        ):
+            beacon = object.__new__(Beacon)
+            put = object.__setattr__
+            put(beacon, "id", i)
+            put(beacon, "seq", seq)
+            put(beacon, "t", t)
+            put(beacon, "pos", pos)
+            put(beacon, "vel", vel)
+            put(beacon, "range", rng)
+            put(beacon, "radius", radius)
+            put(beacon, "v_max", v_max)
+            put(beacon, "a_max", a_max)
+            put(beacon, "lmst", lmst)
+            return beacon
     return Beacon(*[_get(wire, name) for name in Beacon._fields])
 
 
