@@ -27,7 +27,7 @@ import logging
 import math
 import numbers
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Final, TypeVar
 
@@ -898,6 +898,44 @@ def encode_state_arrays(
     }
     packed: bytes = msgpack.packb(wire, use_bin_type=True)
     return packed
+
+
+def pack_nested_beacon(beacon: Beacon) -> bytes:
+    """The msgpack bytes of ``beacon`` as an element of an RxBatch (a map without ``v``).
+
+    The world delivers each beacon to about ten receivers per tick; packing it once and
+    splicing the bytes (:func:`encode_rx_batch`) avoids packing it ten times.
+    """
+    packed: bytes = msgpack.packb(beacon.to_wire(), use_bin_type=True)
+    return packed
+
+
+def encode_rx_batch(robot_id: int, k: int, t: float, packed_beacons: Sequence[bytes]) -> bytes:
+    """The bytes of ``encode(RxBatch(robot_id, k, t, beacons))`` from beacons packed by
+    :func:`pack_nested_beacon` (byte-identical, tested).
+
+    msgpack is a concatenation format: a map header, the keys and values in order, and
+    inside ``beacons`` an array header followed by the elements' bytes. The producer
+    (the world) vouches for the beacons (each was decoded and validated on arrival, and
+    none is robot ``robot_id``'s own); receivers decode and validate everything.
+    """
+    packer = msgpack.Packer(use_bin_type=True)
+    return b"".join(
+        (
+            packer.pack_map_header(5),
+            packer.pack("id"),
+            packer.pack(int(robot_id)),
+            packer.pack("k"),
+            packer.pack(int(k)),
+            packer.pack("t"),
+            packer.pack(float(t)),
+            packer.pack("beacons"),
+            packer.pack_array_header(len(packed_beacons)),
+            *packed_beacons,
+            packer.pack("v"),
+            packer.pack(SCHEMA_VERSION),
+        )
+    )
 
 
 def decode(payload: bytes, expected: type[M]) -> M:

@@ -787,3 +787,14 @@ def test_state_without_sensed_objects_has_empty_columns() -> None:
     assert len(st.sensed) == 0
     assert st.sensed.pos.shape == (0, 2)
     assert st.sensed == ()
+
+
+def test_spliced_rx_batch_is_byte_identical_to_encode() -> None:
+    from protocol.messages import encode_rx_batch, pack_nested_beacon
+
+    beacons = (BEACON, dataclasses.replace(BEACON, id=9, seq=4, lmst=(3,), t=2.5))
+    for batch in (beacons, beacons[:1], ()):
+        expected = encode(RxBatch(5, 42, 4.2, batch))
+        spliced = encode_rx_batch(5, 42, 4.2, [pack_nested_beacon(b) for b in batch])
+        assert spliced == expected
+        assert decode(spliced, RxBatch) == RxBatch(5, 42, 4.2, batch)

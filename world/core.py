@@ -21,7 +21,13 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from protocol.messages import Beacon, Command, RxBatch, encode, encode_state_arrays
+from protocol.messages import (
+    Beacon,
+    Command,
+    encode_rx_batch,
+    encode_state_arrays,
+    pack_nested_beacon,
+)
 from world.channel import Channel, ChannelConfig
 from world.events import ChannelChange, EventSchedule, Kill, Restart
 from world.metrics import MetricsAccumulator
@@ -164,6 +170,7 @@ class WorldCore:
         kinds = sensed.kind_names()
         ids, pos, vel, radius = sensed.ids, sensed.pos, sensed.vel, sensed.radius
         out: dict[int, tuple[bytes, bytes | None]] = {}
+        packed: dict[int, bytes] = {}  # id(beacon) -> its bytes in a batch (alive this call)
         for i in self.live_ids():
             lo, hi = start[i], start[i + 1]
             state = encode_state_arrays(
@@ -179,7 +186,13 @@ class WorldCore:
                 radius[lo:hi],
             )
             got = deliveries.get(i)
-            rx = encode(RxBatch(id=i, k=k, t=t, beacons=tuple(got))) if got else None
+            rx = None
+            if got:
+                # Each beacon goes to ~10 receivers: pack it once, splice the bytes.
+                for b in got:
+                    if id(b) not in packed:
+                        packed[id(b)] = pack_nested_beacon(b)
+                rx = encode_rx_batch(i, k, t, [packed[id(b)] for b in got])
             out[i] = (state, rx)
         return out
 
