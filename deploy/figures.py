@@ -384,6 +384,38 @@ def _separation(run: _Run) -> tuple[np.ndarray, np.ndarray]:
     return rr, ro
 
 
+def _step_separation(run: _Run, rr: np.ndarray, ro: np.ndarray) -> np.ndarray:
+    """Min gap during each step k → k+1 (K−1,), m: eq. 16 moves bodies in straight
+    lines between samples, so the closest approach inside a step has a closed form
+    (world/swept.py; the same rule as `collisions` and `min_separation_m`)."""
+    from world.swept import swept_obstacle_gaps, swept_robot_gaps
+
+    out = np.full(max(run.n_samples - 1, 0), np.nan)
+    for k in range(run.n_samples - 1):
+        ends = np.nanmin([rr[k], rr[k + 1], ro[k], ro[k + 1], np.inf])
+        reach = max(float(ends), 0.0) if np.isfinite(ends) else 0.0
+        idx = np.flatnonzero(run.alive[k] & run.alive[k + 1])
+        best = float(ends)
+        if idx.size >= 2:
+            _, _, gap = swept_robot_gaps(
+                run.pos[k, idx], run.pos[k + 1, idx], run.radius[idx], reach=reach
+            )
+            best = min(best, float(gap.min(initial=np.inf)))
+        if idx.size and run.n_obstacles:
+            _, _, gap = swept_obstacle_gaps(
+                run.pos[k, idx],
+                run.pos[k + 1, idx],
+                run.radius[idx],
+                run.obstacle_pos[k],
+                run.obstacle_pos[k + 1],
+                run.obstacle_radius,
+                reach=reach,
+            )
+            best = min(best, float(gap.min(initial=np.inf)))
+        out[k] = best if np.isfinite(best) else np.nan
+    return out
+
+
 def _spread(run: _Run) -> np.ndarray:
     """max_i ||v_i - v_bar|| over alive robots per sample, (K,) m/s; NaN if none alive."""
     out = np.full(run.n_samples, np.nan)
@@ -993,10 +1025,23 @@ def _separation_fig(run: _Run, path: Path) -> Path:
         fontsize=7,
         color="0.4",
     )
+    steps = _step_separation(run, rr, ro)
+    if steps.size and np.isfinite(steps).any():
+        # Inside a step the gap can dip below both ends (two bodies passing each other).
+        mid = 0.5 * (run.t[:-1] + run.t[1:])
+        ax.plot(mid, steps, color="tab:orange", lw=0.9, ls="--", label="min during each step")
+        ax.legend(fontsize=8, loc="best")
     if np.isfinite(both).any():
         k = int(np.nanargmin(both))
-        headline = f"min gap {both[k]:.3f} m at t = {run.t[k]:.1f} s"
-        _symlog_ticks(ax, float(both[k]), float(np.nanmax(np.fmax(rr, ro))), linthresh)
+        headline = f"min gap {both[k]:.3f} m at t = {run.t[k]:.1f} s (samples)"
+        low = float(both[k])
+        if steps.size and np.isfinite(steps).any() and np.nanmin(steps) < both[k]:
+            j = int(np.nanargmin(steps))
+            low = float(steps[j])
+            headline = (
+                f"min gap {steps[j]:.3f} m during the step {run.t[j]:.1f}–{run.t[j + 1]:.1f} s"
+            )
+        _symlog_ticks(ax, low, float(np.nanmax(np.fmax(rr, ro))), linthresh)
     else:
         headline = "no pair of bodies to measure"
     in_contact = float(_sample_durations(run.t)[contact].sum())
