@@ -274,6 +274,10 @@ class Zygote(Child):
         except subprocess.TimeoutExpired:  # closed its stdout but lives on: end it
             self.proc.kill()
             status = self.proc.wait()
+        # The zygote's own status first, so that the launcher sees the cause before the
+        # knock-on exits of the children below.
+        if self._done is not None and not self._done.done():
+            self._done.set_result(status)
         for child in list(self._by_pid.values()):
             # Forked but never reported (the zygote was killed): make sure it is gone.
             _signal(child, signal.SIGKILL)
@@ -282,8 +286,6 @@ class Zygote(Child):
             child.exited(-signal.SIGTERM)  # never started
         self._by_pid.clear()
         self._unforked.clear()
-        if self._done is not None and not self._done.done():
-            self._done.set_result(status)
 
 
 def _exited_early(child: Child) -> str:
@@ -435,7 +437,10 @@ async def launch(
             finished, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
             if stop_signal in finished:
                 raise Interrupted(f"interrupted by {signal.Signals(stop_signal.result()).name}")
-            for task in finished & waits.keys():
+            # The zygote first: when it dies its children die with it, and the run's
+            # error must name the cause, not a knock-on exit seen in the same batch.
+            ended = sorted(finished & waits.keys(), key=lambda task: waits[task].name != "zygote")
+            for task in ended:
                 c = waits[task]
                 essential = c.name in ("world", "zygote")
                 if c.name == "world" and c.returncode == 0 and not done.done():
