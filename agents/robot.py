@@ -90,6 +90,9 @@ class RobotAgent:
         """Forget everything (an agent restart): empty table, sequence from 0."""
         self.table = NeighbourTable(self.params.id, self.params.ttl)
         self.seq = 0
+        #: LN_i, the tree neighbours of this robot's own LMST: what its beacons announce
+        self.tree: frozenset[int] = frozenset()
+        #: the logical neighbours it controls with: LN_i, or its plus / minus variant
         self.logical: frozenset[int] = frozenset()
         self.state: State | None = None
         self.beacons_rejected = 0
@@ -150,7 +153,9 @@ class RobotAgent:
             radius=p.radius,
             v_max=p.v_max,
             a_max=p.a_max,
-            lmst=tuple(sorted(self.logical)),
+            # LN_i itself, whatever the variant: receivers build plus / minus from it
+            # (announcing the minus set would empty it: nobody would ever be listed).
+            lmst=tuple(sorted(self.tree)),
         )
         self.seq += 1
         return beacon
@@ -171,6 +176,7 @@ class RobotAgent:
         ranges = np.array([*nb.comm_range[:centre], p.comm_range, *nb.comm_range[centre:]])
         tree_rows, lmst_radius = local_tree_rows(xy, ranges, centre)
         own_ln = {ids[r] for r in tree_rows}
+        self.tree = frozenset(own_ln)
         if p.lmst_variant != "directed":
             neighbour_ln = {j: set(self.table.lmst_of(j)) for j in nb.ids}
             own_ln = local_variant(p.id, own_ln, neighbour_ln, p.lmst_variant)
