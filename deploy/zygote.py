@@ -50,7 +50,6 @@ from typing import Any
 PRELOAD = (
     "numpy",
     "scipy.sparse",
-    "scipy.spatial",
     "clarabel",
     "msgpack",
     "agents.controller",
@@ -58,12 +57,11 @@ PRELOAD = (
     "agents.runtime",
     "deploy.build",
     "deploy.cli",
-    "deploy.rundir",
     "protocol.transport",
-    "world.core",
-    "world.recorder",
-    "world.runtime",
 )
+# Not preloaded: the world's own modules (scipy.spatial, world.*, deploy.rundir, ~0.3 s).
+# There is one world, so the zygote gains nothing by importing them for it; the world
+# imports them after its fork while the agents start, off the critical path.
 
 
 KILL_AFTER_S = 5.0  # after SIGTERM, children still alive get SIGKILL
