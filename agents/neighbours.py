@@ -204,21 +204,13 @@ class NeighbourTable:
             a timestamp ahead of ``now`` (clock skew) is not extrapolated backwards.
             Does not remove anything; :meth:`expire` does.
         """
-        now = _checks.number(now, "now")
-        result: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for j in sorted(self._entries):
-            info = self._entries[j]
-            age = now - info.t
-            if age > self.ttl:
-                continue
-            result[j] = (info.pos + info.vel * max(age, 0.0), info.vel)
-        return result
+        snap = self.snapshot(now)
+        return {j: (snap.pos[r], snap.vel[r]) for r, j in enumerate(snap.ids)}
 
     def snapshot(self, now: float) -> Snapshot:
         """The live entries at ``now`` as arrays, rows in increasing id order.
 
-        Same dead reckoning as :meth:`predicted` (bit for bit: the same elementwise
-        operations), in one pass and without a dict of small arrays.
+        The one place that dead-reckons: :meth:`predicted` is this as a dict of rows.
         """
         now = _checks.number(now, "now")
         live = [

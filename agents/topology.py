@@ -392,11 +392,8 @@ def transmission_radius(
     missing = [j for j in others if j not in positions]
     if missing:
         raise ValueError(f"positions: no position for logical neighbours {missing}")
-    if not others:
-        return 0.0
     xy = _check_positions([positions[centre_id], *(positions[j] for j in others)])
-    far = np.arange(1, xy.shape[0], dtype=np.intp)
-    return float(_pair_distances(xy, np.zeros_like(far), far).max())
+    return farthest(xy, 0, range(1, xy.shape[0]))
 
 
 def power_ratio(tx_radii: ArrayLike, max_ranges: ArrayLike, alpha: float = 2.0) -> float:

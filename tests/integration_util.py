@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from world.metrics import SPEC_KEYS
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -77,28 +79,9 @@ control_period = 0.1
 v_init = [0.2, 0.6]
 """
 
-DETERMINISTIC_KEYS = (
-    "collisions",
-    "min_separation_m",
-    "safety_region_violations",
-    "max_speed",
-    "max_accel",
-    "velocity_spread_initial",
-    "velocity_spread_final",
-    "convergence_time_s",
-    "physical_connected_fraction",
-    "lmst_connected_fraction",
-    "mean_physical_degree",
-    "mean_logical_degree",
-    "max_logical_degree",
-    "beacons_sent",
-    "beacons_delivered",
-    "beacons_lost",
-    "observed_loss_rate",
-    "qp_solves",
-    "qp_slack_active",
-    "transmit_power_ratio",
-)
+#: metrics.json keys (SPEC §8) that a seed fixes: all but those timed on the wall clock.
+WALL_CLOCK_KEYS = frozenset({"wall_s", "qp_solve_ms_p50", "qp_solve_ms_p99"})
+DETERMINISTIC_KEYS = tuple(k for k in SPEC_KEYS if k not in WALL_CLOCK_KEYS)
 
 
 def processes_mentioning(text: str) -> list[tuple[int, str]]:

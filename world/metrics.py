@@ -441,7 +441,7 @@ class MetricsAccumulator:
             # of the step: a new contact iff it touches and did not at the step's start.
             # Pairs closer than the best gap so far at some instant: the exact minimum.
             reach = max(self._min_gap, 0.0) if math.isfinite(self._min_gap) else 0.0
-            sa, sb, sgap = swept_robot_gaps(prev, p, s, reach=reach)
+            sa, sb, sgap = swept_robot_gaps(prev, p, s, reach=reach, tree=tree)
             if sgap.size:
                 self._min_gap = min(self._min_gap, float(sgap.min()))
                 start_gap = _norms(prev[sb] - prev[sa]) - s[sa] - s[sb]

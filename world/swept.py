@@ -32,7 +32,9 @@ def segment_min_distance(d0: FloatArray, d1: FloatArray) -> FloatArray:
     return np.hypot(closest[:, 0], closest[:, 1])
 
 
-def _candidates(prev: FloatArray, now: FloatArray, reach: float) -> tuple[IntArray, IntArray]:
+def _candidates(
+    prev: FloatArray, now: FloatArray, reach: float, tree: cKDTree | None
+) -> tuple[IntArray, IntArray]:
     """Pairs (a < b) of bodies that can come within ``reach`` (m) of each other in the step.
 
     Two bodies whose end positions are farther apart than reach plus both
@@ -42,19 +44,25 @@ def _candidates(prev: FloatArray, now: FloatArray, reach: float) -> tuple[IntArr
         empty = np.zeros(0, dtype=np.intp)
         return empty, empty
     moved = np.hypot(*(now - prev).T)
-    pairs = cKDTree(now).query_pairs(r=reach + 2.0 * float(moved.max()), output_type="ndarray")
+    tree = cKDTree(now) if tree is None else tree
+    pairs = tree.query_pairs(r=reach + 2.0 * float(moved.max()), output_type="ndarray")
     return pairs[:, 0].astype(np.intp), pairs[:, 1].astype(np.intp)
 
 
 def swept_robot_gaps(
-    prev: FloatArray, now: FloatArray, radius: FloatArray, reach: float
+    prev: FloatArray,
+    now: FloatArray,
+    radius: FloatArray,
+    reach: float,
+    tree: cKDTree | None = None,
 ) -> tuple[IntArray, IntArray, FloatArray]:
     """Robot pairs (a, b, gap) whose surfaces came within ``reach`` (m) during the step.
 
     gap = closest centre distance over the step − (s_a + s_b), in m (negative: contact).
-    Only pairs with gap < reach are returned, a < b, sorted by (a, b).
+    Only pairs with gap < reach are returned, a < b, sorted by (a, b). ``tree``: a
+    cKDTree the caller already built over ``now`` (the world shares one per tick).
     """
-    a, b = _candidates(prev, now, reach + 2.0 * float(radius.max(initial=0.0)))
+    a, b = _candidates(prev, now, reach + 2.0 * float(radius.max(initial=0.0)), tree)
     if a.size == 0:
         return a, b, np.zeros(0)
     gap = segment_min_distance(prev[b] - prev[a], now[b] - now[a]) - radius[a] - radius[b]
