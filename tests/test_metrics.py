@@ -221,11 +221,13 @@ def _view_unsafe(ri, vi, pj, vj, sense: float, l_pair: float, a_max: float, vrel
     return not in_safety_region(d, rate, theta, l_pair, a_max, vrel)
 
 
-def test_safety_violations_match_scalar_reference() -> None:
+@pytest.mark.parametrize("uniform_a_max", [False, True])
+def test_safety_violations_match_scalar_reference(uniform_a_max: bool) -> None:
+    # A pair's two views are evaluated once when their a_max agree, twice otherwise.
     rng = np.random.default_rng(21)
     n, m = 15, 3
     ls = rng.uniform(1.0, 4.0, n)
-    a_max = rng.uniform(0.05, 1.0, n)
+    a_max = np.full(n, 0.3) if uniform_a_max else rng.uniform(0.05, 1.0, n)
     radii = rng.uniform(0.05, 0.2, n)
     orad = rng.uniform(0.1, 0.5, m)
     acc = _acc(n, m, sense_range=ls, a_max=a_max, radii=radii, obstacle_radius=orad)

@@ -451,24 +451,28 @@ class MetricsAccumulator:
         """Pair-ticks outside eq. 10's X^S, per view "robot i senses object j".
 
         A robot pair counts once if either robot, sensing the other, finds it outside
-        X^S (the views differ only in a_max and in who senses whom); all views are
-        evaluated in one vectorised call.
+        X^S. Its two views share dist, range rate and theta bit for bit (swapping i and
+        j negates r_ij and v_i − v_j exactly), l and v_max_i + v_max_j; only a_max may
+        differ. So each sensed pair is evaluated once, with the a_max of a robot that
+        senses the other, and a second time only where both sense each other and their
+        a_max differ. All views are evaluated in one vectorised call.
         """
-        s, ls = self._radii, self._sense
+        s, ls, am = self._radii, self._sense, self._a_max
         pairs, d = near
         a, b = pairs[:, 0], pairs[:, 1]
         both = live[a] & live[b]
         a_sees_b = both & (d <= ls[a])
         b_sees_a = both & (d <= ls[b])
-        viewer = np.concatenate([a[a_sees_b], b[b_sees_a]])  # the robot that senses
-        tgt = np.concatenate([b[a_sees_b], a[b_sees_a]])  # the robot it senses
-        tgt_p, tgt_v, tgt_s, tgt_vmax = p[tgt], v[tgt], s[tgt], self._v_max[tgt]
-        seen = None  # the obstacles in sight, if there are obstacles
+        sensed = np.flatnonzero(a_sees_b | b_sees_a)
+        i, j, by_a = a[sensed], b[sensed], a_sees_b[sensed]
+        twice = np.flatnonzero(by_a & b_sees_a[sensed] & (am[i] != am[j]))
+        tgt_p, tgt_v, tgt_s, tgt_vmax = p[j], v[j], s[j], self._v_max[j]
+        viewer = i
         if obstacle_views is not None:
             ri, oj, od = obstacle_views
             view_o = live[ri] & (od <= ls[ri])
             seen = oj[view_o]
-            viewer = np.concatenate([viewer, ri[view_o]])
+            viewer = np.concatenate([i, ri[view_o]])
             tgt_p = np.concatenate([tgt_p, op[seen]])
             tgt_v = np.concatenate([tgt_v, ov[seen]])
             tgt_s = np.concatenate([tgt_s, self._orad[seen]])
@@ -476,21 +480,19 @@ class MetricsAccumulator:
         if viewer.size == 0:
             return
         dist, rate, theta, _ = pair_geometry(p[viewer], v[viewer], tgt_p, tgt_v)
-        safe = in_safety_region(
-            dist,
-            rate,
-            theta,
-            s[viewer] + tgt_s,
-            self._a_max[viewer],
-            self._v_max[viewer] + tgt_vmax,
-        )
+        l_pair, v_rel = s[viewer] + tgt_s, self._v_max[viewer] + tgt_vmax
+        a_view = am[viewer]
+        a_view[: sensed.size] = np.where(by_a, am[i], am[j])  # a robot that senses the other
+        if twice.size:  # and the other one's view, where it differs
+            dist, rate, theta, l_pair, v_rel = (
+                np.concatenate([x, x[twice]]) for x in (dist, rate, theta, l_pair, v_rel)
+            )
+            a_view = np.concatenate([a_view, am[j[twice]]])
+        safe = in_safety_region(dist, rate, theta, l_pair, a_view, v_rel)
         unsafe = ~np.asarray(safe, dtype=np.bool_)
-        if unsafe.any():
-            # Robot pairs are groups 0..P-1 (both of a pair's views), obstacle views P, P+1, ...
-            group = [np.flatnonzero(a_sees_b), np.flatnonzero(b_sees_a)]
-            if seen is not None:
-                group.append(a.size + np.arange(seen.size))
-            self._violations += int(np.unique(np.concatenate(group)[unsafe]).size)
+        unsafe[twice] |= unsafe[viewer.size :]  # a pair is unsafe if either view is
+        # Each robot pair once; each obstacle view on its own.
+        self._violations += int(np.count_nonzero(unsafe[: viewer.size]))
 
     def _record_contacts(
         self, t: float, first: NDArray[np.intp], second: NDArray[np.intp], kind: str
