@@ -258,11 +258,29 @@ def _plain_ids(ids: object, own: int, max_len: int) -> bool:
     """Wire neighbour ids already as the codec normalises them: sorted, unique, not own."""
     if type(ids) is not tuple:
         return False
-    if len(ids) <= 1:  # the usual LMST degree is 1-3
+    # The usual LMST degree is 1-3: those lengths unrolled (a chained comparison instead
+    # of generator expressions, a quarter of the time).
+    n = len(ids)
+    if n > max_len:
+        return False
+    if n == 2:
+        a, b = ids
+        return type(a) is int and type(b) is int and 0 <= a < b <= MAX_INT and a != own != b
+    if n == 3:
+        a, b, c = ids
+        return (
+            type(a) is int
+            and type(b) is int
+            and type(c) is int
+            and 0 <= a < b < c <= MAX_INT
+            and own != a
+            and own != b
+            and own != c
+        )
+    if n <= 1:
         return not ids or (type(ids[0]) is int and 0 <= ids[0] <= MAX_INT and ids[0] != own)
     return (
-        len(ids) <= max_len
-        and all(type(j) is int and 0 <= j <= MAX_INT for j in ids)
+        all(type(j) is int and 0 <= j <= MAX_INT for j in ids)
         and all(a < b for a, b in itertools.pairwise(ids))
         and own not in ids
     )
