@@ -309,6 +309,25 @@ def _nested_from_wire(value: object, name: str, max_len: int, item_type: Any) ->
     return tuple(items)
 
 
+def _nested_fast(value: object, max_len: int, from_wire: Any, own: int) -> tuple[Any, ...] | None:
+    """The nested messages of a plainly well-formed wire list, none of them robot
+    ``own``'s, or None (then _nested_from_wire and _nested_items give the reason)."""
+    if type(value) is not tuple or len(value) > max_len:
+        return None
+    items = []
+    try:
+        for item in value:
+            if type(item) is not dict:
+                return None
+            message = from_wire(item)  # the item type's own fast path
+            if message.id == own:
+                return None
+            items.append(message)
+    except MessageError:
+        return None
+    return tuple(items)
+
+
 def _plain_data(value: object, name: str, depth: int = 0) -> Any:
     """A small tree of plain data (str, bool, int, finite float, lists, str-keyed maps)."""
     if depth > 4:
@@ -368,6 +387,32 @@ def _float_column(value: object, name: str, m: int, width: int) -> np.ndarray:
     return (arr.reshape(m, width) if width > 1 else arr).astype(np.float64, copy=False)
 
 
+def _all_in(items: tuple[Any, ...], choices: frozenset[str]) -> bool:
+    try:
+        return choices.issuperset(items)
+    except TypeError:  # an unhashable item (a map): not a str
+        return False
+
+
+def _all_finite(floats: np.ndarray) -> bool:
+    """Whether every value is finite: when few, as a finite Python sum (faster than
+    numpy's test and silent on overflow; an overflowing sum of finite values only sends
+    a valid message down the checked path)."""
+    if len(floats) <= 256:
+        return math.isfinite(sum(floats.tolist()))
+    return bool(np.isfinite(floats).all())
+
+
+def _column_min(col: np.ndarray) -> float:
+    """The least value of a short float column through Python floats (numpy's reduce
+    costs a microsecond)."""
+    return min(col.tolist()) if len(col) <= 64 else float(col.min())
+
+
+def _column_max(col: np.ndarray) -> float:
+    return max(col.tolist()) if len(col) <= 64 else float(col.max())
+
+
 def _column_length(m: int | None, got: int, name: str) -> int:
     if m is not None and got != m:
         raise MessageError(f"bad_shape:{name}", f"{got} items for {m} objects")
@@ -383,7 +428,9 @@ class _Fast:
 
     pre: type and shape tests of the raw value; unpack: statements run once ``pre``
     holds; typed: type tests of the unpacked parts; finite: float terms (their sum
-    must be finite); checks: range tests, run last.
+    must be finite); checks: range tests, run after those; convert: an expression
+    run once every other field passed, giving the value to store, or None when the
+    wire value is not plainly well-formed (then the field-by-field path decides).
     """
 
     pre: list[str] = dataclasses.field(default_factory=list)
@@ -391,6 +438,7 @@ class _Fast:
     typed: list[str] = dataclasses.field(default_factory=list)
     finite: list[str] = dataclasses.field(default_factory=list)
     checks: list[str] = dataclasses.field(default_factory=list)
+    convert: str | None = None
 
 
 class FieldSpec:
@@ -461,6 +509,18 @@ class FieldSpec:
     def describe_column(self) -> str:
         raise TypeError(f"{type(self).__name__} has no columnar form")
 
+    #: float64 values per object of a float column (its bytes join one buffer), or 0
+    column_width: ClassVar[int] = 0
+
+    def column_fast(self, c: str) -> list[str]:
+        """Fast-path tests of the raw wire column ``c`` of ``m`` objects (type and length;
+        the content too, unless it is a float column)."""
+        raise TypeError(f"{type(self).__name__} has no columnar form")
+
+    def column_bounds_fast(self, col: str) -> list[str]:
+        """Fast-path range tests of a float column, as the array ``col`` (finite already)."""
+        return []
+
     def _unit(self) -> str:
         return f" {self.unit}" if self.unit else ""
 
@@ -496,6 +556,14 @@ class IntSpec(FieldSpec):
 
     def column_wire_src(self, v: str) -> str:
         return f"[int(x) for x in {v}]"
+
+    def column_fast(self, c: str) -> list[str]:
+        return [
+            f"type({c}) is tuple",
+            f"len({c}) == m",
+            f"all(type(x) is int for x in {c})",
+            f"(not m or ({self.low} <= min({c}) and max({c}) <= {MAX_INT}))",
+        ]
 
     def describe_column(self) -> str:
         return f"array of {self.describe()}"
@@ -554,6 +622,19 @@ class FloatSpec(FieldSpec):
 
     def column_wire_src(self, v: str) -> str:
         return f"_contiguous({v}, dtype=_F8).tobytes()"
+
+    column_width = 1
+
+    def column_fast(self, c: str) -> list[str]:
+        return [f"type({c}) is bytes", f"len({c}) == 8 * m"]
+
+    def column_bounds_fast(self, col: str) -> list[str]:
+        tests = []
+        if self.low is not None:
+            tests.append(f"_column_min({col}) {'>' if self.strict else '>='} {self.low!r}")
+        if self.high is not None:
+            tests.append(f"_column_max({col}) <= {self.high!r}")
+        return tests
 
     def column_of(self, values: list[Any]) -> Any:
         return np.array(values, dtype=np.float64)
@@ -621,6 +702,13 @@ class StrSpec(FieldSpec):
     def column_wire_src(self, v: str) -> str:
         return f"[str(x) for x in {v}]"
 
+    def column_fast(self, c: str) -> list[str]:
+        if self.choices is not None:
+            content = f"_all_in({c}, {self._const('choices', self.choices)})"
+        else:
+            content = f"all(type(x) is str and len(x) <= {self.max_chars} for x in {c})"
+        return [f"type({c}) is tuple", f"len({c}) == m", content]
+
     def describe_column(self) -> str:
         return f"array of {self.describe()}"
 
@@ -650,6 +738,11 @@ class Vec2Spec(FieldSpec):
 
     def column_wire_src(self, v: str) -> str:
         return f"_contiguous({v}, dtype=_F8).tobytes()"
+
+    column_width = 2
+
+    def column_fast(self, c: str) -> list[str]:
+        return [f"type({c}) is bytes", f"len({c}) == 16 * m"]
 
     def column_of(self, values: list[Any]) -> Any:
         return np.array(values, dtype=np.float64).reshape(-1, 2)
@@ -717,6 +810,10 @@ class NestedSpec(FieldSpec):
         item = self._const("item", self.item)
         return f"_nested_from_wire({v}, {self.name!r}, {self.max_len}, {item})"
 
+    def fast(self, v: str, own: str) -> _Fast:
+        item = self._const("item", self.item)
+        return _Fast(convert=f"_nested_fast({v}, {self.max_len}, {item}.from_wire, {own})")
+
     def wire_src(self, v: str) -> str:
         return f"[x.to_wire() for x in {v}]"
 
@@ -740,6 +837,9 @@ class ColumnsSpec(FieldSpec):
 
     def convert_src(self, v: str) -> str:
         return f"{self._const('container', self.container)}.from_wire({v})"
+
+    def fast(self, v: str, own: str) -> _Fast:
+        return _Fast(convert=f"{self._const('container', self.container)}.fast({v}, {own})")
 
     def wire_src(self, v: str) -> str:
         return f"{v}.to_wire()"
@@ -903,7 +1003,13 @@ _CODEGEN_GLOBALS: Final[dict[str, Any]] = {
     "_plain_ids": _plain_ids,
     "_nested_items": _nested_items,
     "_nested_from_wire": _nested_from_wire,
+    "_nested_fast": _nested_fast,
     "_plain_map": _plain_map,
+    "_all_in": _all_in,
+    "_all_finite": _all_finite,
+    "_column_min": _column_min,
+    "_column_max": _column_max,
+    "_frombuffer": np.frombuffer,
     "_contiguous": np.ascontiguousarray,
     "_F8": _F8,
     "_get": _get,
@@ -933,22 +1039,33 @@ def _post_init_src(cls: type[Message]) -> list[str]:
 
 
 def _from_wire_src(cls: type[Message]) -> list[str]:
-    """The decoder: a fast path if every field has one, else field by field."""
+    """The decoder: a fast path if every field has one, then field by field.
+
+    The field-by-field path gets every field first (``missing_field:F`` in wire order),
+    converts nested values, and builds through ``__post_init__``, which gives the
+    precise reason of any invalid field. The fast path accepts only what that path
+    accepts and builds the same object, without re-validating it.
+    """
     specs = cls._specs
-    args = ", ".join(f"_get(wire, {s.name!r})" for s in specs)
     converted = [(s, s.convert_src(f"a_{s.name}")) for s in specs]
     if any(src is not None for _, src in converted):
-        # Every field present first (missing_field:F in wire order), then conversions.
-        lines = ["def from_wire(wire):"]
-        lines += [f"    a_{s.name} = _get(wire, {s.name!r})" for s in specs]
+        slow = [f"    a_{s.name} = _get(wire, {s.name!r})" for s in specs]
         values = ", ".join(src if src is not None else f"a_{s.name}" for s, src in converted)
-        return [*lines, f"    return cls({values})"]
-    fasts = [spec.fast(f"w_{spec.name}", "w_id") for spec in specs]
-    if any(fast is None for fast in fasts):
-        return ["def from_wire(wire):", f"    return cls({args})"]
+        slow.append(f"    return cls({values})")
+    else:
+        args = ", ".join(f"_get(wire, {s.name!r})" for s in specs)
+        slow = [f"    return cls({args})"]
+    fasts = [fast for spec in specs if (fast := spec.fast(f"w_{spec.name}", "w_id")) is not None]
+    if len(fasts) < len(specs):  # a field without a fast path
+        return ["def from_wire(wire):", *slow]
+    return ["def from_wire(wire):", *_fast_path_src(specs, fasts), *slow]
+
+
+def _fast_path_src(specs: Sequence[FieldSpec], fasts: list[_Fast]) -> list[str]:
+    """The fast path of a decoder: one test over exact builtin types, then the fields'
+    conversions, then the object built by its slot setters (no ``__post_init__``)."""
     parts = _Fast()
     for fast in fasts:
-        assert fast is not None
         for name in ("pre", "unpack", "typed", "finite", "checks"):
             getattr(parts, name).extend(getattr(fast, name))
     second = list(parts.typed)
@@ -957,20 +1074,30 @@ def _from_wire_src(cls: type[Message]) -> list[str]:
         # only sends a valid message down the field-by-field path).
         second.append(f"_isfinite({' + '.join(parts.finite)})")
     second += parts.checks
-    lines = ["def from_wire(wire):", "    get = wire.get"]
+    lines = ["    get = wire.get"]
     lines += [f"    w_{s.name} = get({s.name!r})" for s in specs]
-    build = ["obj = _new(cls)"]
-    build += [f"_put(obj, {s.name!r}, w_{s.name})" for s in specs]
-    build.append("return obj")
+    body, indent = [], ""
+    stored = {s.name: f"w_{s.name}" for s in specs}
+    for spec, fast in zip(specs, fasts, strict=True):
+        if fast.convert is not None:  # None: not plainly well-formed, the slow path decides
+            stored[spec.name] = f"c_{spec.name}"
+            body += [
+                f"{indent}c_{spec.name} = {fast.convert}",
+                f"{indent}if c_{spec.name} is not None:",
+            ]
+            indent += "    "
+    body.append(f"{indent}obj = _new(cls)")
+    body += [f"{indent}_set_{s.name}(obj, {stored[s.name]})" for s in specs]  # slot setters
+    body.append(f"{indent}return obj")
     if parts.unpack:
         lines.append(f"    if {_all(parts.pre)}:")
         lines += [f"        {stmt}" for stmt in parts.unpack]
         lines.append(f"        if {_all(second)}:")
-        lines += [f"            {stmt}" for stmt in build]
+        lines += [f"            {stmt}" for stmt in body]
     else:
         lines.append(f"    if {_all(parts.pre + second)}:")
-        lines += [f"        {stmt}" for stmt in build]
-    return [*lines, f"    return cls({args})"]
+        lines += [f"        {stmt}" for stmt in body]
+    return lines
 
 
 def _encoders_src(cls: type[Message]) -> list[str]:
@@ -1031,6 +1158,8 @@ def _compile(cls: type[Message]) -> None:
     source = "\n".join([*_post_init_src(cls), *_from_wire_src(cls), *_encoders_src(cls), ""])
     filename = f"<protocol.messages compiled {cls.__name__}>"
     namespace: dict[str, Any] = {**_CODEGEN_GLOBALS, "cls": cls, **cls._wire_constants}
+    # The slots' own setters: what object.__setattr__ ends up calling, at half its cost.
+    namespace.update({f"_set_{name}": vars(cls)[name].__set__ for name in names})
     for spec in specs:
         namespace.update(spec.ns)
     exec(compile(source, filename, "exec"), namespace)
@@ -1060,6 +1189,50 @@ def _columns_wire_of(record: type[Message]) -> Callable[..., dict[str, Any]]:
     exec(compile(source, f"<protocol.messages columns of {record.__name__}>", "exec"), namespace)
     fn: Callable[..., dict[str, Any]] = namespace["columns_wire"]
     _COLUMNS_WIRE[record] = fn
+    return fn
+
+
+def _columns_fast_of(record: type[Message], max_len: int) -> Callable[[dict[str, Any]], Any]:
+    """The fast path of the wire map of columns of at most ``max_len`` ``record``
+    objects: a compiled ``columns_fast(wire)`` giving the columns (in ``record``'s field
+    order) if the map is plainly well-formed, else None (then the columns' checkers
+    give the reason). The float columns are joined into one buffer: one frombuffer and
+    one finiteness test for all of them; each column is a read-only view of it."""
+    specs = record._specs
+    if specs[0].column_width:
+        raise TypeError("a float column cannot come first (it does not give the length)")
+    first = f"c_{specs[0].name}"
+    lines = ["def columns_fast(wire):", "    get = wire.get"]
+    lines += [f"    c_{s.name} = get({s.name!r})" for s in specs]
+    lines += [
+        f"    if type({first}) is not tuple or len({first}) > {max_len}:",
+        "        return None",
+    ]
+    lines.append(f"    m = len({first})")
+    tests = [test for s in specs for test in s.column_fast(f"c_{s.name}")]
+    lines += [f"    if not ({' and '.join(tests)}):", "        return None"]
+    floats = [s for s in specs if s.column_width]
+    joined = ", ".join(f"c_{s.name}" for s in floats)
+    lines.append(f"    floats = _frombuffer(b''.join(({joined},)), _F8)")
+    start = 0
+    for s in floats:
+        stop = start + s.column_width
+        view = f"floats[{f'{start} * m' if start else ''} : {stop} * m]"
+        shape = f".reshape(m, {s.column_width})" if s.column_width > 1 else ""
+        lines.append(f"    c_{s.name} = {view}{shape}")
+        start = stop
+    bounds = [test for s in floats for test in s.column_bounds_fast(f"c_{s.name}")]
+    ranges = f" and (not m or ({' and '.join(bounds)}))" if bounds else ""
+    lines += [f"    if not (_all_finite(floats){ranges}):", "        return None"]
+    lines.append(f"    return {', '.join(f'c_{s.name}' for s in specs)}")
+    namespace: dict[str, Any] = dict(_CODEGEN_GLOBALS)
+    for spec in specs:
+        namespace.update(spec.ns)
+    source = "\n".join([*lines, ""])
+    filename = f"<protocol.messages fast columns of {record.__name__}>"
+    exec(compile(source, filename, "exec"), namespace)
+    linecache.cache[filename] = (len(source), None, source.splitlines(True), filename)
+    fn: Callable[[dict[str, Any]], Any] = namespace["columns_fast"]
     return fn
 
 
@@ -1150,6 +1323,22 @@ def _frozen(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
+#: kinds column -> its robot mask; a robot sees the same few patterns tick after tick
+#: (bounded: only short columns, and at most 1024 of them)
+_ROBOT_MASKS: dict[tuple[str, ...], np.ndarray] = {}
+
+
+def _robot_mask(kinds: tuple[str, ...]) -> np.ndarray:
+    """The bool column ``kind == "robot"`` of a valid kinds column, shared between
+    messages: a view of bytes, so that it can never be made writable."""
+    mask = _ROBOT_MASKS.get(kinds)
+    if mask is None:
+        mask = np.frombuffer(bytes([kind == ROBOT for kind in kinds]), dtype=bool)
+        if len(kinds) <= 64 and len(_ROBOT_MASKS) < 1024:
+            _ROBOT_MASKS[kinds] = mask
+    return mask
+
+
 class SensedSet:
     """The objects one robot senses within l^s (:attr:`State.sensed`), as columns.
 
@@ -1195,7 +1384,7 @@ class SensedSet:
         put(self, "pos", _frozen(pos))
         put(self, "vel", _frozen(vel))
         put(self, "radius", _frozen(radius))
-        put(self, "robot", _frozen(np.array([kind == ROBOT for kind in kinds], dtype=bool)))
+        put(self, "robot", _robot_mask(kinds))
 
     def __setattr__(self, name: str, value: object) -> None:
         raise AttributeError(f"SensedSet is immutable (tried to set {name!r})")
@@ -1236,6 +1425,26 @@ class SensedSet:
             columns.append(column)
         result = object.__new__(cls)
         result._fill(*columns)
+        return result
+
+    @classmethod
+    def fast(cls, wire: object, own: int) -> SensedSet | None:
+        """From a plainly well-formed wire map of columns without id ``own``, else None
+        (then :meth:`from_wire` and :meth:`checked` give the reason)."""
+        if type(wire) is not dict:
+            return None
+        columns = _sensed_columns_fast(wire)
+        if columns is None or own in columns[0]:
+            return None
+        ids, kinds, pos, vel, radius = columns
+        result = object.__new__(cls)
+        put = object.__setattr__
+        put(result, "ids", ids)
+        put(result, "kinds", kinds)
+        put(result, "pos", pos)  # views of the wire's bytes: read-only already
+        put(result, "vel", vel)
+        put(result, "radius", radius)
+        put(result, "robot", _robot_mask(kinds))
         return result
 
     def to_wire(self) -> dict[str, Any]:
@@ -1281,6 +1490,7 @@ _SENSED_COLUMN_CHECKS: Final = tuple(
 )
 #: the wire map of columns of sensed objects: sensed_columns(ids, kinds, pos, vel, radius)
 sensed_columns: Final = _columns_wire_of(Sensed)
+_sensed_columns_fast: Final = _columns_fast_of(Sensed, MAX_SENSED)
 _NO_SENSED: Final = SensedSet()
 
 

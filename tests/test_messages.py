@@ -351,6 +351,7 @@ def sensed_wire(**changes: Any) -> bytes:
 
 
 BAD_BEACON = {**wire_of(BEACON), "vel": [0.0, math.inf]}
+OTHER = dataclasses.replace(BEACON, id=9, lmst=(3,))
 MANY_BEACONS = [wire_of(BEACON)] * (MAX_BEACONS + 1)
 BIG_CHANNEL = {f"k{i}": i for i in range(33)}
 
@@ -384,6 +385,11 @@ HOSTILE: list[tuple[str, bytes, type[Message], str]] = [
     ("lmst duplicates", beacon_wire(lmst=[1, 1]), Beacon, "bad_value:lmst"),
     ("lmst too long", beacon_wire(lmst=list(range(4, 5 + MAX_LMST))), Beacon, "too_long:lmst"),
     ("lmst not a list", beacon_wire(lmst=7), Beacon, "bad_type:lmst"),
+    ("lmst of 3 contains self", beacon_wire(lmst=[1, 2, 3]), Beacon, "bad_value:lmst"),
+    ("lmst of 3 duplicates", beacon_wire(lmst=[1, 5, 5]), Beacon, "bad_value:lmst"),
+    ("lmst of 3 with a bool", beacon_wire(lmst=[True, 4, 5]), Beacon, "bad_type:lmst"),
+    ("lmst of 3 too big", beacon_wire(lmst=[4, 5, 2**63]), Beacon, "out_of_range:lmst"),
+    ("lmst of 2 negative", beacon_wire(lmst=[-1, 4]), Beacon, "out_of_range:lmst"),
     ("lmst of floats", beacon_wire(lmst=[1.0]), Beacon, "bad_type:lmst"),
     ("top-level array", pack([1, 3, 17]), Beacon, "not_a_map"),
     ("top-level nil", pack(None), Beacon, "not_a_map"),
@@ -409,6 +415,13 @@ HOSTILE: list[tuple[str, bytes, type[Message], str]] = [
     ("nested beacon not a map", patched(RX, beacons=[1]), RxBatch, "bad_type:beacons"),
     ("nested beacon bad field", patched(RX, beacons=[BAD_BEACON]), RxBatch, "non_finite:vel"),
     ("own beacon in batch", patched(RX, id=3), RxBatch, "bad_value:beacons"),
+    ("own beacon after another", patched(RX, id=3, beacons=[wire_of(OTHER), wire_of(BEACON)]),
+     RxBatch, "bad_value:beacons"),
+    # Every beacon is decoded before the own-id test (the reason names the bad field).
+    ("bad beacon after own", patched(RX, id=3, beacons=[wire_of(BEACON), BAD_BEACON]),
+     RxBatch, "non_finite:vel"),
+    ("beacons not a list", patched(RX, beacons=7), RxBatch, "bad_type:beacons"),
+    ("beacons missing", patched(RX, beacons=DELETE), RxBatch, "missing_field:beacons"),
     ("too many beacons", patched(EMPTY_RX, beacons=MANY_BEACONS), RxBatch, "too_long:beacons"),
     ("unknown kind", patched(SENSED, kind="tree"), Sensed, "bad_value:kind"),
     ("robot senses itself", patched(STATE, id=2), State, "bad_value:sensed"),
@@ -891,3 +904,40 @@ def test_short_float_column_whose_sum_overflows_is_valid() -> None:
     big = sys.float_info.max
     state = State(1, 2, 0.2, (0.0, 0.0), (0.0, 0.0), (Sensed(3, "robot", (big, big), (0, 0), 1),))
     assert decode(encode(state), State).sensed.pos.tolist() == [[big, big]]
+
+
+def checked_path(msg_type: type[Message], wire: dict[str, Any]) -> Message:
+    """What the decoder's field-by-field path builds (through __post_init__) from ``wire``."""
+    from protocol.messages import SensedSet
+
+    if msg_type is State:
+        return State(*[wire[f] for f in State._fields[:-1]], SensedSet.from_wire(wire["sensed"]))
+    if msg_type is RxBatch:
+        beacons = tuple(Beacon(*[b[f] for f in Beacon._fields]) for b in wire["beacons"])
+        return RxBatch(wire["id"], wire["k"], wire["t"], beacons)
+    return msg_type(*[wire[f] for f in msg_type._fields])
+
+
+@settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow])
+@given(st.one_of(states(), rx_batches()))
+def test_state_and_rx_fast_paths_build_what_the_checked_path_builds(msg: Message) -> None:
+    payload = encode(msg)
+    fast = decode(payload, type(msg))
+    slow = checked_path(type(msg), msgpack.unpackb(payload, raw=False, use_list=False))
+    assert fast == slow == msg
+    assert float_bits(fast) == float_bits(slow)
+    assert encode(fast) == payload
+    if isinstance(fast, State):
+        for column in ("pos", "vel", "radius", "robot"):
+            a, b = getattr(fast.sensed, column), getattr(slow.sensed, column)  # type: ignore[attr-defined]
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+            assert not a.flags.writeable and a.flags.c_contiguous
+
+
+@pytest.mark.parametrize("own", [4, 5], ids=["own id as an obstacle", "fast path"])
+def test_sensed_columns_can_never_be_made_writable(own: int) -> None:
+    state = decode(encode(dataclasses.replace(STATE, id=own)), State)
+    for column in (state.sensed.pos, state.sensed.vel, state.sensed.radius, state.sensed.robot):
+        with pytest.raises(ValueError):
+            column.setflags(write=True)  # views of bytes (the robot masks are shared)
+    assert state.sensed.robot.tolist() == [True, False]
