@@ -19,6 +19,7 @@ senders whose newest beacon is already older than the TTL).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -116,19 +117,27 @@ class NeighbourInfo:
         re-checking them per beacon was a tenth of an agent's step. Only the arrival
         time, which the codec did not see, is checked.
         """
+        return cls._of(beacon, _checks.number(received_at, "received_at"))
+
+    @classmethod
+    def _of(cls, beacon: Beacon, received_at: float) -> NeighbourInfo:
+        """:meth:`from_beacon` with ``received_at`` already checked (finite float)."""
         info = object.__new__(cls)
-        put = object.__setattr__
-        put(info, "id", beacon.id)
-        put(info, "seq", beacon.seq)
-        put(info, "t", beacon.t)
-        put(info, "pos", beacon.pos)  # the codec's (float, float) tuples
-        put(info, "vel", beacon.vel)
-        put(info, "comm_range", beacon.range)
-        put(info, "radius", beacon.radius)
-        put(info, "v_max", beacon.v_max)
-        put(info, "a_max", beacon.a_max)
-        put(info, "lmst", frozenset(beacon.lmst))
-        put(info, "received_at", _checks.number(received_at, "received_at"))
+        # One dict update instead of eleven object.__setattr__ calls (a frozen
+        # dataclass's fields live in its __dict__): 0.7 instead of 1.7 µs an entry.
+        info.__dict__.update(
+            id=beacon.id,
+            seq=beacon.seq,
+            t=beacon.t,
+            pos=beacon.pos,  # the codec's (float, float) tuples
+            vel=beacon.vel,
+            comm_range=beacon.range,
+            radius=beacon.radius,
+            v_max=beacon.v_max,
+            a_max=beacon.a_max,
+            lmst=frozenset(beacon.lmst),
+            received_at=received_at,
+        )
         return info
 
     @property
@@ -209,6 +218,27 @@ class NeighbourTable:
         self.counters["accepted"] += 1
         return True
 
+    def ingest(self, beacons: Iterable[Beacon], received_at: float) -> int:
+        """:meth:`update` with the entry of each beacon (already validated by the wire
+        codec) that arrived at ``received_at`` (s); returns how many were rejected."""
+        now = _checks.number(received_at, "received_at")
+        newest_of, entries, ttl = self._newest, self._entries, self.ttl
+        rejected = accepted = 0
+        for b in beacons:
+            stamp = (b.t, b.seq)
+            newest = newest_of.get(b.id)
+            # Fast path, the usual case: the next fresh beacon of a tracked sender passes
+            # every test of update() (a tracked sender passed the own-id, range and room
+            # tests when it was first accepted), so only the stamp and age are tested.
+            if newest is not None and stamp > newest and now - b.t <= ttl:
+                newest_of[b.id] = stamp
+                entries[b.id] = NeighbourInfo._of(b, now)
+                accepted += 1
+            elif not self.update(NeighbourInfo._of(b, now)):
+                rejected += 1
+        self.counters["accepted"] += accepted
+        return rejected
+
     def _reject(self, reason: str) -> bool:
         self.counters[reason] += 1
         return False
@@ -238,7 +268,8 @@ class NeighbourTable:
     def expire(self, now: float) -> list[int]:
         """Drop entries with ``now - t > ttl``; return their ids in increasing order."""
         now = _checks.number(now, "now")
-        dropped = [j for j in sorted(self._entries) if now - self._entries[j].t > self.ttl]
+        # Sort only the dropped ids (usually none), not the whole table.
+        dropped = sorted([j for j, info in self._entries.items() if now - info.t > self.ttl])
         for j in dropped:
             del self._entries[j]
         self.counters["expired"] += len(dropped)
@@ -262,19 +293,26 @@ class NeighbourTable:
         The one place that dead-reckons: :meth:`predicted` is this as a dict of rows.
         """
         now = _checks.number(now, "now")
-        live = [
-            self._entries[j] for j in sorted(self._entries) if now - self._entries[j].t <= self.ttl
-        ]
-        n = len(live)
-        if n == 0:
+        entries, ttl = self._entries, self.ttl
+        live = [info for j in sorted(entries) if now - (info := entries[j]).t <= ttl]
+        if not live:
             return _EMPTY_SNAPSHOT
-        pos0 = np.array([info.pos for info in live])
-        vel = np.array([info.vel for info in live])
-        age = np.array([max(now - info.t, 0.0) for info in live])
+        # pos + vel * age in plain floats, then one array from a flat list: the same
+        # IEEE operations as numpy's ``pos0 + vel * age[:, None]`` (bit for bit),
+        # without its per-call costs; a flat list converts twice as fast as pairs.
+        pos: list[float] = []
+        vel: list[float] = []
+        for info in live:
+            age = now - info.t
+            if age < 0.0:  # a timestamp ahead of now (clock skew): max(age, 0.0)
+                age = 0.0
+            (x, y), (vx, vy) = info.pos, info.vel
+            pos += (x + vx * age, y + vy * age)
+            vel += info.vel
         return Snapshot(
             ids=[info.id for info in live],
-            pos=pos0 + vel * age[:, None],
-            vel=vel,
+            pos=np.array(pos).reshape(-1, 2),
+            vel=np.array(vel).reshape(-1, 2),
             comm_range=[info.comm_range for info in live],
             radius=[info.radius for info in live],
             a_max=[info.a_max for info in live],

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.neighbours import NeighbourInfo, NeighbourTable, Snapshot
+from agents.neighbours import NeighbourTable, Snapshot
 from agents.netchange import count_leavers, expected_entering
 from agents.topology import farthest, local_tree_rows, local_variant
 from protocol.messages import Beacon, Command, RxBatch, State
@@ -116,9 +116,7 @@ class RobotAgent:
     # --- inputs -------------------------------------------------------------------
     def on_rx(self, batch: RxBatch, now: float) -> None:
         """Ingest the beacons the radio delivered (already validated by the codec)."""
-        for b in batch.beacons:
-            if not self.table.update(NeighbourInfo.from_beacon(b, now)):
-                self.beacons_rejected += 1
+        self.beacons_rejected += self.table.ingest(batch.beacons, now)
 
     def on_state(self, state: State) -> None:
         self.state = state
