@@ -394,25 +394,6 @@ def _all_in(items: tuple[Any, ...], choices: frozenset[str]) -> bool:
         return False
 
 
-def _all_finite(floats: np.ndarray) -> bool:
-    """Whether every value is finite: when few, as a finite Python sum (faster than
-    numpy's test and silent on overflow; an overflowing sum of finite values only sends
-    a valid message down the checked path)."""
-    if len(floats) <= 256:
-        return math.isfinite(sum(floats.tolist()))
-    return bool(np.isfinite(floats).all())
-
-
-def _column_min(col: np.ndarray) -> float:
-    """The least value of a short float column through Python floats (numpy's reduce
-    costs a microsecond)."""
-    return min(col.tolist()) if len(col) <= 64 else float(col.min())
-
-
-def _column_max(col: np.ndarray) -> float:
-    return max(col.tolist()) if len(col) <= 64 else float(col.max())
-
-
 def _column_length(m: int | None, got: int, name: str) -> int:
     if m is not None and got != m:
         raise MessageError(f"bad_shape:{name}", f"{got} items for {m} objects")
@@ -517,8 +498,9 @@ class FieldSpec:
         the content too, unless it is a float column)."""
         raise TypeError(f"{type(self).__name__} has no columnar form")
 
-    def column_bounds_fast(self, col: str) -> list[str]:
-        """Fast-path range tests of a float column, as the array ``col`` (finite already)."""
+    def column_bounds_fast(self, lowest: str, highest: str) -> list[str]:
+        """Fast-path range tests of a float column of finite values, given the source of
+        its least and greatest value."""
         return []
 
     def _unit(self) -> str:
@@ -561,7 +543,7 @@ class IntSpec(FieldSpec):
         return [
             f"type({c}) is tuple",
             f"len({c}) == m",
-            f"all(type(x) is int for x in {c})",
+            f"set(map(type, {c})) <= _INT_ONLY",  # exact ints (no bools), at C speed
             f"(not m or ({self.low} <= min({c}) and max({c}) <= {MAX_INT}))",
         ]
 
@@ -628,12 +610,12 @@ class FloatSpec(FieldSpec):
     def column_fast(self, c: str) -> list[str]:
         return [f"type({c}) is bytes", f"len({c}) == 8 * m"]
 
-    def column_bounds_fast(self, col: str) -> list[str]:
+    def column_bounds_fast(self, lowest: str, highest: str) -> list[str]:
         tests = []
         if self.low is not None:
-            tests.append(f"_column_min({col}) {'>' if self.strict else '>='} {self.low!r}")
+            tests.append(f"{lowest} {'>' if self.strict else '>='} {self.low!r}")
         if self.high is not None:
-            tests.append(f"_column_max({col}) <= {self.high!r}")
+            tests.append(f"{highest} <= {self.high!r}")
         return tests
 
     def column_of(self, values: list[Any]) -> Any:
@@ -1006,10 +988,9 @@ _CODEGEN_GLOBALS: Final[dict[str, Any]] = {
     "_nested_fast": _nested_fast,
     "_plain_map": _plain_map,
     "_all_in": _all_in,
-    "_all_finite": _all_finite,
-    "_column_min": _column_min,
-    "_column_max": _column_max,
+    "_np_isfinite": np.isfinite,
     "_frombuffer": np.frombuffer,
+    "_INT_ONLY": frozenset({int}),
     "_contiguous": np.ascontiguousarray,
     "_F8": _F8,
     "_get": _get,
@@ -1192,6 +1173,11 @@ def _columns_wire_of(record: type[Message]) -> Callable[..., dict[str, Any]]:
     return fn
 
 
+def _in_ranges(tests: list[str]) -> str:
+    """``tests`` as a further condition, when there is an object (max, min need one)."""
+    return f" and (not m or ({' and '.join(tests)}))" if tests else ""
+
+
 def _columns_fast_of(record: type[Message], max_len: int) -> Callable[[dict[str, Any]], Any]:
     """The fast path of the wire map of columns of at most ``max_len`` ``record``
     objects: a compiled ``columns_fast(wire)`` giving the columns (in ``record``'s field
@@ -1214,16 +1200,27 @@ def _columns_fast_of(record: type[Message], max_len: int) -> Callable[[dict[str,
     floats = [s for s in specs if s.column_width]
     joined = ", ".join(f"c_{s.name}" for s in floats)
     lines.append(f"    floats = _frombuffer(b''.join(({joined},)), _F8)")
-    start = 0
+    start, few, many = 0, [], []
     for s in floats:
         stop = start + s.column_width
-        view = f"floats[{f'{start} * m' if start else ''} : {stop} * m]"
+        part = f"[{f'{start} * m' if start else ''} : {stop} * m]"
         shape = f".reshape(m, {s.column_width})" if s.column_width > 1 else ""
-        lines.append(f"    c_{s.name} = {view}{shape}")
+        lines.append(f"    c_{s.name} = floats{part}{shape}")
+        few += s.column_bounds_fast(f"min(values{part})", f"max(values{part})")
+        many += s.column_bounds_fast(f"c_{s.name}.min()", f"c_{s.name}.max()")
         start = stop
-    bounds = [test for s in floats for test in s.column_bounds_fast(f"c_{s.name}")]
-    ranges = f" and (not m or ({' and '.join(bounds)}))" if bounds else ""
-    lines += [f"    if not (_all_finite(floats){ranges}):", "        return None"]
+    # Few values (the usual case): a finite Python sum means finite values, and Python
+    # floats give the ranges (numpy's test and reductions cost a microsecond each; an
+    # overflowing sum of finite values only sends a valid map down the checked path).
+    lines += [f"    if {start} * m <= 256:", "        values = floats.tolist()"]
+    lines += [
+        f"        if not (_isfinite(sum(values)){_in_ranges(few)}):",
+        "            return None",
+    ]
+    lines += [
+        f"    elif not (_np_isfinite(floats).all(){_in_ranges(many)}):",
+        "        return None",
+    ]
     lines.append(f"    return {', '.join(f'c_{s.name}' for s in specs)}")
     namespace: dict[str, Any] = dict(_CODEGEN_GLOBALS)
     for spec in specs:
