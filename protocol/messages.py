@@ -1713,7 +1713,8 @@ def decode(payload: bytes, expected: type[M]) -> M:
     """
     if expected not in _TOP_LEVEL:
         raise TypeError(f"not a wire message type: {expected!r}")
-    if not isinstance(payload, bytes | bytearray | memoryview):
+    # bytes first: the union below is built at each call (0.1 µs)
+    if type(payload) is not bytes and not isinstance(payload, bytes | bytearray | memoryview):
         raise DecodeError("bad_type:payload", f"expected bytes, got {type(payload).__name__}")
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise DecodeError("too_large", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
