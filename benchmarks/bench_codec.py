@@ -1,6 +1,7 @@
 """Encode and decode of the per-tick messages, against the codec of a baseline commit.
 
     python benchmarks/bench_codec.py [--baseline REV] [--repeat 7] [--budget-s 0.05]
+                                     [--real N] [--payloads FILE.pkl]
 
 Times, in one run and interleaved, ``protocol/messages.py`` as it is in the work tree
 and as it was at ``--baseline`` (loaded from ``git show REV:protocol/messages.py``
@@ -11,6 +12,12 @@ Both versions must produce the same bytes (checked). Each figure is the best of
 ``--repeat`` timeit runs (µs per call); ``ratio`` = current / baseline (< 1 is faster).
 The default baseline is the commit before the schema was declared once (issue 9
 item 5). Prints a table, then JSON.
+
+``--real N`` adds the decoding of real payloads: every ``state`` and ``rx`` the robots
+of an in-process run of the paper scenario with N robots receive (recorded by
+benchmarks/bench_agent_step.py, or read from ``--payloads``, which is written if it
+does not exist): the median over ``--repeat`` interleaved passes of µs per decode,
+after checking that both codecs decode every payload to the same message.
 """
 
 from __future__ import annotations
@@ -18,9 +25,12 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import pickle
+import statistics
 import subprocess
 import sys
 import tempfile
+import time
 import timeit
 from collections.abc import Callable
 from pathlib import Path
@@ -122,16 +132,65 @@ def _best_us(fn: Callable[[], Any], budget_s: float) -> float:
     return elapsed / number * 1e6
 
 
+def real_payloads(robots: int, cache: Path | None) -> tuple[list[bytes], list[bytes]]:
+    """The state and rx payloads every robot receives in a 20 s run of the paper scenario."""
+    if cache is not None and cache.exists():
+        with cache.open("rb") as fh:
+            inputs = pickle.load(fh)
+    else:
+        sys.path.insert(0, str(REPO / "benchmarks"))
+        from bench_agent_step import record
+
+        from deploy.config import load_scenario, resolve, with_overrides
+
+        overrides = {"robots": robots, "duration": 20.0, "control_period": 0.1, "seed": 0}
+        inputs = record(resolve(with_overrides(load_scenario("paper"), **overrides)))
+        if cache is not None:
+            with cache.open("wb") as fh:
+                pickle.dump(inputs, fh)
+    states = [state for ticks in inputs.values() for (_, _, state, _) in ticks]
+    rxs = [rx for ticks in inputs.values() for (_, _, _, rx) in ticks if rx is not None]
+    return states, rxs
+
+
+def time_real(
+    old: ModuleType, new: ModuleType, payloads: tuple[list[bytes], list[bytes]], repeat: int
+) -> dict[str, list[float]]:
+    """name -> [baseline, current] median µs per decode over the real payloads."""
+    cases = {
+        "state decode (real)": ("State", payloads[0]),
+        "rx decode (real)": ("RxBatch", payloads[1]),
+    }
+    for type_name, data in cases.values():
+        for p in data:
+            a, b = old.decode(p, getattr(old, type_name)), new.decode(p, getattr(new, type_name))
+            if old.encode(a) != new.encode(b) or repr(a) != repr(b):
+                raise SystemExit(f"the two codecs decode a {type_name} differently")
+    runs: dict[str, list[list[float]]] = {name: [[], []] for name in cases}
+    for _ in range(repeat):  # interleaved, so that load on the machine hits both
+        for name, (type_name, data) in cases.items():
+            for side, m in enumerate((old, new)):
+                decode, expected = m.decode, getattr(m, type_name)
+                start = time.perf_counter()
+                for p in data:
+                    decode(p, expected)
+                runs[name][side].append((time.perf_counter() - start) / len(data) * 1e6)
+    return {name: [statistics.median(r) for r in pair] for name, pair in runs.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default=DEFAULT_BASELINE, help="git revision")
     parser.add_argument("--repeat", type=int, default=7)
     parser.add_argument("--budget-s", type=float, default=0.05, help="time per timeit run")
+    parser.add_argument("--real", type=int, default=0, metavar="N", help="robots (0: none)")
+    parser.add_argument("--payloads", type=Path, help="cache of the real payloads (pickle)")
     args = parser.parse_args()
 
     from protocol import messages as current
 
-    old, new = _cases(load_baseline(args.baseline)), _cases(current)
+    baseline = load_baseline(args.baseline)
+    old, new = _cases(baseline), _cases(current)
     if old.pop("_bytes")() != new.pop("_bytes")():
         raise SystemExit("the two codecs produce different bytes")
     best: dict[str, list[float]] = {name: [float("inf"), float("inf")] for name in new}
@@ -139,6 +198,9 @@ def main() -> None:
         for name in new:
             best[name][0] = min(best[name][0], _best_us(old[name], args.budget_s))
             best[name][1] = min(best[name][1], _best_us(new[name], args.budget_s))
+    if args.real:
+        real = real_payloads(args.real, args.payloads)
+        best.update(time_real(baseline, current, real, args.repeat))
     width = max(map(len, best))
     print(f"{'µs per call':<{width}}  baseline   current   ratio")
     rows = {}
