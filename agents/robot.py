@@ -13,7 +13,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
@@ -26,6 +26,19 @@ if TYPE_CHECKING:
     from agents.controller import ControlResult, SafeController
 
 CONTROLLERS = ("safe", "consensus", "flooding")
+
+_Message = TypeVar("_Message", Beacon, Command)
+
+
+def _checked(cls: type[_Message], **fields: object) -> _Message:
+    """``cls(**fields)``, validated as fully, through the codec's fast path.
+
+    ``from_wire`` tests in one expression exactly what ``__post_init__`` checks (exact
+    builtin types, finiteness, every range, sorted unique ids without the own id) and
+    otherwise calls the constructor, which raises its usual error: a NaN or
+    out-of-range value still never leaves the agent. ~1.5 µs cheaper a message.
+    """
+    return cls.from_wire(fields)
 
 
 @dataclass(frozen=True)
@@ -145,7 +158,8 @@ class RobotAgent:
         """A hello beacon with the current odometry and logical neighbours."""
         st = self._require_state()
         p = self.params
-        beacon = Beacon(
+        beacon = _checked(
+            Beacon,
             id=p.id,
             seq=self.seq,
             t=now,
@@ -168,13 +182,58 @@ class RobotAgent:
         p = self.params
         self.table.expire(now)
         nb = self.table.snapshot(now)
-        own_pos = np.array(st.pos, dtype=float)
-        own_vel = np.array(st.vel, dtype=float)
+        own_pos = np.array(st.pos)  # the codec's (float, float): float64
+        own_vel = np.array(st.vel)
+        ln_sorted, ln_rows, tx_radius = self._topology(nb, own_pos)
+        net = self.net_change(own_pos, nb)
 
+        solve_ms = 0.0
+        slack_active = False
+        gain = 0.0
+        status = p.controller
+        if p.controller == "safe":
+            assert self._controller is not None
+            res = self._solve_safe(own_pos, own_vel, ln_rows, nb, st)
+            ux, uy = np.asarray(res.u, dtype=float).tolist()
+            solve_ms = float(res.solve_ms)
+            slack_active = bool(res.slack_active)
+            gain = float(res.gain)
+            status = str(res.status)
+        else:
+            from agents.controller import consensus_command
+
+            vels = nb.vel[ln_rows] if p.controller == "consensus" else nb.vel
+            ux, uy = consensus_command(own_vel, vels, p.a_max, p.v_max, p.control_period)
+            gain = 1.0 if len(vels) else 0.0
+        return _checked(
+            Command,
+            id=p.id,
+            k=k,
+            u=(float(ux), float(uy)),
+            beacon_seq=beacon_seq,
+            lmst=tuple(ln_sorted),
+            tx_radius=float(tx_radius),
+            solve_ms=solve_ms,
+            slack_active=slack_active,
+            status=status[:64],
+            gain=min(max(gain, 0.0), 1.0),
+            net_change=float(net),
+        )
+
+    def _topology(self, nb: Snapshot, own_pos: np.ndarray) -> tuple[list[int], list[int], float]:
+        """LMST step: the sorted logical neighbours, their rows in ``nb`` and tx radius (m).
+
+        Sets :attr:`tree` (LN_i) and :attr:`logical` (the set controlled with).
+        """
+        p = self.params
         # G_i on N_i ∪ {i}, rows in increasing id order (the LMST's tie-break order).
         centre = bisect.bisect_left(nb.ids, p.id)
         ids = [*nb.ids[:centre], p.id, *nb.ids[centre:]]
-        xy = np.concatenate((nb.pos[:centre], own_pos[None, :], nb.pos[centre:]))
+        # nb.pos with own_pos inserted at row centre (cheaper than np.concatenate).
+        xy = np.empty((len(ids), 2))
+        xy[:centre] = nb.pos[:centre]
+        xy[centre] = own_pos
+        xy[centre + 1 :] = nb.pos[centre:]
         ranges = np.array([*nb.comm_range[:centre], p.comm_range, *nb.comm_range[centre:]])
         tree_rows, lmst_radius = local_tree_rows(xy, ranges, centre)
         own_ln = {ids[r] for r in tree_rows}
@@ -182,7 +241,9 @@ class RobotAgent:
         if p.lmst_variant != "directed":
             neighbour_ln = {j: set(self.table.lmst_of(j)) for j in nb.ids}
             own_ln = local_variant(p.id, own_ln, neighbour_ln, p.lmst_variant)
-        self.logical = frozenset(own_ln)
+            self.logical = frozenset(own_ln)
+        else:
+            self.logical = self.tree
         ln_sorted = sorted(own_ln)
         # Rows of the neighbour arrays (nb.*) of the logical neighbours.
         ln_rows = [bisect.bisect_left(nb.ids, j) for j in ln_sorted]
@@ -194,40 +255,7 @@ class RobotAgent:
             tx_radius = lmst_radius
         else:
             tx_radius = farthest(xy, centre, [r + (r >= centre) for r in ln_rows])
-
-        net = self.net_change(own_pos, nb)
-
-        solve_ms = 0.0
-        slack_active = False
-        gain = 0.0
-        status = p.controller
-        if p.controller == "safe":
-            assert self._controller is not None
-            res = self._solve_safe(own_pos, own_vel, ln_rows, nb, st)
-            u = np.asarray(res.u, dtype=float)
-            solve_ms = float(res.solve_ms)
-            slack_active = bool(res.slack_active)
-            gain = float(res.gain)
-            status = str(res.status)
-        else:
-            from agents.controller import consensus_command
-
-            vels = nb.vel[ln_rows] if p.controller == "consensus" else nb.vel
-            u = consensus_command(own_vel, vels, p.a_max, p.v_max, p.control_period)
-            gain = 1.0 if len(vels) else 0.0
-        return Command(
-            id=p.id,
-            k=k,
-            u=(float(u[0]), float(u[1])),
-            beacon_seq=beacon_seq,
-            lmst=tuple(ln_sorted),
-            tx_radius=float(tx_radius),
-            solve_ms=solve_ms,
-            slack_active=slack_active,
-            status=status[:64],
-            gain=min(max(gain, 0.0), 1.0),
-            net_change=float(net),
-        )
+        return ln_sorted, ln_rows, tx_radius
 
     def net_change(self, own_pos: np.ndarray, nb: Snapshot) -> float:
         """Δn_i of eq. 15 over one beacon period (n̂^e cached per n_i: it depends on nothing else).
@@ -263,7 +291,7 @@ class RobotAgent:
         sensed = st.sensed
         # a_max of a sensed robot: what its beacons announced, else this robot's own
         # (a homogeneous swarm's best guess); obstacles are not cooperative.
-        a_max = {j: nb.a_max[r] for r, j in enumerate(nb.ids)}
+        a_max = dict(zip(nb.ids, nb.a_max, strict=True))
         own_a = self.params.a_max
         inp = ControllerInput.trusted(
             v_i=own_vel,

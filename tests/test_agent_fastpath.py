@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from agents.neighbours import REJECT_REASONS, NeighbourInfo, NeighbourTable
-from protocol.messages import Beacon
+from agents.robot import _checked
+from protocol.messages import Beacon, Command, MessageError
 
 
 def _beacon(sender: int, seq: int, t: float, rng: np.random.Generator) -> Beacon:
@@ -68,3 +69,23 @@ def test_expire_returns_the_dropped_ids_in_increasing_order() -> None:
     table.ingest([_beacon(j, 0, 0.0 if j % 2 else 1.0, rng) for j in (9, 4, 7, 1, 8)], 1.0)
     assert table.expire(1.5) == [1, 7, 9]
     assert table.ids() == [4, 8] and table.counters["expired"] == 3
+
+
+def test_checked_messages_equal_the_constructor_and_keep_its_checks() -> None:
+    fields = {
+        "id": 3, "k": 7, "u": (0.01, -0.02), "beacon_seq": -1, "lmst": (1, 5), "tx_radius": 2.0,
+        "solve_ms": 0.1, "slack_active": False, "status": "nominal", "gain": 1.0,
+        "net_change": 0.25,
+    }  # fmt: skip
+    assert _checked(Command, **fields) == Command(**fields)
+    assert _checked(Command, **{**fields, "lmst": [5, 1]}).lmst == (1, 5)  # normalised
+    for bad in ({"u": (math.nan, 0.0)}, {"gain": 1.5}, {"net_change": math.inf}, {"lmst": (3,)}):
+        with pytest.raises(MessageError):
+            _checked(Command, **{**fields, **bad})
+    beacon = {
+        "id": 2, "seq": 0, "t": 1.0, "pos": (0.0, 1.0), "vel": (0.0, 0.0), "range": 8.0,
+        "radius": 0.1, "v_max": 2.0, "a_max": 0.5, "lmst": (),
+    }  # fmt: skip
+    assert _checked(Beacon, **beacon) == Beacon(**beacon)
+    with pytest.raises(MessageError):
+        _checked(Beacon, **{**beacon, "pos": (math.nan, 0.0)})
