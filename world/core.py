@@ -144,9 +144,13 @@ class WorldCore:
             # The controller keeps s_max of them (agents/controller.py): count the drops.
             counts = np.diff(sensed.start)
             self._sensed_truncated = int(np.count_nonzero(counts[self.alive] > self.setup.s_max))
+        # Columns prepared for every robot at once: Python ints and floats (what the
+        # encoder converts to anyway), sliced per robot; the bytes are the same.
         start = sensed.start.tolist()
         kinds = sensed.kind_names()
-        ids, pos, vel, radius = sensed.ids, sensed.pos, sensed.vel, sensed.radius
+        ids = sensed.ids.tolist()
+        pos, vel, radius = sensed.pos, sensed.vel, sensed.radius
+        own_pos, own_vel = self.pos.tolist(), self.vel.tolist()
         out: dict[int, tuple[bytes, bytes | None]] = {}
         for i in self.live_ids():
             lo, hi = start[i], start[i + 1]
@@ -154,8 +158,8 @@ class WorldCore:
                 i,
                 k,
                 t,
-                self.pos[i],
-                self.vel[i],
+                own_pos[i],
+                own_vel[i],
                 ids[lo:hi],
                 kinds[lo:hi],
                 pos[lo:hi],
@@ -240,7 +244,9 @@ class WorldCore:
 
     def missing(self) -> list[int]:
         """Live robots whose command for this tick has not arrived."""
-        return [i for i in self.live_ids() if i not in self._commands]
+        answered = np.zeros(self._n, dtype=bool)
+        answered[np.fromiter(self._commands, dtype=np.int64, count=len(self._commands))] = True
+        return np.flatnonzero(self.alive & ~answered).tolist()
 
     def has_beacon(self, i: int, seq: int) -> bool:
         b = self._beacons.get(i)
@@ -257,9 +263,9 @@ class WorldCore:
         s = self.setup
         t = self.t
         if stale_after is None:
-            missing = self.missing()
+            misses = len(self.missing())
         else:
-            missing = [i for i in self.live_ids() if self.k - self._last_cmd_k[i] > stale_after]
+            misses = int(np.count_nonzero(self.alive & (self.k - self._last_cmd_k > stale_after)))
 
         sent = self._transmit(t)
         # Commands: a missing answer holds the last command (counted as a deadline miss).
@@ -287,7 +293,7 @@ class WorldCore:
             beacons_in_range=sent["in_range"],
             beacons_delivered=sent["delivered"],
             beacons_lost=sent["lost"],
-            deadline_misses=len(missing),
+            deadline_misses=misses,
             power_ratio=self._power_ratio(),
             sensed_truncated=self._sensed_truncated,
             commands=_command_stats([cmd for _, cmd in applied]),
