@@ -1055,8 +1055,11 @@ def _fast_path_src(specs: Sequence[FieldSpec], fasts: list[_Fast]) -> list[str]:
         # only sends a valid message down the field-by-field path).
         second.append(f"_isfinite({' + '.join(parts.finite)})")
     second += parts.checks
-    lines = ["    get = wire.get"]
-    lines += [f"    w_{s.name} = get({s.name!r})" for s in specs]
+    # Subscripts rather than wire.get (a third faster); a missing field raises KeyError,
+    # and the field-by-field path names it.
+    lines = ["    try:"]
+    lines += [f"        w_{s.name} = wire[{s.name!r}]" for s in specs]
+    lines += ["    except KeyError:", "        pass", "    else:"]
     body, indent = [], ""
     stored = {s.name: f"w_{s.name}" for s in specs}
     for spec, fast in zip(specs, fasts, strict=True):
@@ -1071,13 +1074,13 @@ def _fast_path_src(specs: Sequence[FieldSpec], fasts: list[_Fast]) -> list[str]:
     body += [f"{indent}_set_{s.name}(obj, {stored[s.name]})" for s in specs]  # slot setters
     body.append(f"{indent}return obj")
     if parts.unpack:
-        lines.append(f"    if {_all(parts.pre)}:")
-        lines += [f"        {stmt}" for stmt in parts.unpack]
-        lines.append(f"        if {_all(second)}:")
-        lines += [f"            {stmt}" for stmt in body]
+        lines.append(f"        if {_all(parts.pre)}:")
+        lines += [f"            {stmt}" for stmt in parts.unpack]
+        lines.append(f"            if {_all(second)}:")
+        lines += [f"                {stmt}" for stmt in body]
     else:
-        lines.append(f"    if {_all(parts.pre + second)}:")
-        lines += [f"        {stmt}" for stmt in body]
+        lines.append(f"        if {_all(parts.pre + second)}:")
+        lines += [f"            {stmt}" for stmt in body]
     return lines
 
 
