@@ -1191,8 +1191,9 @@ def _columns_fast_of(record: type[Message], max_len: int) -> Callable[[dict[str,
     if specs[0].column_width:
         raise TypeError("a float column cannot come first (it does not give the length)")
     first = f"c_{specs[0].name}"
-    lines = ["def columns_fast(wire):", "    get = wire.get"]
-    lines += [f"    c_{s.name} = get({s.name!r})" for s in specs]
+    lines = ["def columns_fast(wire):", "    try:"]
+    lines += [f"        c_{s.name} = wire[{s.name!r}]" for s in specs]
+    lines += ["    except KeyError:", "        return None"]
     lines += [
         f"    if type({first}) is not tuple or len({first}) > {max_len}:",
         "        return None",
