@@ -49,6 +49,7 @@ from world.recording import (
     SCENE_TOPICS,
     TOPICS,
     Recording,
+    _sorted_rows,
     attach_recording,
     dashes,
     lmst_links,
@@ -656,6 +657,16 @@ def test_link_helpers() -> None:
     assert ends[:, 0].tolist() == pytest.approx([0.0, 0.3, 0.5, 0.8, 1.0, 1.2])
     short = dashes(np.array([[0.0, 0.0]]), np.array([[0.0, 0.1]]), 0.3, 0.2)
     assert short.tolist() == [[0.0, 0.0], [0.0, 0.1]]
+
+
+@pytest.mark.parametrize("rows", [0, 1, 40, 3000])
+def test_sorted_rows_is_lexicographic(rows: int) -> None:
+    """Both ways of sorting pair rows (lexsort, integer keys) give np.lexsort's order."""
+    rng = np.random.default_rng(rows)
+    pairs = rng.integers(0, 50, size=(rows, 2)).astype(np.int64)  # with repeated rows
+    got = _sorted_rows(pairs)
+    assert got.dtype == np.int64 and got.shape == (rows, 2)
+    assert got.tolist() == sorted(pairs.tolist())
 
 
 def test_scene_encoding_matches_the_foxglove_schema() -> None:

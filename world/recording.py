@@ -295,8 +295,20 @@ def tick_message(rec: TickRecord, wall_s: float) -> dict[str, Any]:
 _NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
 
 
+#: From this many rows on, one sort of integer keys beats np.lexsort on the two columns
+#: (measured: 7 000 pairs 650 -> 70 µs; 140 pairs 5 -> 7 µs, so lexsort below).
+_KEY_SORT_MIN_ROWS = 512
+
+
 def _sorted_rows(pairs: NDArray[np.int64]) -> NDArray[np.int64]:
-    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if pairs.shape[0] > 1 else pairs
+    """The rows of ``pairs`` (non-negative ints) in lexicographic order."""
+    if pairs.shape[0] < _KEY_SORT_MIN_ROWS:
+        return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if pairs.shape[0] > 1 else pairs
+    # Row (a, b) as the key a·w + b (w > every b): the keys sort as the rows do.
+    width = int(pairs[:, 1].max()) + 1
+    key = pairs[:, 0] * width + pairs[:, 1]
+    key.sort()
+    return np.stack(np.divmod(key, width), axis=1)
 
 
 def physical_pairs(
@@ -360,8 +372,9 @@ def dashes(
     return np.stack([p0, p1], axis=1).reshape(-1, 2)
 
 
-#: Above this many links a scipy sparse graph beats a Python union-find.
-_UNION_FIND_MAX_LINKS = 1500
+#: Above this many links a scipy sparse graph beats a Python union-find (measured:
+#: 1 100 LMST links of 1000 robots 340 -> 220 µs; 31 links of 30 robots 13 -> 140 µs).
+_UNION_FIND_MAX_LINKS = 600
 
 
 def _connected(n: int, alive: NDArray[np.bool_], pairs: NDArray[np.int64]) -> bool:
@@ -559,7 +572,7 @@ class TickAnalysis:
         live_links = alive[lmst[:, 0]] & alive[lmst[:, 1]]
         one = view.lmst_one_way
         live_one_way = alive[one[:, 0]] & alive[one[:, 1]]
-        degrees = np.fromiter((len(s) for s in rec.logical), dtype=np.int64, count=n)[alive]
+        degrees = np.fromiter(map(len, rec.logical), dtype=np.int64, count=n)[alive]
         touching = view.contacts.shape[0] + view.obstacle_contacts.shape[0]
         lmst_ok = _connected(n, alive, lmst)
         return {
