@@ -211,6 +211,10 @@ def _leavers(
     return np.hypot(ahead[:, 0], ahead[:, 1]) > comm_range
 
 
+#: Relative band around l² in which :func:`count_leavers` defers to ``np.hypot``.
+_HYPOT_BAND = 1e-9
+
+
 def count_leavers(
     own_pos: NDArray[np.float64],
     neighbour_pos: NDArray[np.float64],
@@ -222,9 +226,22 @@ def count_leavers(
 
     ``own_pos`` (2,), ``neighbour_pos`` and ``neighbour_vel`` (M, 2) finite float64;
     ``comm_range`` > 0 and ``horizon`` >= 0 in m and s.
+
+    The same count as ``_leavers`` without its numpy calls (a few rows per step): the
+    offset ``r_j + v_j ΔT − r_i`` is computed in the same float operations, and its
+    squared length (relative error < 1e-15) decides unless it lies within
+    ``_HYPOT_BAND`` of l², where ``np.hypot`` decides as in ``_leavers``.
     """
-    leaving = _leavers(own_pos, neighbour_pos, neighbour_vel, comm_range, horizon)
-    return int(np.count_nonzero(leaving))
+    cx, cy = own_pos.tolist()
+    limit = comm_range * comm_range
+    low, high = limit * (1.0 - _HYPOT_BAND), limit * (1.0 + _HYPOT_BAND)
+    leaving = 0
+    for (px, py), (vx, vy) in zip(neighbour_pos.tolist(), neighbour_vel.tolist(), strict=True):
+        ax, ay = px + vx * horizon - cx, py + vy * horizon - cy
+        d2 = ax * ax + ay * ay
+        if d2 > high or (d2 >= low and np.hypot(ax, ay) > comm_range):
+            leaving += 1
+    return leaving
 
 
 def expected_leaving(

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from agents.neighbours import REJECT_REASONS, NeighbourInfo, NeighbourTable
+from agents.netchange import _leavers, count_leavers
 from agents.robot import _checked
 from protocol.messages import Beacon, Command, MessageError
 
@@ -69,6 +70,23 @@ def test_expire_returns_the_dropped_ids_in_increasing_order() -> None:
     table.ingest([_beacon(j, 0, 0.0 if j % 2 else 1.0, rng) for j in (9, 4, 7, 1, 8)], 1.0)
     assert table.expire(1.5) == [1, 7, 9]
     assert table.ids() == [4, 8] and table.counters["expired"] == 3
+
+
+def test_count_leavers_equals_numpy_on_and_near_the_circle() -> None:
+    rng = np.random.default_rng(8)
+    l_r = 8.0
+    for _ in range(200):
+        m = int(rng.integers(1, 12))
+        own = rng.uniform(-5, 5, 2)
+        angle = rng.uniform(0, 2 * np.pi, m)
+        # offsets on the circle, and a few ulps to 1e-8 inside or outside it
+        scale = 1.0 + rng.choice([0.0, 1e-16, -1e-16, 4e-16, -4e-16, 1e-9, -1e-9, 1e-8], m)
+        vel = rng.uniform(-2, 2, (m, 2))
+        ahead = own + (l_r * scale)[:, None] * np.column_stack((np.cos(angle), np.sin(angle)))
+        pos = ahead - vel * 0.5
+        expected = int(np.count_nonzero(_leavers(own, pos, vel, l_r, 0.5)))
+        assert count_leavers(own, pos, vel, l_r, 0.5) == expected
+    assert count_leavers(np.zeros(2), np.array([[l_r, 0.0]]), np.zeros((1, 2)), l_r, 0.5) == 0
 
 
 def test_checked_messages_equal_the_constructor_and_keep_its_checks() -> None:
