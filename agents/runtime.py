@@ -2,17 +2,20 @@
 
 Each robot keeps its own :class:`agents.robot.RobotAgent` and its own subscriptions
 (`state/<id>`, `rx/<id>`, its restart key); agents packed into one process share
-nothing but the session. Under the sim clock a robot acts when its odometry for tick
-k arrives (zenoh delivers the world's publications in order, and the world sends a
-robot's `rx` k before its `state` k; `clock` carries the tick for everyone else):
-in a process of at most :data:`DIRECT_MAX_AGENTS` agents its whole tick runs in the
-transport's direct handler, on the zenoh receive thread, with no hop to the event
-loop (everything the world sends an agent is then handled there, so it is
-authenticated in arrival order). A packed process queues its samples for the loop
-instead: a hundred steps in the receive callback would stall the process's link, and
-with it the router's forwarding of the world's tick to every other process. Under the
-wall clock an agent runs its own beacon timer (period ΔT, random phase) and control
-timer (ΔT_c) on the loop.
+nothing but the session. In a process of at most :data:`DIRECT_MAX_AGENTS` agents
+everything the world sends an agent is handled in the transport's direct handler, on
+the zenoh receive thread, with no hop to the event loop (so it is authenticated in
+arrival order). A packed process queues its samples for the loop instead: a hundred
+steps in the receive callback would stall the process's link, and with it the
+router's forwarding of the world's tick to every other process.
+
+Under the sim clock a robot acts when its odometry for tick k arrives (zenoh delivers
+the world's publications in order, and the world sends a robot's `rx` k before its
+`state` k; `clock` carries the tick for everyone else). Under the wall clock an agent
+runs its own beacon timer (period ΔT, random phase) and control timer (ΔT_c) on the
+loop, while its odometry and beacons may arrive on the zenoh thread: a lock per robot
+keeps the two apart, and nothing is published while it is held (a publication may
+wait for the zenoh thread, which may be waiting for the lock).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import threading
 import time
 from collections.abc import Sequence
 
@@ -40,8 +44,8 @@ from protocol.transport import AGENT_RUNTIME_MAX_AGENTS, Transport, TransportErr
 
 log = logging.getLogger("swarm.agent")
 
-#: agents per process up to which sim-clock ticks are handled on the zenoh thread
-#: (the same bound as the process's zenoh runtime: protocol.transport.AGENT_RUNTIME)
+#: agents per process up to which their samples are handled on the zenoh thread (the
+#: same bound as the process's zenoh runtime: protocol.transport.AGENT_RUNTIME)
 DIRECT_MAX_AGENTS = AGENT_RUNTIME_MAX_AGENTS
 
 
@@ -58,7 +62,9 @@ class AgentRunner:
         direct: bool = False,
     ) -> None:
         self.agent = agent
-        self.direct = direct and clock == "sim"  # handle ticks on the zenoh thread
+        self.direct = direct  # handle samples on the zenoh thread
+        # Wall clock: the zenoh thread (state, rx, restart) against the loop's timers.
+        self._lock = threading.Lock()
         self.id = agent.params.id
         self.tr = tr
         self.run = run_id
@@ -82,11 +88,12 @@ class AgentRunner:
 
     def start(self) -> None:
         run, i = self.run, self.id
-        # Under the wall clock only the newest odometry matters: a backlog coalesces.
-        # Under the sim clock every state is the cue for its tick (on the zenoh thread
-        # when direct).
+        # Under the wall clock only the newest odometry matters: a backlog on the loop
+        # coalesces (a direct handler has no backlog). Under the sim clock every state
+        # is the cue for its tick.
         sim, direct = self.clock == "sim", self.direct
-        self.tr.subscribe(keys.state(run, i), self._on_state, latest_only=not sim, direct=direct)
+        coalesce = not (sim or direct)
+        self.tr.subscribe(keys.state(run, i), self._on_state, latest_only=coalesce, direct=direct)
         self.tr.subscribe(keys.rx(run, i), self._on_rx, direct=direct)
         self.tr.subscribe(keys.ctl(run, f"restart/{i}"), self._on_restart, direct=direct)
         if not sim:
@@ -109,11 +116,12 @@ class AgentRunner:
         if st.id != self.id:
             self.bad.add("id_mismatch")
             return
-        self._state = st
-        self._state_seen = time.monotonic()
         if self.clock == "realtime":
-            self.agent.on_state(st)
+            with self._lock:
+                self._state, self._state_seen = st, time.monotonic()
+                self.agent.on_state(st)
         else:
+            self._state = st
             # Sim clock: the world publishes a robot's rx k before its state k on one
             # session, so the odometry for tick k is this robot's cue to act.
             self._act(st)
@@ -126,16 +134,18 @@ class AgentRunner:
             self.bad.add("id_mismatch")
             return
         if self.clock == "realtime":
-            self.agent.on_rx(rx, self._now())
+            with self._lock:
+                self.agent.on_rx(rx, self._now())
         else:
             self._rx = rx
 
     def _on_restart(self, _key: str, payload: bytes) -> None:
         if decode_or_count(payload, Shutdown, self.bad, log) is not None:
             log.info("agent %d: restart", self.id)
-            self.agent.reset()
-            self._rx = None
-            self._answered_k, self._answer = -1, []
+            with self._lock:
+                self.agent.reset()
+                self._rx = None
+                self._answered_k, self._answer = -1, []
 
     # --- sim clock --------------------------------------------------------------------
     def _act(self, st: State) -> None:
@@ -165,7 +175,10 @@ class AgentRunner:
 
     # --- wall clock -------------------------------------------------------------------
     def _now(self) -> float:
-        """Seconds since this agent started (its own clock; only differences matter)."""
+        """Seconds since this agent started (its own clock; only differences matter).
+
+        Wall clock: called with ``self._lock`` held (the state and its arrival time
+        are set together under it)."""
         st = self._state
         # Stamp with the world's time base when known so that ages are comparable.
         if st is not None:
@@ -180,9 +193,10 @@ class AgentRunner:
         while True:
             await asyncio.sleep(max(0.0, start + n * p.beacon_period - loop.time()))
             n += 1
-            if self._state is None:
-                continue
-            b = self.agent.make_beacon(self._now())
+            with self._lock:
+                if self._state is None:
+                    continue
+                b = self.agent.make_beacon(self._now())
             self.tr.publish(keys.tx(self.run, self.id), encode(b))
             self.beacons_sent += 1
 
@@ -194,10 +208,11 @@ class AgentRunner:
         while True:
             n += 1
             await asyncio.sleep(max(0.0, start + n * p.control_period - loop.time()))
-            st = self._state
-            if st is None:
-                continue
-            cmd = self.agent.control(st.k, self._now())
+            with self._lock:
+                st = self._state
+                if st is None:
+                    continue
+                cmd = self.agent.control(st.k, self._now())
             self.tr.publish(keys.cmd(self.run, self.id), encode(cmd))
             self.commands_sent += 1
 
@@ -233,10 +248,10 @@ async def run_agents(
     bad = BadMessageCounter()
     # Authenticated (keyring: this process's robots' keys) unless --insecure.
     tr = raw if keyring is None else SecureTransport(raw, keyring, counting(bad, log))
-    direct = clock == "sim" and len(agents) <= DIRECT_MAX_AGENTS
-    if clock == "sim":
-        where = "on the zenoh receive thread" if direct else "on the event loop"
-        log.info("%d agent(s): sim ticks handled %s", len(agents), where)
+    direct = len(agents) <= DIRECT_MAX_AGENTS
+    where = "on the zenoh receive thread" if direct else "on the event loop"
+    what = "sim ticks" if clock == "sim" else "states and beacons"
+    log.info("%d agent(s): %s handled %s", len(agents), what, where)
     runners = [AgentRunner(a, tr, run_id, clock, bad, direct) for a in agents]
     watch = _WorldWatch(tr, outage_timeout)
     loop = asyncio.get_running_loop()
