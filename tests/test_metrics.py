@@ -831,3 +831,33 @@ def test_command_stats_plain_form_round_trips() -> None:
     assert old.solver_called == () and old.solves_ms() == ()
     with pytest.raises(ValueError, match="solver_called"):
         CommandStats(solve_ms=(1.0, 2.0), solver_called=(True,))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_union_find_and_scipy_count_the_same_components(
+    seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """analysis.components / is_connected and the recording's _connected: the union-find
+    and the scipy search (component_labels) agree with networkx."""
+    import world.analysis as analysis
+    import world.recording as recording
+
+    rng = np.random.default_rng(seed)
+    n = 60
+    links = rng.integers(0, n, size=(int(rng.integers(40, 120)), 2)).astype(np.int64)
+    if seed % 2:  # and a path through every robot: connected
+        links = np.concatenate([links, np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)])
+    alive = rng.random(n) < 0.9 if seed < 2 else np.ones(n, dtype=bool)
+    graph = nx.Graph()
+    graph.add_nodes_from(np.flatnonzero(alive).tolist())
+    graph.add_edges_from((a, b) for a, b in links.tolist() if alive[a] and alive[b] and a != b)
+    expected = nx.number_connected_components(graph)
+    counts = []
+    for limit in (10**9, 0):  # union-find always, scipy always
+        monkeypatch.setattr(analysis, "_UNION_FIND_MAX_EDGES", limit)
+        monkeypatch.setattr(recording, "_UNION_FIND_MAX_LINKS", limit)
+        counts.append(analysis.components(n, alive, links))
+        assert analysis.is_connected(n, alive, links) == (expected == 1)
+        assert recording._connected(n, alive, links) == (expected == 1)
+    assert counts == [expected, expected]
+    assert seed != 3 or expected == 1

@@ -46,8 +46,9 @@ Links = NDArray[np.int64]
 CONVERGENCE_THRESHOLD_MPS = 0.05
 """Velocity spread (m/s) below which the swarm counts as converged (the brief's value)."""
 
-#: Below this many links a Python union-find beats building a scipy sparse matrix.
-_UNION_FIND_MAX_EDGES = 1500
+#: Below this many links a Python union-find (~0.34 µs a link) beats scipy's search over
+#: a CSR graph (component_labels, ~110-150 µs at 1000 robots): measured crossover ~400.
+_UNION_FIND_MAX_EDGES = 400
 
 
 def _norms(v: FloatArray) -> FloatArray:
@@ -131,7 +132,7 @@ def physical_links(
 def logical_links(logical: Sequence[Iterable[int]]) -> Links:
     """Directed links (i, j), j ∈ LN_i, from the N sets LN_i (ids must be in [0, N))."""
     n = len(logical)
-    sizes = np.fromiter((len(s) for s in logical), dtype=np.int64, count=n)  # type: ignore[arg-type]
+    sizes = np.fromiter(map(len, logical), dtype=np.int64, count=n)  # type: ignore[arg-type]
     src = np.repeat(np.arange(n, dtype=np.int64), sizes)
     dst = np.fromiter(itertools.chain.from_iterable(logical), dtype=np.int64, count=src.size)
     if dst.size and (dst.min() < 0 or dst.max() >= n):
@@ -181,13 +182,23 @@ def _count(n: int, alive: BoolArray, links: Links, stop_at_one: bool) -> int:
         return n_alive
     if links.shape[0] <= _UNION_FIND_MAX_EDGES:
         return _union_find(n, n_alive, links, stop_at_one)
-    from scipy.sparse import coo_array
+    labels = component_labels(n, links[:, 0], links[:, 1])
+    return int(np.unique(labels[alive]).size)
+
+
+def component_labels(n: int, a: NDArray[np.int64], b: NDArray[np.int64]) -> NDArray[np.int32]:
+    """The connected-component label of each of n nodes, over the undirected edges
+    (a[e], b[e]) (scipy's search). The CSR graph is built straight from the edges, one
+    argsort by a (half the time of a COO conversion at 2 000 edges)."""
+    from scipy.sparse import csr_array
     from scipy.sparse.csgraph import connected_components
 
-    a, b = links[:, 0], links[:, 1]
-    graph = coo_array((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n)).tocsr()
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(np.bincount(a, minlength=n), out=indptr[1:])
+    indices = b[np.argsort(a)].astype(np.int32)
+    graph = csr_array((np.ones(a.size), indices, indptr), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
-    return int(np.unique(labels[alive]).size)
+    return labels
 
 
 def components(n: int, alive: BoolArray, links: Links) -> int:

@@ -100,10 +100,9 @@ from foxglove.messages import (
     Vector3,
 )
 from numpy.typing import ArrayLike, NDArray
-from scipy.sparse import coo_array
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from world.analysis import component_labels
 from world.events import Blackout, EventSchedule, Partition
 from world.initial import pairs_inside, unsafe_reach
 from world.metrics import MetricsAccumulator
@@ -372,9 +371,9 @@ def dashes(
     return np.stack([p0, p1], axis=1).reshape(-1, 2)
 
 
-#: Above this many links a scipy sparse graph beats a Python union-find (measured:
-#: 1 100 LMST links of 1000 robots 340 -> 220 µs; 31 links of 30 robots 13 -> 140 µs).
-_UNION_FIND_MAX_LINKS = 600
+#: Above this many links scipy's search (world.analysis.component_labels) beats a Python
+#: union-find (measured: 1 100 LMST links of 1000 robots 340 -> 110 µs; 31 links 13 µs).
+_UNION_FIND_MAX_LINKS = 400
 
 
 def _connected(n: int, alive: NDArray[np.bool_], pairs: NDArray[np.int64]) -> bool:
@@ -388,9 +387,7 @@ def _connected(n: int, alive: NDArray[np.bool_], pairs: NDArray[np.int64]) -> bo
     if a.size < n_alive - 1:
         return False
     if a.size > _UNION_FIND_MAX_LINKS:
-        graph = coo_array((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n))
-        _, labels = connected_components(graph, directed=False)
-        return bool(np.unique(labels[alive]).size == 1)
+        return bool(np.unique(component_labels(n, a, b)[alive]).size == 1)
     parent = list(range(n))
     components = n_alive
     for x, y in zip(a.tolist(), b.tolist(), strict=True):
