@@ -1251,8 +1251,7 @@ class SafeController:
         if not self._shortcut:
             return None
         cfg = self.config
-        v = _check_speed(inp.v_i, cfg.v_max)
-        vx, vy = float(v[0]), float(v[1])
+        vx, vy = prep.vx, prep.vy  # v_i as _rows checked it
         rel = inp.neighbour_rel_pos if prep.keep_n is None else inp.neighbour_rel_pos[prep.keep_n]
         vel = inp.neighbour_vel if prep.keep_n is None else inp.neighbour_vel[prep.keep_n]
         m = rel.shape[0]

@@ -289,14 +289,15 @@ class RobotAgent:
 
         assert self._controller is not None
         sensed = st.sensed
+        rows = np.array(ln_rows, dtype=np.intp)  # converted once for both gathers
         # a_max of a sensed robot: what its beacons announced, else this robot's own
         # (a homogeneous swarm's best guess); obstacles are not cooperative.
         a_max = dict(zip(nb.ids, nb.a_max, strict=True))
         own_a = self.params.a_max
         inp = ControllerInput.trusted(
             v_i=own_vel,
-            neighbour_rel_pos=nb.pos[ln_rows] - own_pos,
-            neighbour_vel=nb.vel[ln_rows],
+            neighbour_rel_pos=nb.pos[rows] - own_pos,
+            neighbour_vel=nb.vel[rows],
             neighbour_radius=np.array([nb.radius[r] for r in ln_rows], dtype=float),
             sensed_rel_pos=sensed.pos - own_pos,
             sensed_vel=sensed.vel,
