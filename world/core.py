@@ -177,6 +177,34 @@ class WorldCore:
         The beacons due by k, in (due tick, delivery time, push seq) order, each
         receiver's in that order; beacons to dead receivers are dropped.
         """
+        due = self._take_due(k)
+        if not due:
+            return []
+        receiver, beacon = self._delivery_order(due)
+        if not receiver.size:
+            return []
+        # Each beacon goes to ~10 receivers: pack it once, splice the bytes. The beacons
+        # used, ascending, and each delivery's slot among them (np.unique without a sort).
+        flat_beacons = [b for f in due for b in f.beacons]
+        present = np.zeros(len(flat_beacons), dtype=bool)
+        present[beacon] = True
+        used = np.flatnonzero(present)
+        slot = (np.cumsum(present) - 1)[beacon]
+        packed = np.empty(used.size, dtype=object)
+        packed[:] = [pack_nested_beacon(flat_beacons[j]) for j in used.tolist()]
+        pieces = packed[slot].tolist()
+        # receiver is sorted: a robot's batch starts where the id changes.
+        at = np.flatnonzero(np.concatenate(([True], receiver[1:] != receiver[:-1])))
+        ids = receiver[at].tolist()
+        bounds = [*at.tolist(), len(pieces)]
+        rx = [
+            encode_rx_batch(i, k, t, pieces[lo:hi])
+            for i, lo, hi in zip(ids, bounds, bounds[1:], strict=False)
+        ]
+        return list(zip(ids, rx, strict=True))
+
+    def _take_due(self, k: int) -> list[_Flight]:
+        """Remove from the beacons in flight those due by tick k, and return them."""
         due: list[_Flight] = []
         left: list[_Flight] = []
         for f in self._pending:
@@ -189,36 +217,30 @@ class WorldCore:
             else:
                 left.append(f)
         self._pending = left
-        if not due:
-            return []
+        return due
+
+    def _delivery_order(self, due: list[_Flight]) -> tuple[np.ndarray, np.ndarray]:
+        """(receiver, beacon) of each delivery of ``due`` to a live robot, by receiver and
+        each receiver's in (due tick, delivery time, push seq) order; beacon indexes the
+        flights' beacons laid end to end."""
         tick = np.concatenate([f.due for f in due])
         t_d = np.concatenate([f.t_deliver for f in due])
         seq = np.concatenate([f.seq for f in due])
         receiver = np.concatenate([f.receiver for f in due])
-        # Index of each delivery's beacon in the flights' beacons, laid end to end.
         base = np.cumsum([0] + [len(f.beacons) for f in due])
         beacon = np.concatenate(
             [f.beacon + b for f, b in zip(due, base[:-1].tolist(), strict=True)]
         )
         order = np.lexsort((seq, t_d, tick))  # seq is unique: a total order
         order = order[self.alive[receiver[order]]]
-        order = order[np.argsort(receiver[order], kind="stable")]  # by receiver, in order
-        if not order.size:
-            return []
-        receiver, beacon = receiver[order], beacon[order]
-        # Each beacon goes to ~10 receivers: pack it once, splice the bytes.
-        used, slot = np.unique(beacon, return_inverse=True)
-        flat_beacons = [b for f in due for b in f.beacons]
-        packed = np.empty(used.size, dtype=object)
-        packed[:] = [pack_nested_beacon(flat_beacons[j]) for j in used.tolist()]
-        pieces = packed[slot.reshape(-1)].tolist()
-        ids, at = np.unique(receiver, return_index=True)
-        bounds = [*at.tolist(), len(pieces)]
-        rx = [
-            encode_rx_batch(i, k, t, pieces[lo:hi])
-            for i, lo, hi in zip(ids.tolist(), bounds, bounds[1:], strict=False)
-        ]
-        return list(zip(ids.tolist(), rx, strict=True))
+        m = order.size
+        if m:
+            # By receiver, in that order within each: one sort of the unique keys
+            # receiver·m + rank (the permutation of a stable argsort by receiver).
+            key = receiver[order] * m + np.arange(m)
+            key.sort()
+            order = order[key % m]
+        return receiver[order], beacon[order]
 
     # --- agents' answers --------------------------------------------------------------
     def submit_beacon(self, beacon: Beacon) -> None:
