@@ -66,6 +66,7 @@ docs/world.md ("Recording") has the measured overhead: ~0.76 ms a tick at N = 30
 from __future__ import annotations
 
 import colorsys
+import itertools
 import json
 import math
 import struct
@@ -900,9 +901,10 @@ class _Records:
     def rows(self, keep: NDArray[np.bool_] | None = None) -> bytes:
         return (self._rows if keep is None else self._rows[keep]).tobytes()
 
-    def row_list(self) -> list[bytes]:
-        data, size = self._rows.tobytes(), self.size
-        return [data[i : i + size] for i in range(0, len(data), size)]
+    @property
+    def matrix(self) -> NDArray[np.uint8]:
+        """The (n, L) rows themselves."""
+        return self._rows
 
 
 def _timestamp_field(t: float) -> bytes:
@@ -920,19 +922,46 @@ def _entity(stamp: bytes, prefix: bytes, body: bytes) -> bytes:
     return _field(2, stamp + prefix + body)
 
 
-def _entities(
-    stamp: bytes, names: list[bytes], records: _Records, heads: dict[int, bytes]
-) -> bytes:
-    """One entity per record row: SceneEntity {timestamp, names[i], row i}; ``heads``
-    caches the field header of each entity length."""
-    parts = []
-    for name, row in zip(names, records.row_list(), strict=True):
-        size = len(stamp) + len(name) + len(row)
-        head = heads.get(size)
-        if head is None:
-            head = heads[size] = _key(2, _LEN_WIRE) + _varint(size)
-        parts += (head, stamp, name, row)
-    return b"".join(parts)
+class _Entities:
+    """One SceneEntity field per row of a :class:`_Records`: {timestamp, names[i], row i}.
+
+    Ids with as many digits make entities of one size, and they are consecutive: each
+    such run is one (rows, size) uint8 block whose field header and names are written
+    once (per timestamp length); a tick writes the timestamp and the rows into each
+    block with two numpy assignments, instead of joining four pieces per row.
+    """
+
+    def __init__(self, names: list[bytes], row_size: int) -> None:
+        self._names, self._row = names, row_size
+        cuts = [i for i in range(1, len(names)) if len(names[i]) != len(names[i - 1])]
+        self._runs = list(itertools.pairwise([0, *cuts, len(names)])) if names else []
+        #: per timestamp length: (lo, hi, block, offset of the timestamp) of each run
+        self._blocks: dict[int, list[tuple[int, int, NDArray[np.uint8], int]]] = {}
+
+    def _layout(self, stamp_len: int) -> list[tuple[int, int, NDArray[np.uint8], int]]:
+        out = []
+        for lo, hi in self._runs:
+            name_len = len(self._names[lo])
+            size = stamp_len + name_len + self._row
+            head = _key(2, _LEN_WIRE) + _varint(size)
+            block = np.zeros((hi - lo, len(head) + size), dtype=np.uint8)
+            block[:, : len(head)] = np.frombuffer(head, dtype=np.uint8)
+            at = len(head) + stamp_len
+            names = np.frombuffer(b"".join(self._names[lo:hi]), dtype=np.uint8)
+            block[:, at : at + name_len] = names.reshape(hi - lo, name_len)
+            out.append((lo, hi, block, len(head)))
+        return out
+
+    def encode(self, stamp: bytes, records: _Records) -> bytes:
+        blocks = self._blocks.get(len(stamp))
+        if blocks is None:
+            blocks = self._blocks[len(stamp)] = self._layout(len(stamp))
+        ts = np.frombuffer(stamp, dtype=np.uint8)
+        rows = records.matrix
+        for lo, hi, block, at in blocks:
+            block[:, at : at + ts.size] = ts
+            block[:, block.shape[1] - self._row :] = rows[lo:hi]
+        return b"".join([block.tobytes() for _, _, block, _ in blocks])
 
 
 def _encoded(entities: list[SceneEntity]) -> bytes:
@@ -1009,7 +1038,7 @@ class _Scene:
         body.set("body.z", z)
         body.set("arrow.z", z)
         body.set("arrow.shaft_diameter", self.ARROW_DIAMETER)
-        self._body_names = [_names(f"robot/{i}") for i in range(n)]
+        self._body_entities = _Entities([_names(f"robot/{i}") for i in range(n)], body.size)
         orad = np.asarray(setup.obstacle_radius, dtype=np.float64).reshape(-1)
         obstacle = self._obstacle = _Records(_cylinder(10, "body"), orad.size)
         for name, value in (
@@ -1020,9 +1049,9 @@ class _Scene:
             obstacle.set(name, value)
         obstacle.set("body.z", z)
         obstacle.set_colour("body.color", np.array([0.3, 0.3, 0.3, 0.9]))
-        self._obstacle_names = [_names(f"obstacle/{j}") for j in range(orad.size)]
-        #: entity field headers by (entity body length): they repeat from tick to tick
-        self._heads: dict[int, bytes] = {}
+        self._obstacle_entities = _Entities(
+            [_names(f"obstacle/{j}") for j in range(orad.size)], obstacle.size
+        )
         #: the arrows' heads and the bodies' colours as last written
         self._moving: NDArray[np.bool_] | None = None
         self._alive: NDArray[np.bool_] | None = None
@@ -1150,7 +1179,7 @@ class _Scene:
             body.set_colour("body.color", rgba)
             body.set_colour("arrow.color", rgba)
             self._alive = alive.copy()
-        return _entities(stamp, self._body_names, body, self._heads)
+        return self._body_entities.encode(stamp, body)
 
     def _obstacles(self, stamp: bytes, rec: TickRecord) -> bytes:
         obs = np.asarray(rec.obs_pos, dtype=np.float64).reshape(-1, 2)
@@ -1158,7 +1187,7 @@ class _Scene:
             return b""
         self._obstacle.set("body.pos.x", obs[:, 0])
         self._obstacle.set("body.pos.y", obs[:, 1])
-        return _entities(stamp, self._obstacle_names, self._obstacle, self._heads)
+        return self._obstacle_entities.encode(stamp, self._obstacle)
 
     def _line(self, stamp: bytes, name: str, points: bytes, pairs: NDArray[np.int64]) -> bytes:
         """One entity: a line list over ``points`` (encoded Point3 fields) joining each row
