@@ -11,8 +11,10 @@ that declaration, the way :mod:`dataclasses` compiles ``__init__``:
   (:func:`pack_nested_beacon`) and the producer-side encoders of trusted values
   (:func:`encode_state_arrays`, :func:`encode_rx_batch`);
 - the decoder (``from_wire``), with a fast path for well-formed payloads: one
-  expression on exact builtin types, derived from the same specs; anything unusual
-  takes the field-by-field path, which gives the precise reason;
+  expression on exact builtin types, derived from the same specs (nested beacons and
+  sensed columns through fast paths of their own), building the object without
+  re-validating it; anything unusual takes the field-by-field path, which gives the
+  precise reason;
 - the columnar wire form of a record (the sensed objects of a :class:`State` travel
   as columns of :class:`Sensed`'s fields) and the table in docs/protocol.md
   (:func:`schema_table_markdown`; a test checks the docs hold exactly its output).
