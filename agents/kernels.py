@@ -334,7 +334,10 @@ def escape_rows(
         clearance = d - keep_out
         if clearance > 0.0 and a_b > 0.0:
             ad = a_b * dt
-            speed = 2.0 * clearance * a_b / (ad + math.sqrt(ad * ad + 2.0 * clearance * a_b))
+            den = ad + math.sqrt(ad * ad + 2.0 * clearance * a_b)
+            # den is 0 only when a tiny (subnormal) a_b underflows: V -> 0, as in
+            # discrete_braking_speed
+            speed = 2.0 * clearance * a_b / den if den > 0.0 else 0.0
         else:
             speed = 0.0
         brake_margin = speed - margin - closing

@@ -315,7 +315,10 @@ def escape_halfspace(
     clearance = d - keep_out
     if clearance > 0.0 and a_brake > 0.0:
         ad = a_brake * dt
-        speed = 2.0 * clearance * a_brake / (ad + math.sqrt(ad * ad + 2.0 * clearance * a_brake))
+        den = ad + math.sqrt(ad * ad + 2.0 * clearance * a_brake)
+        # den is 0 only when a tiny (subnormal) a_brake underflows: V -> 0, as in
+        # discrete_braking_speed
+        speed = 2.0 * clearance * a_brake / den if den > 0.0 else 0.0
     else:
         speed = 0.0
     brake_margin = speed - margin - closing

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from agents.safety import (
@@ -279,6 +279,7 @@ def test_escapes_are_safe_when_their_margin_is_non_negative(p, w, ll, a) -> None
 
 
 @given(p=vec, w=vec, ll=st.floats(0.05, 2.0), a=st.floats(0.0, 3.0), m=st.floats(0.0, 0.5))
+@example(p=(1.0, 0.5), w=(0.0, 0.0), ll=1.0, a=5e-324, m=0.0)  # found by Hypothesis: 0/0
 def test_escape_is_symmetric_between_the_pair(p, w, ll, a, m) -> None:
     assume(math.hypot(*p) > 1e-6)
     ex, ey, margin, miss = escape_halfspace(p[0], p[1], w[0], w[1], ll, a, 0.1, m)
@@ -286,6 +287,15 @@ def test_escape_is_symmetric_between_the_pair(p, w, ll, a, m) -> None:
     assert margin2 == pytest.approx(margin, abs=1e-9)
     assert miss2 == miss or abs(margin - margin2) < 1e-9
     assert (fx, fy) == pytest.approx((-ex, -ey), abs=1e-9)
+
+
+def test_escape_with_a_vanishing_deceleration_is_the_no_braking_one() -> None:
+    # a dt + sqrt((a dt)^2 + 2 x a) underflows to 0: the braking speed is its limit, 0,
+    # not 0/0 (the kernel, agents/kernels.py, takes the same branch).
+    a_brake = 5e-324
+    got = escape_halfspace(1.0, 0.5, 0.0, 0.0, 1.0, a_brake, 0.1, 0.0)
+    assert got == escape_halfspace(1.0, 0.5, 0.0, 0.0, 1.0, 0.0, 0.1, 0.0)
+    assert float(discrete_braking_speed(0.1180339887, a_brake, 0.1)) == 0.0
 
 
 def test_escape_batch_matches_single() -> None:
