@@ -11,8 +11,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TypeVar
 
+from agents.robot import RobotAgent
 from deploy.build import compiled_controller, make_agent
 from deploy.config import SwarmConfig
+from deploy.roles import tick_gc
 from protocol.messages import RxBatch, State, decode, encode
 from world.core import WorldCore, setup_from_config
 from world.recorder import EventLog
@@ -42,6 +44,19 @@ def run_inproc(
     if on_core is not None:
         on_core(world)
     total = world.setup.ticks
+    with tick_gc():  # as in the world and agent processes
+        _loop(world, agents, progress, total)
+    world.finish()
+    return world
+
+
+def _loop(
+    world: WorldCore,
+    agents: dict[int, RobotAgent],
+    progress: Callable[[int, int], None] | None,
+    total: int,
+) -> None:
+    """The ticks: every live robot's step on its wire inputs, then the world's advance."""
     while not world.done:
         k, t = world.k, world.t
         for i in world.take_restarts():
@@ -56,5 +71,3 @@ def run_inproc(
         world.advance()
         if progress is not None:
             progress(world.k, total)
-    world.finish()
-    return world

@@ -13,11 +13,13 @@ code is imported by :func:`run_role` itself.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import logging
 import os
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -206,6 +208,27 @@ def install_sigterm() -> None:
 
 
 # --- running a role --------------------------------------------------------------------
+#: CPython's collector thresholds in the swarm's processes (CPython's default: 700, 10,
+#: 10). A tick allocates thousands of short-lived containers (decoded messages, rows,
+#: per-robot lists) that reference counting frees anyway; at the default the young
+#: generation is scanned every 700 allocations and survivors of a half-done tick are
+#: promoted and scanned again. Measured at 1000 robots: in one process
+#: (benchmarks/bench_world_tick.py, 20 ticks) wall 6.3 -> 5.7 s; distributed, packed
+#: (ΔT_c = 0.5 s, 20 s, 2 alternated pairs) 18.6 -> 17.8 s; the default run unchanged.
+GC_THRESHOLDS = (10_000, 10, 10)
+
+
+@contextlib.contextmanager
+def tick_gc() -> Iterator[None]:
+    """Run the block with :data:`GC_THRESHOLDS` (the previous thresholds restored after)."""
+    old = gc.get_threshold()
+    gc.set_threshold(*GC_THRESHOLDS)
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+
+
 def run_role(spec: RoleSpec) -> int:
     """Run ``spec`` in this process until its run ends; the exit status."""
     set_title(title(spec))
@@ -226,7 +249,7 @@ def run_role(spec: RoleSpec) -> int:
 
     # The runtimes open their own sessions: they take this role's credentials and TLS
     # trust from the context (asyncio.run inside it copies it into their tasks).
-    with client_access(ClientAccess.from_files(spec.credentials_path, spec.tls_ca)):
+    with client_access(ClientAccess.from_files(spec.credentials_path, spec.tls_ca)), tick_gc():
         if spec.role == "world":
             return _run_world(spec, cfg)
         return _run_agents(spec, cfg)
