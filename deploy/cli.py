@@ -67,7 +67,8 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
         type=_packing,
         dest="agents_per_process",
         help="K robots per agent process, or auto (default: one per robot up to 100 robots, "
-        "then 4 processes per core)",
+        "then 4 processes per core; under --clock realtime up to 25 robots per core, then 5 "
+        "processes per core)",
     )
     g.add_argument("--run-id", dest="run_id", help="run id: keys swarm/<run-id>/**")
     g.add_argument("--deadline", type=float, dest="deadline_s", help="sim: command deadline, s")

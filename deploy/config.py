@@ -576,15 +576,28 @@ def sample_robots(
 
 #: up to this many robots, `--agents-per-process auto` gives every robot its own process
 AUTO_ONE_PROCESS_MAX = 100
+#: under the wall clock, up to this many robots per core get a process each
+AUTO_REALTIME_ONE_PROCESS_PER_CORE = 25
+#: agent processes per core beyond those limits: sim clock, wall clock
+AUTO_PROCESSES_PER_CORE = {"sim": 4, "realtime": 5}
 
 
-def auto_packing(n_robots: int, cores: int | None = None) -> int:
-    """Robots per agent process for `--agents-per-process auto`: one process per robot
-    (the design card) up to AUTO_ONE_PROCESS_MAX robots; beyond, 4 agent processes per
-    core, each with its share of the robots (docs/performance.md)."""
-    if n_robots <= AUTO_ONE_PROCESS_MAX:
+def auto_packing(n_robots: int, cores: int | None = None, clock: str = "sim") -> int:
+    """Robots per agent process for `--agents-per-process auto`.
+
+    One process per robot (the design card) up to AUTO_ONE_PROCESS_MAX robots under the
+    sim clock, and up to AUTO_REALTIME_ONE_PROCESS_PER_CORE robots per core under the
+    wall clock, where the host's scheduling is part of the result: at 100 robots on 2
+    cores, 100 processes spent 2.4x the agents' CPU of 10 processes of 10 in timer and
+    message wake-ups and pushed the beacon latency's p99 from ~35 to ~130 ms
+    (docs/performance.md, "Realtime clock at 100 robots"). Beyond, a few agent processes
+    per core (AUTO_PROCESSES_PER_CORE), each with its share of the robots.
+    """
+    n_cores = cores or os.cpu_count() or 2
+    limit = AUTO_ONE_PROCESS_MAX if clock == "sim" else AUTO_REALTIME_ONE_PROCESS_PER_CORE * n_cores
+    if n_robots <= limit:
         return 1
-    processes = 4 * (cores or os.cpu_count() or 2)
+    processes = AUTO_PROCESSES_PER_CORE.get(clock, AUTO_PROCESSES_PER_CORE["sim"]) * n_cores
     return max(1, math.ceil(n_robots / processes))
 
 
@@ -600,7 +613,7 @@ def resolve(cfg: SwarmConfig) -> SwarmConfig:
 
     robots = cfg.robots or sample_robots(cfg.world, cfg.obstacles)
     k = cfg.agents_per_process
-    packing = auto_packing(len(robots)) if k == "auto" else k
+    packing = auto_packing(len(robots), clock=cfg.clock) if k == "auto" else k
     out = replace(cfg, robots=robots, agents_per_process=packing)
     # Validate the channel and events now, with the error naming the table.
     from world.channel import ChannelConfig

@@ -243,6 +243,12 @@ def test_auto_packing_keeps_one_process_per_robot_up_to_its_limit() -> None:
     assert auto_packing(AUTO_ONE_PROCESS_MAX, cores=2) == 1
     assert auto_packing(1000, cores=2) == 125  # 8 agent processes on 2 cores
     assert auto_packing(3000, cores=4) == 188
+    # The wall clock: one process per robot up to 25 a core, then 5 processes a core.
+    assert auto_packing(50, cores=2, clock="realtime") == 1
+    assert auto_packing(51, cores=2, clock="realtime") == 6  # 10 processes
+    assert auto_packing(100, cores=2, clock="realtime") == 10
+    rt = resolve(with_overrides(load_scenario(None), clock="realtime", robots=100))
+    assert rt.agents_per_process == auto_packing(100, clock="realtime")
     cfg = resolve(with_overrides(load_scenario(None), agents_per_process="auto"))
     assert cfg.agents_per_process == 1
     five = resolve(with_overrides(load_scenario(None), agents_per_process=5))
