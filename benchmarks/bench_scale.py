@@ -1,7 +1,10 @@
 """How a run's cost grows with the swarm: N robots at the paper's density.
 
     python benchmarks/bench_scale.py [--sizes 30,100,300,1000,3000] [--duration 20]
-                                     [--control-period 0.5] [--packing auto|K] [--no-inproc]
+                                     [--control-period P] [--packing auto|K] [--no-inproc]
+
+(``--control-period`` sets ΔT = ΔT_c = P; without it the scenario's default, 0.1 s. The
+README's table uses 0.5.)
 
 For every N, `swarm run --robots N` (the paper scenario keeps its density: each side
 scales by sqrt(N/30)) is run distributed and in process (`--backend inproc`, the
