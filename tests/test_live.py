@@ -87,10 +87,24 @@ class Client:
         assert info["op"] == "serverInfo", info
         deadline = time.monotonic() + timeout
         while not topics <= set(self.channels):
-            msg = json.loads(self.ws.recv(timeout=max(deadline - time.monotonic(), 0.01)))
+            frame = self.ws.recv(timeout=max(deadline - time.monotonic(), 0.01))
+            if not isinstance(frame, str):  # the server's time may come before the last
+                self._binary(frame)  # advertisement
+                continue
+            msg = json.loads(frame)
             if msg["op"] == "advertise":
                 self.channels.update({c["topic"]: c for c in msg["channels"]})
         return info
+
+    def _binary(self, frame: bytes) -> tuple[int, int, bytes] | None:
+        """A time frame is kept in ``times``; a message data frame is returned as
+        (subscription id, log time ns, payload)."""
+        if frame[0] == 2:  # time
+            self.times.append(struct.unpack_from("<Q", frame, 1)[0])
+        elif frame[0] == 1:  # message data
+            sub, log_time = struct.unpack_from("<IQ", frame, 1)
+            return sub, log_time, frame[13:]
+        return None
 
     def subscribe(self, topics: list[str]) -> dict[int, str]:
         subs = {k + 1: topic for k, topic in enumerate(topics)}
@@ -120,11 +134,9 @@ class Client:
                 return
             if isinstance(frame, str):
                 continue
-            if frame[0] == 2:  # time
-                self.times.append(struct.unpack_from("<Q", frame, 1)[0])
-            elif frame[0] == 1:  # message data
-                sub, log_time = struct.unpack_from("<IQ", frame, 1)
-                yield sub, log_time, frame[13:]
+            data = self._binary(frame)
+            if data is not None:
+                yield data
 
     def close(self) -> None:
         self.ws.close()
