@@ -837,7 +837,7 @@ def test_command_stats_plain_form_round_trips() -> None:
 def test_union_find_and_scipy_count_the_same_components(
     seed: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """analysis.components / is_connected and the recording's _connected: the union-find
+    """analysis.components / is_connected (which the recording uses too): the union-find
     and the scipy search (component_labels) agree with networkx."""
     import world.analysis as analysis
     import world.recording as recording
@@ -855,9 +855,8 @@ def test_union_find_and_scipy_count_the_same_components(
     counts = []
     for limit in (10**9, 0):  # union-find always, scipy always
         monkeypatch.setattr(analysis, "_UNION_FIND_MAX_EDGES", limit)
-        monkeypatch.setattr(recording, "_UNION_FIND_MAX_LINKS", limit)
         counts.append(analysis.components(n, alive, links))
         assert analysis.is_connected(n, alive, links) == (expected == 1)
-        assert recording._connected(n, alive, links) == (expected == 1)
+    assert recording.is_connected is analysis.is_connected  # one definition for both
     assert counts == [expected, expected]
     assert seed != 3 or expected == 1

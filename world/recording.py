@@ -103,7 +103,7 @@ from foxglove.messages import (
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from world.analysis import component_labels
+from world.analysis import is_connected
 from world.events import Blackout, EventSchedule, Partition
 from world.initial import pairs_inside, unsafe_reach
 from world.metrics import MetricsAccumulator
@@ -372,40 +372,6 @@ def dashes(
     return np.stack([p0, p1], axis=1).reshape(-1, 2)
 
 
-#: Above this many links scipy's search (world.analysis.component_labels) beats a Python
-#: union-find (measured: 1 100 LMST links of 1000 robots 340 -> 110 µs; 31 links 13 µs).
-_UNION_FIND_MAX_LINKS = 400
-
-
-def _connected(n: int, alive: NDArray[np.bool_], pairs: NDArray[np.int64]) -> bool:
-    """Whether the live robots form one component over ``pairs`` (links with a dead end
-    do not count)."""
-    n_alive = int(np.count_nonzero(alive))
-    if n_alive <= 1:
-        return True
-    keep = alive[pairs[:, 0]] & alive[pairs[:, 1]]
-    a, b = pairs[keep, 0], pairs[keep, 1]
-    if a.size < n_alive - 1:
-        return False
-    if a.size > _UNION_FIND_MAX_LINKS:
-        return bool(np.unique(component_labels(n, a, b)[alive]).size == 1)
-    parent = list(range(n))
-    components = n_alive
-    for x, y in zip(a.tolist(), b.tolist(), strict=True):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        while parent[y] != y:
-            parent[y] = parent[parent[y]]
-            y = parent[y]
-        if x != y:
-            parent[max(x, y)] = min(x, y)
-            components -= 1
-            if components == 1:
-                return True
-    return False
-
-
 # --------------------------------------------------------------------------- one tick
 
 
@@ -572,7 +538,7 @@ class TickAnalysis:
         live_one_way = alive[one[:, 0]] & alive[one[:, 1]]
         degrees = np.fromiter(map(len, rec.logical), dtype=np.int64, count=n)[alive]
         touching = view.contacts.shape[0] + view.obstacle_contacts.shape[0]
-        lmst_ok = _connected(n, alive, lmst)
+        lmst_ok = is_connected(n, alive, lmst)
         return {
             "k": int(rec.k),
             "t": float(rec.t),
@@ -610,7 +576,7 @@ class TickAnalysis:
             pos = np.asarray(rec.pos, dtype=np.float64)
             if bool(np.all(np.hypot(*(pos[b] - pos[a]).T) <= self._pair_range(a, b))):
                 return True
-        return _connected(self._n, alive, view.physical)
+        return is_connected(self._n, alive, view.physical)
 
     def _pair_range(self, a: NDArray[np.int64], b: NDArray[np.int64]) -> Any:
         """min(l_a, l_b) of each pair (a scalar when every l^R is the same), m."""
