@@ -483,8 +483,6 @@ def compile_controller(l_max: int = 8, s_max: int = 12) -> CompiledController:
     parameter value maps onto one fixed pattern (clarabel's ``update`` needs that).
     """
     import cvxpy as cp
-    from cvxpy.reductions.dcp2cone.cone_matrix_stuffing import ConeMatrixStuffing
-    from scipy import sparse
 
     problem, params, variables = build_problem(l_max, s_max)
     layout_list = _parameter_layout(l_max, s_max)
@@ -501,65 +499,11 @@ def compile_controller(l_max: int = 8, s_max: int = 12) -> CompiledController:
         return data, chain, inverse
 
     data0, chain, inverse = data_at(np.zeros(n_p))
-    dims = data0["dims"]
-    if dims.exp or dims.psd or dims.p3d:  # pragma: no cover - guards edits of the model
-        raise RuntimeError("controller model must only use zero, nonneg and SOC cones")
-    cones: list[tuple[str, int]] = []
-    if dims.zero:
-        cones.append(("zero", int(dims.zero)))
-    if dims.nonneg:
-        cones.append(("nonneg", int(dims.nonneg)))
-    cones += [("soc", int(k)) for k in dims.soc]
-
-    stuffing = next(
-        inv
-        for red, inv in zip(chain.reductions, inverse, strict=True)
-        if isinstance(red, ConeMatrixStuffing)
-    )
-    var_slices = {
-        name: (int(stuffing.var_offsets[var.id]), int(var.size)) for name, var in variables.items()
-    }
-
     probes = [data0]
     for k in range(n_p):
         e = np.zeros(n_p)
         e[k] = 1.0
         probes.append(data_at(e)[0])
-
-    n_x = int(data0["c"].shape[0])
-    n_rows = int(data0["b"].shape[0])
-
-    def union_pattern(mats: list[Any]) -> Any:
-        pattern = sum(abs(sparse.csc_array(m)) for m in mats)
-        pattern = sparse.csc_array(pattern)
-        pattern.data[:] = 1.0
-        pattern.sort_indices()
-        return pattern
-
-    a_mats = [sparse.csc_array(d["A"]) for d in probes]
-    p_mats = [sparse.triu(sparse.csc_array(d["P"]), format="csc") for d in probes]
-    a_pattern = union_pattern(a_mats)
-    p_pattern = union_pattern(p_mats)
-
-    def on_pattern(mat: Any, pattern: Any) -> FloatArray:
-        coo = pattern.tocoo()
-        dense = sparse.csc_array(mat).toarray()
-        # pattern.tocoo() enumerates entries in CSC storage order (sorted indices).
-        return np.asarray(dense[coo.row, coo.col], dtype=np.float64)
-
-    a_vals = np.array([on_pattern(m, a_pattern) for m in a_mats])
-    p_vals = np.array([on_pattern(m, p_pattern) for m in p_mats])
-    q_vals = np.array([np.asarray(d["c"], dtype=np.float64) for d in probes])
-    b_vals = np.array([np.asarray(d["b"], dtype=np.float64) for d in probes])
-
-    def affine(vals: FloatArray) -> tuple[FloatArray, FloatArray]:
-        base = vals[0]
-        return base.copy(), (vals[1:] - base).T.copy()
-
-    a0, a_map = affine(a_vals)
-    p0, p_map = affine(p_vals)
-    q0, q_map = affine(q_vals)
-    b0, b_map = affine(b_vals)
     compiled = CompiledController(
         meta=_json_normalised(
             {
@@ -567,31 +511,97 @@ def compile_controller(l_max: int = 8, s_max: int = 12) -> CompiledController:
                 "l_max": l_max,
                 "s_max": s_max,
                 "cvxpy_version": cp.__version__,
-                "n_x": n_x,
-                "n_rows": n_rows,
+                "n_x": int(data0["c"].shape[0]),
+                "n_rows": int(data0["b"].shape[0]),
                 "n_params": n_p,
-                "cones": cones,
-                "variables": var_slices,
+                "cones": _cones(data0["dims"]),
+                "variables": _variable_slices(chain, inverse, variables),
                 "parameters": [[name, list(shape)] for name, shape, _ in layout_list],
             }
         ),
-        arrays={
-            "a_indices": a_pattern.indices.astype(np.int64),
-            "a_indptr": a_pattern.indptr.astype(np.int64),
-            "p_indices": p_pattern.indices.astype(np.int64),
-            "p_indptr": p_pattern.indptr.astype(np.int64),
-            "a0": a0,
-            "a_map": a_map,
-            "p0": p0,
-            "p_map": p_map,
-            "q0": q0,
-            "q_map": q_map,
-            "b0": b0,
-            "b_map": b_map,
-        },
+        arrays=_affine_arrays(probes),
     )
     _verify_affine(compiled, data_at, np.random.default_rng(12345))
     return compiled
+
+
+def _cones(dims: Any) -> list[tuple[str, int]]:
+    """The cones of the clarabel data, in its order: zero, nonneg, then each SOC."""
+    if dims.exp or dims.psd or dims.p3d:  # pragma: no cover - guards edits of the model
+        raise RuntimeError("controller model must only use zero, nonneg and SOC cones")
+    cones: list[tuple[str, int]] = []
+    if dims.zero:
+        cones.append(("zero", int(dims.zero)))
+    if dims.nonneg:
+        cones.append(("nonneg", int(dims.nonneg)))
+    return cones + [("soc", int(k)) for k in dims.soc]
+
+
+def _variable_slices(chain: Any, inverse: Any, variables: dict[str, Any]) -> dict[str, Any]:
+    """Each cvxpy variable's (offset, size) in clarabel's x (from the cone stuffing)."""
+    from cvxpy.reductions.dcp2cone.cone_matrix_stuffing import ConeMatrixStuffing
+
+    stuffing = next(
+        inv
+        for red, inv in zip(chain.reductions, inverse, strict=True)
+        if isinstance(red, ConeMatrixStuffing)
+    )
+    return {
+        name: (int(stuffing.var_offsets[var.id]), int(var.size)) for name, var in variables.items()
+    }
+
+
+def _union_pattern(mats: list[Any]) -> Any:
+    """The union of the sparsity patterns of ``mats`` (CSC, sorted indices, ones)."""
+    from scipy import sparse
+
+    pattern = sparse.csc_array(sum(abs(sparse.csc_array(m)) for m in mats))
+    pattern.data[:] = 1.0
+    pattern.sort_indices()
+    return pattern
+
+
+def _on_pattern(mat: Any, pattern: Any) -> FloatArray:
+    """The entries of ``mat`` at ``pattern``'s, in CSC storage order."""
+    from scipy import sparse
+
+    coo = pattern.tocoo()
+    dense = sparse.csc_array(mat).toarray()
+    # pattern.tocoo() enumerates entries in CSC storage order (sorted indices).
+    return np.asarray(dense[coo.row, coo.col], dtype=np.float64)
+
+
+def _affine(vals: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(value at p = 0, map) of values probed at 0 and at every unit vector."""
+    base = vals[0]
+    return base.copy(), (vals[1:] - base).T.copy()
+
+
+def _affine_arrays(probes: list[dict[str, Any]]) -> dict[str, FloatArray]:
+    """The fixed patterns of A and P (upper triangle) and the affine maps of A, P, q, b."""
+    from scipy import sparse
+
+    a_mats = [sparse.csc_array(d["A"]) for d in probes]
+    p_mats = [sparse.triu(sparse.csc_array(d["P"]), format="csc") for d in probes]
+    a_pattern, p_pattern = _union_pattern(a_mats), _union_pattern(p_mats)
+    a0, a_map = _affine(np.array([_on_pattern(m, a_pattern) for m in a_mats]))
+    p0, p_map = _affine(np.array([_on_pattern(m, p_pattern) for m in p_mats]))
+    q0, q_map = _affine(np.array([np.asarray(d["c"], dtype=np.float64) for d in probes]))
+    b0, b_map = _affine(np.array([np.asarray(d["b"], dtype=np.float64) for d in probes]))
+    return {
+        "a_indices": a_pattern.indices.astype(np.int64),
+        "a_indptr": a_pattern.indptr.astype(np.int64),
+        "p_indices": p_pattern.indices.astype(np.int64),
+        "p_indptr": p_pattern.indptr.astype(np.int64),
+        "a0": a0,
+        "a_map": a_map,
+        "p0": p0,
+        "p_map": p_map,
+        "q0": q0,
+        "q_map": q_map,
+        "b0": b0,
+        "b_map": b_map,
+    }
 
 
 def _json_normalised(meta: dict[str, Any]) -> dict[str, Any]:
