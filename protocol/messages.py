@@ -1380,13 +1380,17 @@ class SensedSet:
         pos: np.ndarray,
         vel: np.ndarray,
         radius: np.ndarray,
+        freeze: bool = True,
     ) -> None:
+        """Set the columns; ``freeze=False`` for arrays that are read-only already."""
+        if freeze:
+            pos, vel, radius = _frozen(pos), _frozen(vel), _frozen(radius)
         put = object.__setattr__
         put(self, "ids", ids)
         put(self, "kinds", kinds)
-        put(self, "pos", _frozen(pos))
-        put(self, "vel", _frozen(vel))
-        put(self, "radius", _frozen(radius))
+        put(self, "pos", pos)
+        put(self, "vel", vel)
+        put(self, "radius", radius)
         put(self, "robot", _robot_mask(kinds))
 
     def __setattr__(self, name: str, value: object) -> None:
@@ -1439,15 +1443,8 @@ class SensedSet:
         columns = _sensed_columns_fast(wire)
         if columns is None or own in columns[0]:
             return None
-        ids, kinds, pos, vel, radius = columns
         result = object.__new__(cls)
-        put = object.__setattr__
-        put(result, "ids", ids)
-        put(result, "kinds", kinds)
-        put(result, "pos", pos)  # views of the wire's bytes: read-only already
-        put(result, "vel", vel)
-        put(result, "radius", radius)
-        put(result, "robot", _robot_mask(kinds))
+        result._fill(*columns, freeze=False)  # views of the wire's bytes: read-only already
         return result
 
     def to_wire(self) -> dict[str, Any]:
