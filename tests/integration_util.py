@@ -81,30 +81,25 @@ def write_scenario(path: Path, text: str) -> Path:
     return path
 
 
-SMALL = """
-name = "small"
+def scenario_text(name: str, robots: int, side: float) -> str:
+    """A scenario of ``robots`` slow starters in a ``side`` m square, as a template of
+    ``seed`` and ``duration`` (``{name}`` for a template of the name too)."""
+    return f"""
+name = "{name}"
 [world]
-robots = 5
-area = [5.0, 5.0]
-seed = {seed}
-duration = {duration}
+robots = {robots}
+area = [{side}, {side}]
+seed = {{seed}}
+duration = {{duration}}
 beacon_period = 0.5
 control_period = 0.1
 v_init = [0.2, 0.6]
 """
 
+
+SMALL = scenario_text("small", 5, 5.0)
 #: 6 robots in 6 m x 6 m, slow starts: the fault, security and access tests' swarm
-SIX = """
-name = "{name}"
-[world]
-robots = 6
-area = [6.0, 6.0]
-seed = {seed}
-duration = {duration}
-beacon_period = 0.5
-control_period = 0.1
-v_init = [0.2, 0.6]
-"""
+SIX = scenario_text("{name}", 6, 6.0)
 
 
 def six_robots(path: Path, seed: int, duration: float) -> Path:

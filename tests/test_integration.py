@@ -20,6 +20,7 @@ from tests.integration_util import (
     processes_mentioning,
     run_id_for,
     run_processes,
+    scenario_text,
     start_run_until_progress,
     swarm,
     write_scenario,
@@ -372,7 +373,7 @@ def test_every_process_carries_its_title(tmp_path: Path) -> None:
     tag = str(tmp_path)
     run_id = run_id_for(tag)
     scenario = write_scenario(
-        tmp_path / "six.toml", SMALL.format(seed=11, duration=120.0).replace("= 5", "= 6")
+        tmp_path / "six.toml", scenario_text("small", 6, 5.0).format(seed=11, duration=120.0)
     )
     proc = start_run_until_progress(scenario, tmp_path / "run", tag)
     try:
