@@ -121,7 +121,6 @@ class AgentRunner:
                 self._state, self._state_seen = st, time.monotonic()
                 self.agent.on_state(st)
         else:
-            self._state = st
             # Sim clock: the world publishes a robot's rx k before its state k on one
             # session, so the odometry for tick k is this robot's cue to act.
             self._act(st)

@@ -597,7 +597,7 @@ def auto_packing(n_robots: int, cores: int | None = None, clock: str = "sim") ->
     limit = AUTO_ONE_PROCESS_MAX if clock == "sim" else AUTO_REALTIME_ONE_PROCESS_PER_CORE * n_cores
     if n_robots <= limit:
         return 1
-    processes = AUTO_PROCESSES_PER_CORE.get(clock, AUTO_PROCESSES_PER_CORE["sim"]) * n_cores
+    processes = AUTO_PROCESSES_PER_CORE[clock] * n_cores
     return max(1, math.ceil(n_robots / processes))
 
 
