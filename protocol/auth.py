@@ -61,11 +61,18 @@ TAG_BYTES: Final = 16
 _HEADER = struct.Struct(">3sBIQQ")  # magic, principal kind, principal id, epoch, seq
 _START = struct.Struct(">3sBI")  # the sender's part of the header
 _COUNTERS = struct.Struct(">QQ")  # epoch, seq
-#: what a route remembers: (sender, its header start, the MAC key here, the MAC prefix)
-_Route = tuple[str | None, bytes | None, bytes | None, bytes]
+#: what a route remembers: (sender, its header start, the MAC keyed and fed the MAC
+#: prefix, None if this process holds no key for it)
+_Route = tuple[str | None, bytes | None, "hmac.HMAC | None"]
 HEADER_BYTES: Final = _HEADER.size + TAG_BYTES
 SWARM_KEY_BYTES: Final = 32
 MAX_ROUTES: Final = 65_536  # key expressions whose sender and key are remembered
+# hashlib releases the GIL while hashing 2048 bytes or more at once (HASHLIB_GIL_MINSIZE),
+# and so does every one-shot hmac.digest(). Each release hands the GIL to a waiting
+# zenoh thread, and getting it back costs a context switch: at 1000 robots the world's
+# one-shot MACs took ~21 µs each in the swarm against 3 µs alone. MACs are fed in
+# chunks under the threshold and never release it (docs/performance.md, "GIL hand-offs").
+_MAC_CHUNK: Final = 2047
 _KINDS: Final = ("robot", "world", "launcher", "operator")
 _PER_ROBOT = re.compile(
     r"(tx|cmd|rx|state|ctl/restart|ctl/shutdown|ctl/report)/(0|[1-9][0-9]{0,9})"
@@ -257,7 +264,8 @@ class SecureTransport:
         self._keys: dict[str, bytes | None] = {}
         # Per key expression (a run uses a few hundred): its sender, the 8 header bytes
         # its sender's envelopes start with (magic, kind, id; None for a key nobody may
-        # publish on), the MAC key held here (None if not) and the MAC's prefix.
+        # publish on) and the MAC under the key held here, already fed the MAC's prefix
+        # (None if this process holds no key for it).
         self._routes: dict[str, _Route] = {}
 
     def __getattr__(self, name: str) -> Any:
@@ -279,22 +287,36 @@ class SecureTransport:
                 kind, rid = _principal_code(sender)
                 start = _START.pack(MAGIC, kind, rid)
             prefix = self.run_id.encode() + b"\0" + key_expr.encode() + b"\0"
-            route = (sender, start, key, prefix)
+            mac = hmac.new(key, prefix, hashlib.sha256) if key is not None else None
+            route = (sender, start, mac)
             if len(self._routes) < MAX_ROUTES:  # a flood of made-up keys stays bounded
                 self._routes[key_expr] = route
         return route
 
+    @staticmethod
+    def _tag(mac: hmac.HMAC, header: bytes, payload: bytes) -> bytes:
+        """The truncated tag over prefix ‖ header ‖ payload (``mac`` holds the prefix),
+        computed without releasing the GIL (_MAC_CHUNK)."""
+        h = mac.copy()
+        h.update(header)
+        if len(payload) <= _MAC_CHUNK:
+            h.update(payload)
+        else:
+            view = memoryview(payload)
+            for start in range(0, len(view), _MAC_CHUNK):
+                h.update(view[start : start + _MAC_CHUNK])
+        return h.digest()[:TAG_BYTES]
+
     # -- sending
     def seal(self, key_expr: str, payload: bytes) -> bytes:
         """The envelope of ``payload`` on ``key_expr`` with the next sequence number."""
-        sender, start, key, prefix = self._routes.get(key_expr) or self._route(key_expr)
-        if sender is None or key is None:
+        sender, start, mac = self._routes.get(key_expr) or self._route(key_expr)
+        if sender is None or mac is None:
             raise AuthError(f"cannot publish on {key_expr!r}: this process holds no key for it")
         seq = self._seq.get(sender, 0) + 1
         self._seq[sender] = seq
         header = start + _COUNTERS.pack(self.epoch, seq)
-        tag = hmac.digest(key, prefix + header + payload, "sha256")[:TAG_BYTES]
-        return header + tag + payload
+        return header + self._tag(mac, header, payload) + payload
 
     def publish(self, key_expr: str, payload: bytes) -> None:
         self._tr.publish(key_expr, self.seal(key_expr, bytes(payload)))
@@ -302,7 +324,7 @@ class SecureTransport:
     # -- receiving
     def open(self, key_expr: str, envelope: bytes) -> bytes | None:
         """The payload of a valid, fresh envelope; None (counted) otherwise."""
-        sender, start, key, prefix = self._routes.get(key_expr) or self._route(key_expr)
+        sender, start, mac = self._routes.get(key_expr) or self._route(key_expr)
         if len(envelope) < HEADER_BYTES or envelope[:8] != start:
             # No envelope at all (or its magic is wrong) is a bad MAC; a well-formed one
             # from another principal than the key's sender is a wrong sender.
@@ -311,9 +333,8 @@ class SecureTransport:
             return None
         header = envelope[: _HEADER.size]
         payload = envelope[HEADER_BYTES:]
-        if key is None or not hmac.compare_digest(
-            envelope[_HEADER.size : HEADER_BYTES],
-            hmac.digest(key, prefix + header + payload, "sha256")[:TAG_BYTES],
+        if mac is None or not hmac.compare_digest(
+            envelope[_HEADER.size : HEADER_BYTES], self._tag(mac, header, payload)
         ):
             self._count("bad_mac")
             return None
