@@ -51,6 +51,7 @@ import math
 import os
 import re
 import socket
+import sys
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -137,6 +138,40 @@ AGENT_RUNTIME_MAX_AGENTS: Final = 16
 #: how a client retries a lost router (zenoh's connect/retry; ms)
 RECONNECT_RETRY: Final = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")
+
+
+def _thread_state_keeper() -> Callable[[], None]:
+    """What every zenoh callback calls first: keeps the calling thread's Python thread
+    state alive between callbacks.
+
+    zenoh's threads are not Python threads. For each callback zenoh-python takes the
+    GIL with PyGILState_Ensure, which creates a thread state for the thread, and
+    releases it with PyGILState_Release, which destroys it again: ~10 µs of CPU per
+    sample (measured: a no-op callback cost 12-15 µs of the receiving process's CPU per
+    sample, 3-4 µs once its thread state was kept; docs/performance.md, "Thread states
+    of zenoh's threads"). One PyGILState_Ensure per thread that is never released keeps
+    the state: later callbacks only take and drop the GIL. A thread keeps one thread
+    state (a few hundred bytes) for its life; the interpreter frees it at exit, and a
+    forked child drops its parent's. ``LMST_SWARM_KEEP_TSTATE=0`` turns it off (A/B).
+    """
+    if sys.implementation.name != "cpython" or os.environ.get("LMST_SWARM_KEEP_TSTATE") == "0":
+        return lambda: None
+    import ctypes
+
+    ensure = ctypes.pythonapi.PyGILState_Ensure  # called with the GIL held: a count only
+    # A thread-local lives as long as the thread state it is stored in: it is unset
+    # exactly when this thread has no kept state (a new thread, or a forked child's).
+    local = threading.local()
+
+    def keep() -> None:
+        if not hasattr(local, "kept"):
+            ensure()
+            local.kept = True
+
+    return keep
+
+
+_keep_thread_state: Final = _thread_state_keeper()
 
 DataHandler = Callable[[str, bytes], None]
 AliveHandler = Callable[[str, bool], None]
@@ -593,6 +628,7 @@ class _Session:
         drops = self.drops
 
         def on_sample(sample: zenoh.Sample) -> None:
+            _keep_thread_state()
             if subscription.active and sample.kind == zenoh.SampleKind.PUT:
                 payload = sample.payload
                 if len(payload) > limit:  # the length only: an oversize payload is not copied
@@ -620,6 +656,7 @@ class _Session:
         subscription = Subscription(key_expr, on_change)
 
         def on_sample(sample: zenoh.Sample) -> None:
+            _keep_thread_state()
             if subscription.active:
                 alive = sample.kind == zenoh.SampleKind.PUT
                 deliver(subscription, str(sample.key_expr), alive)
@@ -645,6 +682,7 @@ class _Session:
             return None
 
         def on_status(status: zenoh.MatchingStatus) -> None:
+            _keep_thread_state()
             if status.matching:
                 on_match()
 
@@ -665,6 +703,7 @@ class _Session:
         links = [0]
 
         def on_event(event: Any) -> None:
+            _keep_thread_state()
             with lock:
                 before = links[0] > 0
                 links[0] += 1 if event.kind == zenoh.SampleKind.PUT else -1

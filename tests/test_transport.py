@@ -592,6 +592,57 @@ def test_sync_transport_round_trip(router: EmbeddedRouter) -> None:
         world.publish(keys.ctl(RUN, "done"), b"late")
 
 
+_THREAD_STATE_PROBE = """
+import json, queue, sys, threading
+from protocol.transport import EmbeddedRouter, SyncTransport
+local = threading.local()
+seen = queue.Queue()
+def handler(key, payload):
+    # A thread-local lives in the thread's Python thread state: set in one callback, it
+    # is still there in the next only if that state was kept in between.
+    seen.put((threading.get_native_id(), getattr(local, "mark", None)))
+    local.mark = payload.decode()
+with EmbeddedRouter().open() as router, SyncTransport.open([router.endpoint]) as a, \\
+        SyncTransport.open([router.endpoint]) as b:
+    b.subscribe("probe/x", handler)
+    a.wait_matching("probe/x", 5.0)
+    calls = []
+    for i in range(20):
+        a.publish("probe/x", str(i).encode())
+        calls.append(seen.get(timeout=5.0))  # one at a time: each starts after the last
+print(json.dumps(calls))
+"""
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_zenoh_threads_keep_their_python_thread_state_between_callbacks(keep: bool) -> None:
+    import json
+    import os
+    import subprocess
+    from pathlib import Path
+
+    out = subprocess.run(
+        [sys.executable, "-c", _THREAD_STATE_PROBE],
+        cwd=Path(__file__).resolve().parents[1],
+        env={**os.environ, "LMST_SWARM_KEEP_TSTATE": "1" if keep else "0"},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    # What each callback found in its thread's state, against what the previous callback
+    # on the same zenoh thread left there.
+    left: dict[int, str] = {}
+    found, expected = [], []
+    for i, (thread, mark) in enumerate(json.loads(out.stdout)):
+        if thread in left:
+            found.append(mark)
+            expected.append(left[thread] if keep else None)
+        left[thread] = str(i)
+    assert len(found) >= 10  # zenoh runs them on a few threads, most calls share one
+    assert found == expected
+
+
 def test_sync_open_fails_fast_without_router() -> None:
     port = free_loopback_port()
     started = time.monotonic()
