@@ -63,7 +63,7 @@ _START = struct.Struct(">3sBI")  # the sender's part of the header
 _COUNTERS = struct.Struct(">QQ")  # epoch, seq
 #: what a route remembers: (sender, its header start, the MAC keyed and fed the MAC
 #: prefix, None if this process holds no key for it)
-_Route = tuple[str | None, bytes | None, "hmac.HMAC | None"]
+_Route = tuple[str | None, bytes | None, Any]
 HEADER_BYTES: Final = _HEADER.size + TAG_BYTES
 SWARM_KEY_BYTES: Final = 32
 MAX_ROUTES: Final = 65_536  # key expressions whose sender and key are remembered
@@ -236,6 +236,17 @@ def counting(counter: Any, logger: Any) -> Callable[[str], None]:
     return drop
 
 
+def _keyed_mac(key: bytes, prefix: bytes) -> Any:
+    """HMAC-SHA256 under ``key``, fed ``prefix``: copied, then fed the rest, per message.
+
+    The OpenSSL object under hmac.HMAC when there is one (its copy/update/digest, 1.1
+    µs a message against 1.8 through the Python wrapper); the wrapper otherwise. Both
+    give the same digest.
+    """
+    mac = hmac.new(key, prefix, hashlib.sha256)
+    return getattr(mac, "_hmac", None) or mac
+
+
 class SecureTransport:
     """Seals what it publishes and opens what it receives (drops counted by reason).
 
@@ -287,14 +298,14 @@ class SecureTransport:
                 kind, rid = _principal_code(sender)
                 start = _START.pack(MAGIC, kind, rid)
             prefix = self.run_id.encode() + b"\0" + key_expr.encode() + b"\0"
-            mac = hmac.new(key, prefix, hashlib.sha256) if key is not None else None
+            mac = _keyed_mac(key, prefix) if key is not None else None
             route = (sender, start, mac)
             if len(self._routes) < MAX_ROUTES:  # a flood of made-up keys stays bounded
                 self._routes[key_expr] = route
         return route
 
     @staticmethod
-    def _tag(mac: hmac.HMAC, header: bytes, payload: bytes) -> bytes:
+    def _tag(mac: Any, header: bytes, payload: bytes) -> bytes:
         """The truncated tag over prefix ‖ header ‖ payload (``mac`` holds the prefix),
         computed without releasing the GIL (_MAC_CHUNK)."""
         h = mac.copy()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 import stat
 from pathlib import Path
 
@@ -55,6 +56,23 @@ def _pair(receiver: Keyring, sender: Keyring) -> tuple[SecureTransport, SecureTr
 
 def k(rest: str) -> str:
     return f"swarm/{RUN}/{rest}"
+
+
+@pytest.mark.parametrize("size", [0, 1, 2046, 2047, 2048, 4094, 4095, 10_000])
+def test_the_tag_is_hmac_sha256_over_the_documented_bytes(size: int) -> None:
+    # SPEC §10: HMAC-SHA256 under the key's principal, truncated to 16 bytes, over
+    # run id ‖ 0 ‖ key expression ‖ 0 ‖ header ‖ payload, whatever the payload's size
+    # (the sealer feeds it in chunks, around which these sizes fall).
+    world = Keyring(RUN, KEY)
+    payload = bytes(i % 251 for i in range(size))
+    key = k("rx/7")
+    envelope = SecureTransport(Wire(), world, lambda _r: None).seal(key, payload)
+    header, tag = envelope[: HEADER_BYTES - 16], envelope[HEADER_BYTES - 16 : HEADER_BYTES]
+    signed = RUN.encode() + b"\0" + key.encode() + b"\0" + header + payload
+    assert tag == hmac.digest(derive_key(KEY, "robot/7"), signed, "sha256")[:16]
+    assert envelope[HEADER_BYTES:] == payload
+    robot = Keyring.for_robots(RUN, KEY, [7])
+    assert SecureTransport(Wire(), robot, pytest.fail).open(key, envelope) == payload
 
 
 def test_who_may_send_what() -> None:
