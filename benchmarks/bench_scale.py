@@ -2,6 +2,7 @@
 
     python benchmarks/bench_scale.py [--sizes 30,100,300,1000,3000] [--duration 20]
                                      [--control-period P] [--packing auto|K] [--no-inproc]
+                                     [--repeats R]
 
 (``--control-period`` sets ΔT = ΔT_c = P; without it the scenario's default, 0.1 s. The
 README's table uses 0.5.)
@@ -14,6 +15,11 @@ waiting for the agents, advancing: metrics.json `world_tick_ms`), the agents' st
 time (their logs), the peak memory of the whole process tree (proportional set size,
 sampled every 0.2 s from /proc, by the run id in the processes' titles), and the growth exponent of
 each between consecutive sizes (log ratio of cost over log ratio of N).
+
+`--repeats R` runs each N R times, distributed and in process alternated; a row then
+reports the run of median wall time of each backend, every run's wall time and
+real-time factor, and the ratio of the medians (timings on a shared 2-core host vary
+by ±15 % from run to run, more than some of the differences the table is read for).
 
 `--packing` is passed on as `--agents-per-process` (default `auto`: one process per
 robot up to 100 robots, then 4 agent processes per core; deploy.config.auto_packing).
@@ -129,6 +135,16 @@ def _growth(rows: list[dict], key: str, backend: str) -> list[float | None]:
     return out
 
 
+def _median_run(runs: list[dict]) -> dict:
+    """The run of median wall time (the lower middle one of an even count), with every
+    run's wall time and real-time factor."""
+    ordered = sorted(runs, key=lambda r: r["wall_s"])
+    chosen = dict(ordered[(len(ordered) - 1) // 2])
+    chosen["wall_s_runs"] = [r["wall_s"] for r in runs]
+    chosen["real_time_factor_runs"] = [r["real_time_factor"] for r in runs]
+    return chosen
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", default="30,100,300,1000,3000")
@@ -136,6 +152,7 @@ def main() -> None:
     ap.add_argument("--control-period", type=float, default=None)
     ap.add_argument("--packing", default="auto")
     ap.add_argument("--no-inproc", action="store_true")
+    ap.add_argument("--repeats", type=int, default=1)
     a = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -145,16 +162,34 @@ def main() -> None:
                 common += ["--control-period", str(a.control_period)]
                 common += ["--beacon-period", str(a.control_period)]
             row: dict = {"robots": n, "agents_per_process": a.packing}
-            row["zenoh"] = _run(
-                [*common, "--agents-per-process", a.packing], Path(tmp) / f"z{n}", f"scale-z{n}"
-            )
-            if not a.no_inproc:
-                row["inproc"] = _run(
-                    [*common, "--backend", "inproc"], Path(tmp) / f"i{n}", f"scale-i{n}"
+            runs: dict[str, list[dict]] = {"zenoh": [], "inproc": []}
+            for r in range(a.repeats):
+                runs["zenoh"].append(
+                    _run(
+                        [*common, "--agents-per-process", a.packing],
+                        Path(tmp) / f"z{n}-{r}",
+                        f"scale-z{n}-{r}",
+                    )
                 )
+                if not a.no_inproc:
+                    runs["inproc"].append(
+                        _run(
+                            [*common, "--backend", "inproc"],
+                            Path(tmp) / f"i{n}-{r}",
+                            f"scale-i{n}-{r}",
+                        )
+                    )
+            for backend, done in runs.items():
+                if done:
+                    row[backend] = _median_run(done)
+            if not a.no_inproc:
                 row["wall_ratio_zenoh_over_inproc"] = round(
                     row["zenoh"]["wall_s"] / row["inproc"]["wall_s"], 2
                 )
+                row["wall_ratio_runs"] = [
+                    round(z["wall_s"] / i["wall_s"], 2)
+                    for z, i in zip(runs["zenoh"], runs["inproc"], strict=True)
+                ]
             rows.append(row)
             print(json.dumps(row), flush=True)
     report = {
