@@ -33,7 +33,9 @@ Callbacks are declared with ``indirect=False`` (run on the zenoh receive thread,
 on one Python thread per subscriber): zenoh-python's default indirect callbacks give
 every subscriber its own thread, which reorders samples of different keys (measured:
 9 866 of 10 000 alternating a/b samples out of order), while direct callbacks keep the
-per-session FIFO order the world and the agents rely on (see docs/protocol.md).
+per-session FIFO order the world and the agents rely on (see docs/protocol.md). Each
+callback first makes sure its zenoh thread keeps a Python thread state
+(:func:`_thread_state_keeper`): otherwise zenoh-python makes and destroys one per sample.
 
 :class:`SyncTransport` is the same without asyncio (launcher, tests): its handlers run
 on a zenoh thread and must be short and thread-safe.
