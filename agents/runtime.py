@@ -143,6 +143,9 @@ class AgentRunner:
             log.info("agent %d: restart", self.id)
             with self._lock:
                 self.agent.reset()
+                # Its odometry too: the wall clock's timers wait for a fresh state
+                # rather than act on a robot whose agent has forgotten it.
+                self._state = None
                 self._rx = None
                 self._answered_k, self._answer = -1, []
 
@@ -192,12 +195,17 @@ class AgentRunner:
         while True:
             await asyncio.sleep(max(0.0, start + n * p.beacon_period - loop.time()))
             n += 1
-            with self._lock:
-                if self._state is None:
-                    continue
-                b = self.agent.make_beacon(self._now())
-            self.tr.publish(keys.tx(self.run, self.id), encode(b))
-            self.beacons_sent += 1
+            self._beacon_due()
+
+    def _beacon_due(self) -> None:
+        """The beacon timer fired: a beacon, once there is odometry (the lock is never
+        held while publishing)."""
+        with self._lock:
+            if self._state is None:
+                return
+            b = self.agent.make_beacon(self._now())
+        self.tr.publish(keys.tx(self.run, self.id), encode(b))
+        self.beacons_sent += 1
 
     async def _control_timer(self) -> None:
         p = self.agent.params
@@ -207,13 +215,17 @@ class AgentRunner:
         while True:
             n += 1
             await asyncio.sleep(max(0.0, start + n * p.control_period - loop.time()))
-            with self._lock:
-                st = self._state
-                if st is None:
-                    continue
-                cmd = self.agent.control(st.k, self._now())
-            self.tr.publish(keys.cmd(self.run, self.id), encode(cmd))
-            self.commands_sent += 1
+            self._control_due()
+
+    def _control_due(self) -> None:
+        """The control timer fired: a command, once there is odometry."""
+        with self._lock:
+            st = self._state
+            if st is None:
+                return
+            cmd = self.agent.control(st.k, self._now())
+        self.tr.publish(keys.cmd(self.run, self.id), encode(cmd))
+        self.commands_sent += 1
 
 
 def _fault_tick(robot_id: int) -> int | None:

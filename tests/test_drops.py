@@ -94,3 +94,36 @@ def test_an_agent_counts_payloads_for_another_robot(tmp_path: Path) -> None:
     runner._on_state(keys.state(cfg.run_id, 0), encode(own))
     assert [k for k, _ in wire.sent][-1] == keys.cmd(cfg.run_id, 0)
     asyncio.run(runner.stop())
+
+
+def test_a_restarted_wall_clock_agent_waits_for_fresh_odometry(tmp_path: Path) -> None:
+    # The restart resets the robot's agent, odometry included: the timers that fire
+    # before the next state must not act on it (they raised "no odometry received yet",
+    # which ended the agent process with status 1 at shutdown).
+    from agents.runtime import AgentRunner
+    from protocol.messages import BadMessageCounter, Shutdown
+
+    class Wire:
+        def __init__(self) -> None:
+            self.sent: list[str] = []
+
+        def publish(self, key: str, payload: bytes) -> None:
+            self.sent.append(key)
+
+    cfg = _cfg()
+    wire = Wire()
+    runner = AgentRunner(make_agent(cfg, 0), wire, cfg.run_id, "realtime", BadMessageCounter())  # type: ignore[arg-type]
+    own = State(id=0, k=0, t=0.0, pos=(0.0, 0.0), vel=(0.0, 0.0))
+    runner._on_state(keys.state(cfg.run_id, 0), encode(own))
+    runner._beacon_due()
+    runner._control_due()
+    assert wire.sent == [keys.tx(cfg.run_id, 0), keys.cmd(cfg.run_id, 0)]
+    runner._on_restart(keys.ctl(cfg.run_id, "restart/0"), encode(Shutdown(reason="restart")))
+    runner._beacon_due()
+    runner._control_due()
+    assert len(wire.sent) == 2  # nothing until fresh odometry
+    runner._on_state(
+        keys.state(cfg.run_id, 0), encode(State(id=0, k=1, t=0.1, pos=(0.0, 0.0), vel=(0.0, 0.0)))
+    )
+    runner._beacon_due()
+    assert wire.sent[-1] == keys.tx(cfg.run_id, 0)
