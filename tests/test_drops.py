@@ -127,3 +127,26 @@ def test_a_restarted_wall_clock_agent_waits_for_fresh_odometry(tmp_path: Path) -
     )
     runner._beacon_due()
     assert wire.sent[-1] == keys.tx(cfg.run_id, 0)
+
+
+def test_the_wall_clock_world_handles_arrivals_between_publication_chunks(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # Under the wall clock a beacon that arrives while the world publishes its tick is
+    # handled after the chunk in flight, not after the whole publication.
+    import world.runtime as runtime
+
+    monkeypatch.setattr(runtime, "RT_PUBLISH_CHUNK", 2)
+    cfg = _cfg()
+    rt = WorldRuntime(setup_from_config(cfg), cfg.run_id, "realtime", 1.0)
+    events: list[str] = []
+
+    class Wire:
+        def publish(self, key: str, payload: bytes) -> None:
+            events.append(key)
+            if len(events) == 1:  # a sample reaches the loop while the first chunk goes out
+                asyncio.get_running_loop().call_soon(events.append, "arrival handled")
+
+    rt._tr = Wire()  # type: ignore[assignment]
+    asyncio.run(rt._publish_tick_yielding())
+    assert len(events) >= 5  # three states and the clock at least, and the arrival
+    assert events.index("arrival handled") == 2
+    assert events[-1] == keys.clock(cfg.run_id)

@@ -62,6 +62,10 @@ log = logging.getLogger("swarm.world")
 
 #: how long the world waits for the agents' reports after the shutdown, s
 REPORT_TIMEOUT_S = 2.0
+#: wall clock: messages published between two passes of the event loop (~1.5 ms of
+#: publishing on 2 shared cores), so that a beacon arriving meanwhile waits that long
+#: at most, not for the whole tick's publication
+RT_PUBLISH_CHUNK = 32
 
 
 class RunAborted(RuntimeError):
@@ -337,6 +341,25 @@ class WorldRuntime:
 
     # --- outbound ----------------------------------------------------------------------
     def _publish_tick(self) -> None:
+        assert self._tr is not None
+        for key, payload in self._prepare_tick():
+            self._tr.publish(key, payload)
+
+    async def _publish_tick_yielding(self) -> None:
+        """The wall clock's publication: the loop handles what arrived (beacons,
+        commands) between chunks of RT_PUBLISH_CHUNK messages, so that nothing waits
+        for the whole publication (~10 ms at 100 robots)."""
+        assert self._tr is not None
+        payloads = self._prepare_tick()
+        for start in range(0, len(payloads), RT_PUBLISH_CHUNK):
+            if start:
+                await asyncio.sleep(0)  # one pass of the loop: the inbox is drained
+            for key, payload in payloads[start : start + RT_PUBLISH_CHUNK]:
+                self._tr.publish(key, payload)
+
+    def _prepare_tick(self) -> list[tuple[str, bytes]]:
+        """Restarts go out, then tick k is observed: its payloads (each robot's rx
+        before its state, then the clock), kept for a re-send after an outage."""
         tr = self._tr
         assert tr is not None
         core = self.core
@@ -353,8 +376,7 @@ class WorldRuntime:
             payloads.append((keys.state(self.run_id, i), state))
         clock = Clock(k=core.k, t=core.t, dt=core.setup.dt)
         payloads.append((keys.clock(self.run_id), encode(clock)))
-        for key, payload in payloads:
-            tr.publish(key, payload)
+        return payloads
 
     def _republish_tick(self) -> None:
         """Send this tick's observations again to the robots that still owe an answer
@@ -623,11 +645,12 @@ class WorldRuntime:
         dt = core.setup.dt
         start = clock()
         while not core.done:
+            await asyncio.sleep(0)  # what arrived while advancing goes into this tick
             self._raise_if_fatal()
             self._check_back()
             t0 = clock()
             self._time_base = (core.t, t0)  # the agents' time base: this tick's t, from now
-            self._publish_tick()
+            await self._publish_tick_yielding()
             t1 = clock()
             target = start + (core.k + 1) * dt
             wait = target - clock()
