@@ -49,6 +49,14 @@ log = logging.getLogger("swarm.agent")
 DIRECT_MAX_AGENTS = AGENT_RUNTIME_MAX_AGENTS
 
 
+#: the step's CPU time is read on one sim step in CPU_SAMPLE_EVERY: a read of a
+#: thread's CPU clock takes the scheduler's run-queue lock, and with many busy
+#: processes on 2 cores the two reads per step cost more wall time than the step's
+#: own messages (measured: 1000 robots, 20 s, 18.2 -> 15.8 s without them; three
+#: alternated pairs). The mean over 1 step in 16 is what the logs report.
+CPU_SAMPLE_EVERY = 16
+
+
 class AgentRunner:
     """Wires one robot to the transport and to a clock."""
 
@@ -84,7 +92,8 @@ class AgentRunner:
         self.commands_sent = 0
         self.steps = 0  # sim ticks acted on, and the time spent in the robot's logic
         self.step_s = 0.0
-        self.step_cpu_s = 0.0
+        self.step_cpu_s = 0.0  # over the steps whose CPU time was sampled
+        self.cpu_samples = 0
 
     def start(self) -> None:
         run, i = self.run, self.id
@@ -161,10 +170,14 @@ class AgentRunner:
         if self._fault_tick is not None and st.k >= self._fault_tick:
             log.error("agent %d: injected fault at tick %d (LMST_SWARM_FAULT)", self.id, st.k)
             os._exit(3)
-        t0, c0 = time.perf_counter(), time.thread_time()
+        sampled = self.steps % CPU_SAMPLE_EVERY == 0
+        c0 = time.thread_time() if sampled else 0.0
+        t0 = time.perf_counter()
         beacon, cmd = self.agent.step_sim(st.k, st.t, st, rx)
         self.step_s += time.perf_counter() - t0
-        self.step_cpu_s += time.thread_time() - c0
+        if sampled:
+            self.step_cpu_s += time.thread_time() - c0
+            self.cpu_samples += 1
         self.steps += 1
         answer = [(keys.cmd(self.run, self.id), encode(cmd))]
         if beacon is not None:
@@ -302,11 +315,13 @@ async def run_agents(
             await r.stop()
             if r.steps:
                 log.info(
-                    "agent %d: %d steps, %.3f ms per step in the robot's logic (%.3f ms CPU)",
+                    "agent %d: %d steps, %.3f ms per step in the robot's logic, "
+                    "CPU read on 1 step in %d (%.3f ms CPU)",
                     r.id,
                     r.steps,
                     1e3 * r.step_s / r.steps,
-                    1e3 * r.step_cpu_s / r.steps,
+                    CPU_SAMPLE_EVERY,
+                    1e3 * r.step_cpu_s / max(r.cpu_samples, 1),
                 )
         await tr.close()
 
