@@ -77,6 +77,7 @@ class AgentRunner:
         self.tr = tr
         self.run = run_id
         self.clock = clock
+        self._tx_key, self._cmd_key = keys.tx(run_id, self.id), keys.cmd(run_id, self.id)
         self.bad = bad
         self._state: State | None = None
         self._rx: RxBatch | None = None
@@ -179,9 +180,9 @@ class AgentRunner:
             self.step_cpu_s += time.thread_time() - c0
             self.cpu_samples += 1
         self.steps += 1
-        answer = [(keys.cmd(self.run, self.id), encode(cmd))]
+        answer = [(self._cmd_key, encode(cmd))]
         if beacon is not None:
-            answer.insert(0, (keys.tx(self.run, self.id), encode(beacon)))
+            answer.insert(0, (self._tx_key, encode(beacon)))
         self._answered_k, self._answer = st.k, answer
         for key, payload in answer:
             self.tr.publish(key, payload)
@@ -217,7 +218,7 @@ class AgentRunner:
             if self._state is None:
                 return
             b = self.agent.make_beacon(self._now())
-        self.tr.publish(keys.tx(self.run, self.id), encode(b))
+        self.tr.publish(self._tx_key, encode(b))
         self.beacons_sent += 1
 
     async def _control_timer(self) -> None:
@@ -237,7 +238,7 @@ class AgentRunner:
             if st is None:
                 return
             cmd = self.agent.control(st.k, self._now())
-        self.tr.publish(keys.cmd(self.run, self.id), encode(cmd))
+        self.tr.publish(self._cmd_key, encode(cmd))
         self.commands_sent += 1
 
 

@@ -88,6 +88,10 @@ class WorldRuntime:
         self.core = WorldCore(setup, event_log)
         self.run_id = run_id
         self.clock = clock
+        # Every robot's rx and state keys (and the clock's), built and checked once.
+        self._rx_keys = [keys.rx(run_id, i) for i in range(setup.n)]
+        self._state_keys = [keys.state(run_id, i) for i in range(setup.n)]
+        self._clock_key = keys.clock(run_id)
         self.deadline_s = deadline_s
         self.events = event_log
         self.policy = policy or FaultPolicy()
@@ -372,19 +376,17 @@ class WorldRuntime:
         for i, (state, rx) in observations.items():
             # rx before state: an agent acts on its state, so its beacons must be there.
             if rx is not None:
-                payloads.append((keys.rx(self.run_id, i), rx))
-            payloads.append((keys.state(self.run_id, i), state))
+                payloads.append((self._rx_keys[i], rx))
+            payloads.append((self._state_keys[i], state))
         clock = Clock(k=core.k, t=core.t, dt=core.setup.dt)
-        payloads.append((keys.clock(self.run_id), encode(clock)))
+        payloads.append((self._clock_key, encode(clock)))
         return payloads
 
     def _republish_tick(self) -> None:
         """Send this tick's observations again to the robots that still owe an answer
         (after an outage: what was published into the lost link is gone)."""
         assert self._tr is not None
-        owed = {keys.state(self.run_id, i) for i in self._owed} | {
-            keys.rx(self.run_id, i) for i in self._owed
-        }
+        owed = {self._state_keys[i] for i in self._owed} | {self._rx_keys[i] for i in self._owed}
         for key, payload in self._tick_payloads:
             if key in owed:
                 self._tr.publish(key, payload)
