@@ -322,7 +322,7 @@ async def run_agents(
                     r.steps,
                     1e3 * r.step_s / r.steps,
                     CPU_SAMPLE_EVERY,
-                    1e3 * r.step_cpu_s / max(r.cpu_samples, 1),
+                    1e3 * r.step_cpu_s / r.cpu_samples,  # step 0 is always read
                 )
         await tr.close()
 

@@ -33,9 +33,10 @@ Callbacks are declared with ``indirect=False`` (run on the zenoh receive thread,
 on one Python thread per subscriber): zenoh-python's default indirect callbacks give
 every subscriber its own thread, which reorders samples of different keys (measured:
 9 866 of 10 000 alternating a/b samples out of order), while direct callbacks keep the
-per-session FIFO order the world and the agents rely on (see docs/protocol.md). Each
-callback first makes sure its zenoh thread keeps a Python thread state
-(:func:`_thread_state_keeper`): otherwise zenoh-python makes and destroys one per sample.
+per-session FIFO order the world and the agents rely on (see docs/protocol.md). Every
+declaration takes its handler from :func:`_on_zenoh_thread`, which also makes the
+zenoh thread keep its Python thread state (:func:`_thread_state_keeper`): otherwise
+zenoh-python makes and destroys one per sample.
 
 :class:`SyncTransport` is the same without asyncio (launcher, tests): its handlers run
 on a zenoh thread and must be short and thread-safe.
@@ -174,6 +175,19 @@ def _thread_state_keeper() -> Callable[[], None]:
 
 
 _keep_thread_state: Final = _thread_state_keeper()
+
+
+def _on_zenoh_thread(fn: Callable[[Any], None]) -> zenoh.handlers.Callback:
+    """The handler of every zenoh declaration here: ``fn`` runs on zenoh's receive
+    thread (``indirect=False``: in the session's arrival order, see the module's
+    docstring), on a thread that keeps its Python thread state."""
+
+    def call(arg: Any) -> None:
+        _keep_thread_state()
+        fn(arg)
+
+    return zenoh.handlers.Callback(call, indirect=False)
+
 
 DataHandler = Callable[[str, bytes], None]
 AliveHandler = Callable[[str, bool], None]
@@ -630,7 +644,6 @@ class _Session:
         drops = self.drops
 
         def on_sample(sample: zenoh.Sample) -> None:
-            _keep_thread_state()
             if subscription.active and sample.kind == zenoh.SampleKind.PUT:
                 payload = sample.payload
                 if len(payload) > limit:  # the length only: an oversize payload is not copied
@@ -642,7 +655,7 @@ class _Session:
             self._check_open()
             try:
                 subscription._zenoh = self.session.declare_subscriber(
-                    key_expr, zenoh.handlers.Callback(on_sample, indirect=False)
+                    key_expr, _on_zenoh_thread(on_sample)
                 )
             except zenoh.ZError as exc:
                 raise TransportError(f"cannot subscribe to {key_expr!r}: {exc}") from exc
@@ -658,7 +671,6 @@ class _Session:
         subscription = Subscription(key_expr, on_change)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            _keep_thread_state()
             if subscription.active:
                 alive = sample.kind == zenoh.SampleKind.PUT
                 deliver(subscription, str(sample.key_expr), alive)
@@ -667,7 +679,7 @@ class _Session:
             self._check_open()
             try:
                 subscription._zenoh = self.session.liveliness().declare_subscriber(
-                    key_expr, zenoh.handlers.Callback(on_sample, indirect=False), history=True
+                    key_expr, _on_zenoh_thread(on_sample), history=True
                 )
             except zenoh.ZError as exc:
                 raise TransportError(f"cannot watch liveliness {key_expr!r}: {exc}") from exc
@@ -684,13 +696,10 @@ class _Session:
             return None
 
         def on_status(status: zenoh.MatchingStatus) -> None:
-            _keep_thread_state()
             if status.matching:
                 on_match()
 
-        listener = publisher.declare_matching_listener(
-            zenoh.handlers.Callback(on_status, indirect=False)
-        )
+        listener = publisher.declare_matching_listener(_on_zenoh_thread(on_status))
         if _is_matching(publisher):  # matched between the check and the declaration
             on_match()
         return listener
@@ -705,7 +714,6 @@ class _Session:
         links = [0]
 
         def on_event(event: Any) -> None:
-            _keep_thread_state()
             with lock:
                 before = links[0] > 0
                 links[0] += 1 if event.kind == zenoh.SampleKind.PUT else -1
@@ -718,7 +726,7 @@ class _Session:
             self._check_open()
             try:
                 listener = self.session.info.declare_transport_events_listener(
-                    zenoh.handlers.Callback(on_event, indirect=False), history=True
+                    _on_zenoh_thread(on_event), history=True
                 )
             except zenoh.ZError as exc:
                 raise TransportError(f"cannot watch the session's links: {exc}") from exc
