@@ -70,7 +70,8 @@ MAX_ROUTES: Final = 65_536  # key expressions whose sender and key are remembere
 # hashlib releases the GIL while hashing 2048 bytes or more at once (HASHLIB_GIL_MINSIZE),
 # and so does every one-shot hmac.digest(). Each release hands the GIL to a waiting
 # zenoh thread, and getting it back costs a context switch: at 1000 robots the world's
-# one-shot MACs took ~21 µs each in the swarm against 3 µs alone. MACs are fed in
+# one-shot MACs took ~21 µs each in the swarm (py-spy) against 2-3 µs alone
+# (benchmarks/bench_callbacks.py measures both ways). MACs are fed in
 # chunks under the threshold and never release it (docs/performance.md, "GIL hand-offs").
 _MAC_CHUNK: Final = 2047
 _KINDS: Final = ("robot", "world", "launcher", "operator")
