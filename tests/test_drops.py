@@ -150,3 +150,36 @@ def test_the_wall_clock_world_handles_arrivals_between_publication_chunks(monkey
     assert len(events) >= 5  # three states and the clock at least, and the arrival
     assert events.index("arrival handled") == 2
     assert events[-1] == keys.clock(cfg.run_id)
+
+
+def _tick_keys(clock: str) -> tuple[str, list[str]]:
+    """The keys of the first tick with rx batches, in the order the world publishes them."""
+    cfg = _cfg()
+    rt = WorldRuntime(setup_from_config(cfg), cfg.run_id, clock, 1.0)
+    rt._tr = object()  # type: ignore[assignment]  # no restarts: nothing is sent here
+    for _ in range(5):
+        sent = [key for key, _ in rt._prepare_tick()]
+        if any("/rx/" in key for key in sent):
+            return cfg.run_id, sent
+        for i in range(rt.core.setup.n):
+            rt.core.submit_beacon(_beacon(i, seq=rt.core.k))
+        rt.core.advance()
+    raise AssertionError("no beacon was delivered in 5 ticks")
+
+
+def test_the_sim_clock_world_sends_each_robots_rx_just_before_its_state() -> None:
+    # The state is the agent's cue to act on tick k: its beacons must be there first.
+    run, sent = _tick_keys("sim")
+    for i in range(3):
+        if keys.rx(run, i) in sent:
+            assert sent.index(keys.rx(run, i)) == sent.index(keys.state(run, i)) - 1
+    assert sent[-1] == keys.clock(run)
+
+
+def test_the_wall_clock_world_sends_every_state_before_any_rx_batch() -> None:
+    # The agents' clocks rest on their states (docs/latency.md): none waits behind rx.
+    run, sent = _tick_keys("realtime")
+    states = [sent.index(keys.state(run, i)) for i in range(3)]
+    rxs = [sent.index(key) for key in sent if "/rx/" in key]
+    assert rxs and max(states) < min(rxs)
+    assert sent[-1] == keys.clock(run)

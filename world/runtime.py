@@ -362,8 +362,8 @@ class WorldRuntime:
                 self._tr.publish(key, payload)
 
     def _prepare_tick(self) -> list[tuple[str, bytes]]:
-        """Restarts go out, then tick k is observed: its payloads (each robot's rx
-        before its state, then the clock), kept for a re-send after an outage."""
+        """Restarts go out, then tick k is observed: its payloads in publication order
+        (:meth:`_ordered`), kept for a re-send after an outage."""
         tr = self._tr
         assert tr is not None
         core = self.core
@@ -372,14 +372,33 @@ class WorldRuntime:
         observations = core.observe()
         self._owed = {i for i in observations if i in self.agents_alive}
         self._beacon_owed = {}
-        payloads = self._tick_payloads = []
-        for i, (state, rx) in observations.items():
-            # rx before state: an agent acts on its state, so its beacons must be there.
-            if rx is not None:
-                payloads.append((self._rx_keys[i], rx))
-            payloads.append((self._state_keys[i], state))
+        payloads = self._tick_payloads = self._ordered(observations)
         clock = Clock(k=core.k, t=core.t, dt=core.setup.dt)
         payloads.append((self._clock_key, encode(clock)))
+        return payloads
+
+    def _ordered(
+        self, observations: dict[int, tuple[bytes, bytes | None]]
+    ) -> list[tuple[str, bytes]]:
+        """A tick's states and rx batches in the order they go out.
+
+        Sim clock: each robot's rx before its state, on one session, so that its
+        beacons are there when the state cues the agent to act. Wall clock: every
+        state first, then the rx batches. An agent's clock rests on its newest state
+        (docs/latency.md), so a state that waited behind rx batches made every beacon
+        stamped on it look that much older: at 100 robots the publication takes
+        ~6-8 ms, and robot 99's state went out after 199 messages instead of 99.
+        """
+        state_keys, rx_keys = self._state_keys, self._rx_keys
+        if self.clock == "sim":
+            payloads: list[tuple[str, bytes]] = []
+            for i, (state, rx) in observations.items():
+                if rx is not None:
+                    payloads.append((rx_keys[i], rx))
+                payloads.append((state_keys[i], state))
+            return payloads
+        payloads = [(state_keys[i], state) for i, (state, _) in observations.items()]
+        payloads += [(rx_keys[i], rx) for i, (_, rx) in observations.items() if rx is not None]
         return payloads
 
     def _republish_tick(self) -> None:
