@@ -56,6 +56,7 @@ import re
 import socket
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -782,9 +783,10 @@ def _check_bound(value: int, name: str) -> int:
 
 
 class _Queued:
-    """One queued sample; ``alive`` False once dropped or replaced (a tombstone)."""
+    """One queued sample; ``alive`` False once dropped or replaced (a tombstone);
+    ``at``: ``time.perf_counter()`` when it was queued (it reached this process)."""
 
-    __slots__ = ("alive", "key", "size", "subscription", "value")
+    __slots__ = ("alive", "at", "key", "size", "subscription", "value")
 
     def __init__(self, subscription: Subscription, key: str, value: Any, size: int) -> None:
         self.subscription = subscription
@@ -792,6 +794,7 @@ class _Queued:
         self.value = value
         self.size = size
         self.alive = True
+        self.at = time.perf_counter()
 
 
 class Inbox:
@@ -930,6 +933,10 @@ class Transport:
         self._wake_pending = False
         self._direct_lock = threading.Lock()
         self._close_future: asyncio.Future[None] | None = None
+        #: ``time.perf_counter()`` when the sample being handled reached this process
+        #: (zenoh handed it over), set before each handler call: how long it waited
+        #: for the loop is the handler's ``perf_counter() - arrival``.
+        self.arrival = 0.0
 
     @classmethod
     async def open(
@@ -1087,6 +1094,7 @@ class Transport:
             if not subscription.active or self._core.closed:
                 return
             stats.received += 1
+            self.arrival = time.perf_counter()
             try:
                 subscription.handler(key, value)
             except Exception as exc:
@@ -1124,6 +1132,7 @@ class Transport:
             if not subscription.active:
                 continue
             stats.received += 1
+            self.arrival = entry.at
             try:
                 subscription.handler(key, value)
             except Exception as exc:

@@ -132,6 +132,36 @@ def test_the_table_declares_the_latency_keys() -> None:
     assert "deadline_miss_fraction" in metric_table.ALWAYS_KEYS
 
 
+def test_a_beacon_is_timed_to_its_arrival_and_its_wait_for_the_loop_apart() -> None:
+    """The world stamps a beacon when it reached the process (the transport's
+    ``arrival``), not when its loop got to it; the wait in between is kept apart."""
+    import time
+
+    from deploy.config import config_from_dict, resolve
+    from protocol import keys
+    from protocol.messages import Beacon, encode
+    from world.core import setup_from_config
+    from world.runtime import WorldRuntime
+
+    cfg = resolve(config_from_dict({"world": {"robots": 2, "seed": 1}}, name="lat"))
+    rt = WorldRuntime(setup_from_config(cfg), cfg.run_id, "realtime", 1.0)
+    base = time.perf_counter() - 1.0
+    rt._time_base = (2.0, base)  # tick t = 2.0 s went out a second ago
+
+    class Arrived:  # a transport whose current sample reached the process at base + 5 ms
+        arrival = base + 0.005
+
+    rt._tr = Arrived()  # type: ignore[assignment]
+    beacon = Beacon(
+        id=1, seq=0, t=2.001, pos=(0.0, 0.0), vel=(0.0, 0.0), range=8.0, radius=0.1,
+        v_max=2.0, a_max=0.1,
+    )  # fmt: skip
+    rt._on_tx(keys.tx(cfg.run_id, 1), encode(beacon))
+    assert rt.beacon_latency.samples == 1
+    assert rt.beacon_latency.max_ms == pytest.approx(4.0, abs=1e-6)  # 5 ms - 1 ms
+    assert rt.beacon_loop_wait.max_ms >= 990.0  # the loop got to it just now
+
+
 # -- real runs -----------------------------------------------------------------------------
 
 
@@ -166,6 +196,7 @@ def test_realtime_run_reports_beacon_latency(tmp_path: Path) -> None:
         "overrun_fraction",
     }
     assert "beacon latency p99 (ms)" in res.stdout
+    assert "waited for the world's loop" in (tmp_path / "rt" / "logs" / "world.log").read_text()
 
 
 @pytest.mark.integration

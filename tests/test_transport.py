@@ -209,6 +209,32 @@ async def test_a_burst_costs_one_loop_wakeup(pair: tuple[Transport, Transport]) 
 
 
 @pytest.mark.asyncio
+async def test_a_handler_sees_when_its_sample_arrived_not_when_the_loop_got_to_it(
+    pair: tuple[Transport, Transport],
+) -> None:
+    # What the world's beacon latency is measured to (docs/latency.md).
+    a, b = pair
+    seen: list[tuple[float, float]] = []
+    done = asyncio.Event()
+
+    def on_message(key: str, payload: bytes) -> None:
+        seen.append((b.arrival, time.perf_counter()))
+        if len(seen) == 2:
+            done.set()
+
+    b.subscribe("stamp/*", on_message)
+    await a.wait_matching("stamp/x", WAIT_S)
+    sent = time.perf_counter()
+    a.publish("stamp/x", b"1")
+    a.publish("stamp/y", b"2")
+    assert poll_until(lambda: b.pending == 2)  # both queued while the loop is held
+    queued = time.perf_counter()
+    await asyncio.wait_for(done.wait(), WAIT_S)
+    (first, handled_first), (second, _) = seen
+    assert sent < first <= second < queued < handled_first
+
+
+@pytest.mark.asyncio
 async def test_direct_handlers_run_off_the_loop_in_arrival_order_without_wakeups(
     pair: tuple[Transport, Transport],
 ) -> None:

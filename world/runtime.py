@@ -68,6 +68,10 @@ REPORT_TIMEOUT_S = 2.0
 RT_PUBLISH_CHUNK = 32
 
 
+def _ms(x: float | int | None) -> str:
+    return "n/a" if x is None else f"{x:.1f}"
+
+
 class RunAborted(RuntimeError):
     """The run cannot go on: an agent failed under `fail`, or the transport is gone."""
 
@@ -124,6 +128,8 @@ class WorldRuntime:
         #: perf_counter when its publication began); beacon latencies (ms) against it
         self._time_base: tuple[float, float] | None = None
         self.beacon_latency = LatencyHistogram()
+        #: realtime: how long beacons waited in this process for the loop (ms), logged
+        self.beacon_loop_wait = LatencyHistogram()
         #: realtime: where the world's wall time goes (s, summed over ticks)
         self.rt_phase_s = {"observe_publish": 0.0, "advance": 0.0, "receive_idle": 0.0}
         self.rt_overruns = 0  # periods whose work left no time to wait: the loop is behind
@@ -133,7 +139,6 @@ class WorldRuntime:
 
     # --- inbound (run on the event loop by the transport bridge) --------------------
     def _on_tx(self, key: str, payload: bytes) -> None:
-        arrived = time.perf_counter() if self._time_base is not None else 0.0
         b = decode_or_count(payload, Beacon, self.bad, log)
         if b is None:
             return
@@ -141,13 +146,21 @@ class WorldRuntime:
             self.bad.add("id_mismatch")
             return
         if self._time_base is not None:  # realtime, once the first tick is out
-            self.beacon_latency.add(1e3 * (self.world_time(arrived) - b.t))
+            self._time_beacon(b)
         if 0 <= b.id < self.core.setup.n:
             self.faults.beacon_seq(b.id, b.seq)
         self.core.submit_beacon(b)
         if self._beacon_owed.get(b.id) == b.seq:
             del self._beacon_owed[b.id]
             self._check_answered()
+
+    def _time_beacon(self, b: Beacon) -> None:
+        """Its latency, to when it reached this process (the transport's arrival stamp),
+        and how long it then waited for the loop (docs/latency.md)."""
+        assert self._tr is not None
+        arrived = self._tr.arrival
+        self.beacon_latency.add(1e3 * (self.world_time(arrived) - b.t))
+        self.beacon_loop_wait.add(1e3 * (time.perf_counter() - arrived))
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
         c = decode_or_count(payload, Command, self.bad, log)
@@ -530,6 +543,14 @@ class WorldRuntime:
                 self.beacon_latency.negative,
                 self.beacon_latency.samples,
             )
+        wait = self.beacon_loop_wait
+        log.info(
+            "beacon latency p50 %s, p99 %s ms to their arrival; then they waited for the "
+            "world's loop: p50 %s, p99 %s, max %s ms",
+            *(_ms(lat[f"beacon_latency_ms_{q}"]) for q in ("p50", "p99")),
+            *(_ms(x) for x in (wait.percentile(50), wait.percentile(99))),
+            _ms(wait.max_ms if wait.samples else None),
+        )
         return lat
 
     def _summary(self) -> dict:
