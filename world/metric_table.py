@@ -861,11 +861,12 @@ METRICS: tuple[Metric, ...] = (
         wall_clock=True,
         description="Realtime clock only (null under the sim clock, whose lockstep has "
         "no latency to measure): median over the beacons the world received on tx/<id> "
-        "of the world's time at arrival minus the beacon's stamp t. Both are in the "
-        "world's time base (t of the last tick published + wall time since its "
-        "publication began; the agent: its state's t + wall time since that state "
-        "arrived), so the value is the beacon's delay plus the delay of the state the "
-        "agent's clock rests on: an upper bound of the beacon's one-way delay "
+        "of the world's time when the beacon reached its process (zenoh handed it over; "
+        "the wait for the world's loop after that is logged apart) minus the beacon's "
+        "stamp t. Both are in the world's time base (t of the last tick published + wall "
+        "time since its publication began; the agent: its state's t + wall time since "
+        "that state arrived), so the value is the beacon's delay plus the delay of the "
+        "state the agent's clock rests on: an upper bound of the beacon's one-way delay "
         "(docs/latency.md). Histogram of 0.1 ms bins to 1 s: exact to 0.1 ms.",
     ),
     Metric(
