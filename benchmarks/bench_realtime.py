@@ -1,7 +1,7 @@
 """The realtime clock at scale: deadline misses and beacon latency against the targets.
 
     python benchmarks/bench_realtime.py [--robots 30,100] [--duration 20] [--packing K]
-                                        [--json OUT.json]
+                                        [--repeats R] [--json OUT.json]
 
 For every N, `swarm run --clock realtime --robots N --duration T` (the paper scenario
 at its density) runs through the CLI as a subprocess, and its metrics.json gives:
@@ -14,6 +14,11 @@ loaded the machine was, and the CPU seconds by role (sampled from /proc every 0.
 by the run id in the processes' titles: world, agents, router, the rest) say who
 loaded it. Targets (the scale issue): < 1 % deadline misses and beacon
 latency p99 < 20 ms; each is reported as met or missed, and by how much.
+
+A run's tail moves with the machine's load (docs/performance.md): with ``--repeats R``
+every size runs R times, the sizes alternated, and a summary per size gives every
+run's p99 and misses, their medians and in how many runs each target held; the
+targets are then judged on the medians (and the exit status with them).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -150,22 +156,71 @@ def report(r: dict) -> str:
     return "\n".join(lines)
 
 
+def summary(rows: list[dict]) -> dict:
+    """The runs of one size: every run's p99 and miss fraction, their medians, and in
+    how many runs each target held; the verdicts on the medians."""
+    p99s = [r["beacon_latency_ms_p99"] for r in rows]
+    fracs = [r["deadline_miss_fraction"] for r in rows]
+    p99 = statistics.median(p99s) if None not in p99s else None
+    frac = statistics.median(fracs) if None not in fracs else None
+    return {
+        "robots": rows[0]["robots"],
+        "runs": len(rows),
+        "beacon_latency_ms_p99_runs": p99s,
+        "deadline_miss_fraction_runs": fracs,
+        "beacon_latency_ms_p99_median": p99,
+        "deadline_miss_fraction_median": frac,
+        "latency_ok_runs": sum(r["latency_ok"] for r in rows),
+        "misses_ok_runs": sum(r["misses_ok"] for r in rows),
+        "misses_ok": frac is not None and frac < MAX_MISS_FRACTION,
+        "latency_ok": p99 is not None and p99 < MAX_P99_MS,
+    }
+
+
+def summary_report(s: dict) -> str:
+    runs = ", ".join(f"{x:.1f}" if x is not None else "—" for x in s["beacon_latency_ms_p99_runs"])
+    frac = s["deadline_miss_fraction_median"]
+    return "\n".join(
+        [
+            f"N = {s['robots']}, {s['runs']} runs: beacon latency p99 (ms) {runs}",
+            "  median p99 < 20 ms:     "
+            + _verdict(s["latency_ok"], s["beacon_latency_ms_p99_median"], MAX_P99_MS, " ms")
+            + f"; met in {s['latency_ok_runs']} of {s['runs']} runs",
+            "  median misses < 1 %:   "
+            + _verdict(
+                s["misses_ok"], None if frac is None else 100 * frac, 100 * MAX_MISS_FRACTION, " %"
+            )
+            + f"; met in {s['misses_ok_runs']} of {s['runs']} runs",
+        ]
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--robots", default="100", help="comma-separated sizes (default 100)")
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--packing", default=None, help="--agents-per-process (default: auto)")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of every size, alternated")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     a = ap.parse_args()
-    rows = []
+    if a.repeats < 1:
+        ap.error("--repeats must be >= 1")
+    sizes = [int(x) for x in a.robots.split(",")]
+    rows: dict[int, list[dict]] = {n: [] for n in sizes}
     with tempfile.TemporaryDirectory() as tmp:
-        for n in (int(x) for x in a.robots.split(",")):
-            r = run(n, a.duration, Path(tmp) / f"n{n}", a.packing)
-            rows.append(r)
-            print(report(r), flush=True)
+        for rep in range(a.repeats):
+            for n in sizes:
+                r = run(n, a.duration, Path(tmp) / f"n{n}-{rep}", a.packing)
+                rows[n].append(r)
+                print(report(r), flush=True)
+    summaries = [summary(rows[n]) for n in sizes]
+    if a.repeats > 1:
+        for s in summaries:
+            print(summary_report(s), flush=True)
     if a.json is not None:
-        a.json.write_text(json.dumps(rows, indent=2))
-    if not all(r["misses_ok"] and r["latency_ok"] for r in rows):
+        out = [r for n in sizes for r in rows[n]]
+        a.json.write_text(json.dumps({"runs": out, "summaries": summaries}, indent=2))
+    if not all(s["misses_ok"] and s["latency_ok"] for s in summaries):
         sys.exit(1)
 
 
