@@ -67,6 +67,7 @@ PRELOAD = (
     "agents.runtime",
     "deploy.build",
     "deploy.roles",
+    "protocol.access",  # imported by run_role: ~10 ms of CPU per forked agent otherwise
     "protocol.transport",
     "setproctitle",
 )
