@@ -19,6 +19,8 @@ from deploy import roles
 from deploy.roles import RoleSpec
 
 if TYPE_CHECKING:
+    import subprocess
+
     from deploy.children import Zygote
     from deploy.config import SwarmConfig
 
@@ -572,30 +574,21 @@ def _add_extra_commands(sub: Any, wanted: frozenset[str]) -> None:
             sub.add_parser(name, help=text, add_help=False)
 
 
-_NO_ZYGOTE_ARGS = frozenset({"-h", "--help", "inproc", "--backend=inproc"})
-
-
-def _wants_zygote(argv: list[str]) -> bool:
-    """Whether ``argv`` (normalised by main) is a `swarm run` that will fork processes."""
-    words = [a for a in argv if a not in ("-v", "--verbose")]
-    return (not words or words[0] == "run") and _NO_ZYGOTE_ARGS.isdisjoint(argv)
-
-
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "-v", "--verbose")):
-        argv = ["run", *argv]
+    """`swarm` (the console script is deploy.entry.main, which starts `swarm run`'s
+    zygote before it imports this module; called here, the zygote starts after)."""
+    from deploy.entry import main as entry
+
+    return entry(argv)
+
+
+def run_command(argv: list[str], zygote_proc: subprocess.Popen[bytes] | None) -> int:
+    """Run the normalised ``argv``; ``zygote_proc``: the zygote started for it, if any."""
     zygote = None
-    if _wants_zygote(argv):
-        # First thing, before this process imports numpy and the config code: the
-        # zygote's own imports (~0.6 s) then overlap with ours.
-        from deploy.zygote import spawn
+    if zygote_proc is not None:
+        from deploy.children import Zygote
 
-        proc = spawn()
-        if proc is not None:
-            from deploy.children import Zygote
-
-            zygote = Zygote(proc)
+        zygote = Zygote(zygote_proc)
     try:
         return _main(argv, zygote)
     finally:

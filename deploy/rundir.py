@@ -92,7 +92,7 @@ def run_swarm(
     ``progress(k, total_k, wall_s)``: called as the run goes (deploy.ui.RunProgress; the
     in-process backend also gives the simulated time and, as keywords, the collisions
     and deadline misses so far).
-    ``zygote``: one already started (deploy.launcher.Zygote), for the zenoh backend.
+    ``zygote``: one already started (deploy.children.Zygote), for the zenoh backend.
     ``swarm_key``: the key file to authenticate with (default: a new one in ``out``);
     ``insecure``: no authentication at all; ``secure``: user/password and access control
     on the embedded router; ``tls_ca``: the CA of the ``tls/`` routers of ``connect``.

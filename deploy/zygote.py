@@ -52,8 +52,6 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from deploy.roles import set_title, watch_parent
-
 #: Imported once, before the first fork (every role's heavy imports; nothing here
 #: opens a session or starts a thread).
 PRELOAD = (
@@ -82,8 +80,9 @@ KILL_AFTER_S = 5.0  # after SIGTERM, children still alive get SIGKILL
 def spawn() -> subprocess.Popen[bytes] | None:
     """Start a zygote process (None where processes cannot fork).
 
-    Cheap to import and call: `swarm run` does it first thing. The launcher drives it
-    through deploy.launcher.Zygote; its stdin and stdout are the command pipes.
+    Cheap to import and call: `swarm run` does it first thing (deploy.entry), so this
+    module imports nothing but the standard library at its top. The launcher drives it
+    through deploy.children.Zygote; its stdin and stdout are the command pipes.
     """
     if not hasattr(os, "fork"):
         return None
@@ -287,11 +286,15 @@ class _Zygote:
 
     def _name_run(self, run_id: str | None) -> None:
         if run_id is not None and self.run_id is None:
+            from deploy.roles import set_title
+
             self.run_id = run_id
             set_title(f"swarm zygote {run_id}")
 
 
 def main() -> int:
+    from deploy.roles import set_title, watch_parent  # not at the top: see spawn()
+
     watch_parent()  # SIGTERM when the launcher dies; gone at once if it already has
     set_title("swarm zygote")
     gc.disable()  # no collections between the imports and the forks (copy-on-write)

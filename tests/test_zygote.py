@@ -1,4 +1,5 @@
-"""The zygote preloads what the agents need: a forked agent imports nothing more.
+"""The zygote: started before anything heavy is imported, and preloading what the agents
+need, so that a forked agent imports nothing more.
 
 A module an agent imports after the fork is imported once per agent process (~10 ms of
 CPU each for protocol.access, ×100 at 100 robots) instead of once in the zygote. The
@@ -61,3 +62,36 @@ def test_an_agent_imports_nothing_the_zygote_did_not_preload(tmp_path: Path) -> 
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["ended"] == "no world", out  # it got as far as waiting for the world
     assert out["imported"] == [], f"import these in the zygote (PRELOAD): {out['imported']}"
+
+
+def test_the_console_script_starts_the_zygote_before_any_heavy_import() -> None:
+    # deploy.entry spawns the zygote with only the standard library loaded: its ~0.6 s
+    # of imports then overlap with the launcher's own from the start.
+    code = (
+        "import sys, deploy.entry, deploy.zygote; "
+        "print([m for m in sys.modules if m.split('.')[0] in "
+        "('numpy', 'zenoh', 'protocol', 'agents', 'world', 'scipy', 'numba') "
+        "or m in ('deploy.roles', 'deploy.cli', 'deploy.children')])"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize(
+    ("argv", "run_argv", "forks"),
+    [
+        ([], ["run"], True),
+        (["--robots", "5"], ["run", "--robots", "5"], True),
+        (["-v", "run"], ["-v", "run"], True),
+        (["run", "--backend", "inproc"], ["run", "--backend", "inproc"], False),
+        (["run", "--help"], ["run", "--help"], False),
+        (["study", "x.toml"], ["study", "x.toml"], False),
+        (["-h"], ["-h"], False),
+    ],
+)
+def test_which_commands_start_a_zygote(argv: list[str], run_argv: list[str], forks: bool) -> None:
+    from deploy.entry import normalise_argv, wants_zygote
+
+    assert normalise_argv(argv) == run_argv
+    assert wants_zygote(run_argv) is forks

@@ -1,0 +1,41 @@
+"""The `swarm` console script: `swarm run` starts its zygote before anything else.
+
+The zygote imports the agents' code (~0.6 s) before it can fork the first process, and
+that is the start-up's critical path. Started here, before this process imports the
+CLI (deploy.roles, the protocol, numpy: ~0.1 s), those imports overlap with ours from
+the first moment (the last agent of the default run ready ~0.1 s sooner, 4 alternated
+pairs). Only the standard library is imported until the zygote is up.
+"""
+
+from __future__ import annotations
+
+import sys
+
+#: arguments after which `swarm run` forks nothing (help, the in-process backend)
+_NO_ZYGOTE_ARGS = frozenset({"-h", "--help", "inproc", "--backend=inproc"})
+
+
+def normalise_argv(argv: list[str]) -> list[str]:
+    """``argv`` with the default command: no command, or options only, is `swarm run`."""
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "-v", "--verbose")):
+        return ["run", *argv]
+    return argv
+
+
+def wants_zygote(argv: list[str]) -> bool:
+    """Whether ``argv`` (normalised) is a `swarm run` that will fork processes."""
+    words = [a for a in argv if a not in ("-v", "--verbose")]
+    return (not words or words[0] == "run") and _NO_ZYGOTE_ARGS.isdisjoint(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`swarm`: start the zygote if the command will fork, then run the command."""
+    argv = normalise_argv(list(sys.argv[1:] if argv is None else argv))
+    proc = None
+    if wants_zygote(argv):
+        from deploy.zygote import spawn
+
+        proc = spawn()
+    from deploy.cli import run_command
+
+    return run_command(argv, proc)
