@@ -105,9 +105,10 @@ def test_titles() -> None:
 
 
 def test_nothing_below_the_cli_imports_it() -> None:
-    """Arrows point one way in deploy/: the CLI parses, nothing under it imports it."""
+    """Arrows point one way in deploy/: the CLI parses, nothing under it imports it (the
+    console script, entry.py, is the one module above it)."""
     for path in sorted((REPO / "deploy").glob("*.py")):
-        if path.name == "cli.py":
+        if path.name in ("cli.py", "entry.py"):
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             names = []
