@@ -132,17 +132,17 @@ def _receiving(bursts: int, burst: int, size: int) -> dict:
 
 
 def _sealing() -> dict:
-    from protocol.auth import SecureTransport, _keyed_mac
+    from protocol.auth import _Mac
 
     key, prefix = os.urandom(32), b"run\0swarm/run/state/12\0"
     header, payload = os.urandom(24), os.urandom(600)
-    mac = _keyed_mac(key, prefix)
+    mac = _Mac(key, prefix)
 
     def one_shot() -> bytes:
         return hmac.digest(key, prefix + header + payload, "sha256")[:16]
 
     def kept() -> bytes:
-        return SecureTransport._tag(mac, header, payload)
+        return mac.tag(header, payload)
 
     assert one_shot() == kept()
 

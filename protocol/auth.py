@@ -63,7 +63,7 @@ _START = struct.Struct(">3sBI")  # the sender's part of the header
 _COUNTERS = struct.Struct(">QQ")  # epoch, seq
 #: what a route remembers: (sender, its header start, the MAC keyed and fed the MAC
 #: prefix, None if this process holds no key for it)
-_Route = tuple[str | None, bytes | None, Any]
+_Route = tuple[str | None, bytes | None, "_Mac | None"]
 HEADER_BYTES: Final = _HEADER.size + TAG_BYTES
 SWARM_KEY_BYTES: Final = 32
 MAX_ROUTES: Final = 65_536  # key expressions whose sender and key are remembered
@@ -74,6 +74,7 @@ MAX_ROUTES: Final = 65_536  # key expressions whose sender and key are remembere
 # (benchmarks/bench_callbacks.py measures both ways). MACs are fed in
 # chunks under the threshold and never release it (docs/performance.md, "GIL hand-offs").
 _MAC_CHUNK: Final = 2047
+_SHA256_BLOCK: Final = 64
 _KINDS: Final = ("robot", "world", "launcher", "operator")
 _PER_ROBOT = re.compile(
     r"(tx|cmd|rx|state|ctl/restart|ctl/shutdown|ctl/report)/(0|[1-9][0-9]{0,9})"
@@ -237,15 +238,44 @@ def counting(counter: Any, logger: Any) -> Callable[[str], None]:
     return drop
 
 
-def _keyed_mac(key: bytes, prefix: bytes) -> Any:
-    """HMAC-SHA256 under ``key``, fed ``prefix``: copied, then fed the rest, per message.
+class _Mac:
+    """HMAC-SHA256 (RFC 2104) under one key of ``prefix`` ‖ what :meth:`tag` is given.
 
-    The OpenSSL object under hmac.HMAC when there is one (its copy/update/digest, 1.1
-    µs a message against 1.8 through the Python wrapper); the wrapper otherwise. Both
-    give the same digest.
+    Keyed once: the inner SHA-256 state after the key's inner pad and the prefix, and
+    the outer one after its outer pad; each tag copies both. Two SHA-256 copies cost
+    less than one of OpenSSL's HMAC contexts (0.11 against 0.32 µs; a tag of a 150-byte
+    message 0.8 against 1.0 µs), with only hashlib's public API. Every update is under
+    hashlib's 2048-byte threshold (_MAC_CHUNK), so no call releases the GIL.
     """
-    mac = hmac.new(key, prefix, hashlib.sha256)
-    return getattr(mac, "_hmac", None) or mac
+
+    __slots__ = ("_inner", "_outer")
+
+    def __init__(self, key: bytes, prefix: bytes) -> None:
+        if len(key) > _SHA256_BLOCK:
+            key = hashlib.sha256(key).digest()
+        key = key.ljust(_SHA256_BLOCK, b"\0")
+        self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in key))
+        self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in key))
+        _feed(self._inner, prefix)
+
+    def tag(self, header: bytes, payload: bytes) -> bytes:
+        """The truncated tag over prefix ‖ header ‖ payload."""
+        inner = self._inner.copy()
+        inner.update(header)
+        _feed(inner, payload)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return outer.digest()[:TAG_BYTES]
+
+
+def _feed(h: Any, data: bytes) -> None:
+    """``h.update(data)`` in pieces under _MAC_CHUNK (none releases the GIL)."""
+    if len(data) <= _MAC_CHUNK:
+        h.update(data)
+        return
+    view = memoryview(data)
+    for start in range(0, len(view), _MAC_CHUNK):
+        h.update(view[start : start + _MAC_CHUNK])
 
 
 class SecureTransport:
@@ -299,25 +329,11 @@ class SecureTransport:
                 kind, rid = _principal_code(sender)
                 start = _START.pack(MAGIC, kind, rid)
             prefix = self.run_id.encode() + b"\0" + key_expr.encode() + b"\0"
-            mac = _keyed_mac(key, prefix) if key is not None else None
+            mac = _Mac(key, prefix) if key is not None else None
             route = (sender, start, mac)
             if len(self._routes) < MAX_ROUTES:  # a flood of made-up keys stays bounded
                 self._routes[key_expr] = route
         return route
-
-    @staticmethod
-    def _tag(mac: Any, header: bytes, payload: bytes) -> bytes:
-        """The truncated tag over prefix ‖ header ‖ payload (``mac`` holds the prefix),
-        computed without releasing the GIL (_MAC_CHUNK)."""
-        h = mac.copy()
-        h.update(header)
-        if len(payload) <= _MAC_CHUNK:
-            h.update(payload)
-        else:
-            view = memoryview(payload)
-            for start in range(0, len(view), _MAC_CHUNK):
-                h.update(view[start : start + _MAC_CHUNK])
-        return h.digest()[:TAG_BYTES]
 
     # -- sending
     def seal(self, key_expr: str, payload: bytes) -> bytes:
@@ -328,7 +344,7 @@ class SecureTransport:
         seq = self._seq.get(sender, 0) + 1
         self._seq[sender] = seq
         header = start + _COUNTERS.pack(self.epoch, seq)
-        return header + self._tag(mac, header, payload) + payload
+        return header + mac.tag(header, payload) + payload
 
     def publish(self, key_expr: str, payload: bytes) -> None:
         self._tr.publish(key_expr, self.seal(key_expr, bytes(payload)))
@@ -346,7 +362,7 @@ class SecureTransport:
         header = envelope[: _HEADER.size]
         payload = envelope[HEADER_BYTES:]
         if mac is None or not hmac.compare_digest(
-            envelope[_HEADER.size : HEADER_BYTES], self._tag(mac, header, payload)
+            envelope[_HEADER.size : HEADER_BYTES], mac.tag(header, payload)
         ):
             self._count("bad_mac")
             return None

@@ -206,3 +206,18 @@ def test_key_files(tmp_path: Path) -> None:
         read_swarm_key(tmp_path / "bad.key")
     with pytest.raises(AuthError, match="cannot read"):
         read_swarm_key(tmp_path / "missing.key")
+
+
+@pytest.mark.parametrize("key_bytes", [16, 32, 64, 65, 100])
+@pytest.mark.parametrize("size", [0, 1, 2047, 2048, 5000])
+def test_the_kept_mac_is_hmac_sha256_for_any_key_and_size(key_bytes: int, size: int) -> None:
+    # The sealer's MAC is RFC 2104 computed from two kept SHA-256 states (keys longer
+    # than a block are hashed first), fed in pieces: the same bytes as hmac's.
+    from protocol.auth import _Mac
+
+    key, prefix = bytes(range(key_bytes)), b"run\0swarm/run/state/3\0"
+    header, payload = b"h" * 24, bytes(i % 251 for i in range(size))
+    expected = hmac.digest(key, prefix + header + payload, "sha256")[:16]
+    mac = _Mac(key, prefix)
+    assert mac.tag(header, payload) == expected
+    assert mac.tag(header, payload) == expected  # the kept states are not consumed
