@@ -493,6 +493,12 @@ def build_parser(extra: frozenset[str] = frozenset()) -> argparse.ArgumentParser
     from deploy.study import add_study_parser  # the study's flags live with the study
 
     add_study_parser(sub, _add_scenario_args).set_defaults(func=cmd_study)
+    for command in sub.choices.values():  # `swarm run -v` as well as `swarm -v run`
+        if command.add_help:  # not the one-line stubs of the heavy commands
+            command.add_argument(
+                "-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                help="debug logging (also before the command)",
+            )  # fmt: skip
     return p
 
 

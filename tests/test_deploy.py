@@ -255,3 +255,13 @@ def test_auto_packing_keeps_one_process_per_robot_up_to_its_limit() -> None:
     assert five.agents_per_process == 5
     with pytest.raises(ConfigError, match="agents_per_process"):
         resolve(with_overrides(load_scenario(None), agents_per_process="many"))
+
+
+@pytest.mark.parametrize(
+    ("argv", "verbose"),
+    [(["run"], False), (["run", "-v"], True), (["-v", "run"], True), (["run", "--verbose"], True)],
+)
+def test_verbose_goes_before_or_after_the_command(argv: list[str], verbose: bool) -> None:
+    from deploy.cli import build_parser
+
+    assert build_parser().parse_args(argv).verbose is verbose
