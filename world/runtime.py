@@ -55,6 +55,7 @@ from protocol.transport import Transport
 from world.core import WorldCore, WorldSetup
 from world.faults import AgentFailure, FaultPolicy, FaultRecord, exit_reason
 from world.latency import LatencyHistogram
+from world.metric_table import metric
 from world.recorder import EventLog
 
 log = logging.getLogger("swarm.world")
@@ -66,10 +67,6 @@ REPORT_TIMEOUT_S = 2.0
 #: publishing on 2 shared cores), so that a beacon arriving meanwhile waits that long
 #: at most, not for the whole tick's publication
 RT_PUBLISH_CHUNK = 32
-
-
-def _ms(x: float | int | None) -> str:
-    return "n/a" if x is None else f"{x:.1f}"
 
 
 class RunAborted(RuntimeError):
@@ -544,12 +541,13 @@ class WorldRuntime:
                 self.beacon_latency.samples,
             )
         wait = self.beacon_loop_wait
+        ms = metric("beacon_latency_ms_max").format  # the summary's ms, "—" for none
         log.info(
             "beacon latency p50 %s, p99 %s ms to their arrival; then they waited for the "
             "world's loop: p50 %s, p99 %s, max %s ms",
-            *(_ms(lat[f"beacon_latency_ms_{q}"]) for q in ("p50", "p99")),
-            *(_ms(x) for x in (wait.percentile(50), wait.percentile(99))),
-            _ms(wait.max_ms if wait.samples else None),
+            *(ms(lat[f"beacon_latency_ms_{q}"]) for q in ("p50", "p99")),
+            *(ms(x) for x in (wait.percentile(50), wait.percentile(99))),
+            ms(wait.max_ms if wait.samples else None),
         )
         return lat
 
