@@ -152,8 +152,10 @@ def main() -> None:
     ap.add_argument("--control-period", type=float, default=None)
     ap.add_argument("--packing", default="auto")
     ap.add_argument("--no-inproc", action="store_true")
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=1, help="runs of every N, alternated")
     a = ap.parse_args()
+    if a.repeats < 1:
+        ap.error("--repeats must be >= 1")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(x) for x in a.sizes.split(",")):
