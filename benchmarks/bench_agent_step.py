@@ -118,7 +118,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--robots", type=int, default=30)
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--control-period", type=float, default=0.1)
+    ap.add_argument("--control-period", type=float, default=0.1, help="ΔT_c = ΔT, s")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--save", type=Path)
     ap.add_argument("--compare", type=Path)
@@ -129,6 +129,7 @@ def main() -> None:
             robots=args.robots,
             duration=args.duration,
             control_period=args.control_period,
+            beacon_period=args.control_period,  # ΔT = ΔT_c, as bench_world_tick sets it
             seed=args.seed,
         )
     )
