@@ -129,27 +129,35 @@ def test_a_restarted_wall_clock_agent_waits_for_fresh_odometry(tmp_path: Path) -
     assert wire.sent[-1] == keys.tx(cfg.run_id, 0)
 
 
-def test_the_wall_clock_world_handles_arrivals_between_publication_chunks(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    # Under the wall clock a beacon that arrives while the world publishes its tick is
-    # handled after the chunk in flight, not after the whole publication.
-    import world.runtime as runtime
-
-    monkeypatch.setattr(runtime, "RT_PUBLISH_CHUNK", 2)
-    cfg = _cfg()
+def test_the_wall_clock_world_publishes_each_tick_in_one_go() -> None:
+    # Under the wall clock the loop takes in nothing between a tick's messages: an
+    # arrival while the world publishes tick k is handled once tick k is out (its
+    # clock message is the last), and never holds back the states still to go out.
+    # 40 robots: more messages a tick than the chunks the publication was once cut into.
+    world = {**SCENARIO["world"], "robots": 40, "area": [20.0, 20.0], "duration": 0.3}
+    cfg = resolve(config_from_dict({**SCENARIO, "world": world}))
     rt = WorldRuntime(setup_from_config(cfg), cfg.run_id, "realtime", 1.0)
+    state_prefix, clock_key = keys.state(cfg.run_id, 0)[:-1], keys.clock(cfg.run_id)
     events: list[str] = []
 
     class Wire:
         def publish(self, key: str, payload: bytes) -> None:
-            events.append(key)
-            if len(events) == 1:  # a sample reaches the loop while the first chunk goes out
+            ticking = [e for e in events if e.startswith(state_prefix) or e == clock_key]
+            if key.startswith(state_prefix) and (not ticking or ticking[-1] == clock_key):
+                # a tick's first state: a sample reaches the loop right now
                 asyncio.get_running_loop().call_soon(events.append, "arrival handled")
+            events.append(key)
 
     rt._tr = Wire()  # type: ignore[assignment]
-    asyncio.run(rt._publish_tick_yielding())
-    assert len(events) >= 5  # three states and the clock at least, and the arrival
-    assert events.index("arrival handled") == 2
-    assert events[-1] == keys.clock(cfg.run_id)
+    asyncio.run(rt._run_realtime(every=1_000))
+    assert events.count(clock_key) == rt.core.setup.ticks == 3
+    arrivals = [i for i, e in enumerate(events) if e == "arrival handled"]
+    assert len(arrivals) == 3
+    assert all(events[i - 1] == clock_key for i in arrivals), "handled mid-publication"
+    ticks = " ".join(e for e in events if e.startswith(state_prefix) or e == clock_key)
+    assert [t.split() for t in ticks.split(clock_key)[:-1]] == [
+        [keys.state(cfg.run_id, i) for i in range(40)]
+    ] * 3  # every tick: all 40 states, then its clock
 
 
 def _tick_keys(clock: str) -> tuple[str, list[str]]:

@@ -63,10 +63,6 @@ log = logging.getLogger("swarm.world")
 
 #: how long the world waits for the agents' reports after the shutdown, s
 REPORT_TIMEOUT_S = 2.0
-#: wall clock: messages published between two passes of the event loop (~1.5 ms of
-#: publishing on 2 shared cores), so that a beacon arriving meanwhile waits that long
-#: at most, not for the whole tick's publication
-RT_PUBLISH_CHUNK = 32
 
 
 class RunAborted(RuntimeError):
@@ -355,21 +351,14 @@ class WorldRuntime:
 
     # --- outbound ----------------------------------------------------------------------
     def _publish_tick(self) -> None:
+        """Tick k's messages, in one go under either clock. Under the wall clock the loop
+        does not take in arrivals between them: a beacon's latency is timed to its
+        arrival at this process, not to when the loop gets to it, and what arrives now
+        goes into the next tick either way, while a pass of the loop in the middle would
+        only hold back the states still to go out (docs/latency.md)."""
         assert self._tr is not None
         for key, payload in self._prepare_tick():
             self._tr.publish(key, payload)
-
-    async def _publish_tick_yielding(self) -> None:
-        """The wall clock's publication: the loop handles what arrived (beacons,
-        commands) between chunks of RT_PUBLISH_CHUNK messages, so that nothing waits
-        for the whole publication (~10 ms at 100 robots)."""
-        assert self._tr is not None
-        payloads = self._prepare_tick()
-        for start in range(0, len(payloads), RT_PUBLISH_CHUNK):
-            if start:
-                await asyncio.sleep(0)  # one pass of the loop: the inbox is drained
-            for key, payload in payloads[start : start + RT_PUBLISH_CHUNK]:
-                self._tr.publish(key, payload)
 
     def _prepare_tick(self) -> list[tuple[str, bytes]]:
         """Restarts go out, then tick k is observed: its payloads in publication order
@@ -690,7 +679,7 @@ class WorldRuntime:
             self._check_back()
             t0 = clock()
             self._time_base = (core.t, t0)  # the agents' time base: this tick's t, from now
-            await self._publish_tick_yielding()
+            self._publish_tick()
             t1 = clock()
             target = start + (core.k + 1) * dt
             wait = target - clock()
