@@ -158,12 +158,11 @@ class Partition:
 
 
 @dataclass(frozen=True)
-class Kill:
-    """The agent of `robot` dies at t: its radio is silent, it hears nothing, u = 0."""
+class _RobotEvent:
+    """Something that happens to one robot's agent at time t (Kill, Restart)."""
 
     t: float
     robot: int
-    type: ClassVar[str] = "kill"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t", _time("t", self.t))
@@ -175,20 +174,17 @@ class Kill:
 
 
 @dataclass(frozen=True)
-class Restart:
+class Kill(_RobotEvent):
+    """The agent of `robot` dies at t: its radio is silent, it hears nothing, u = 0."""
+
+    type: ClassVar[str] = "kill"
+
+
+@dataclass(frozen=True)
+class Restart(_RobotEvent):
     """The agent of a killed `robot` comes back at t."""
 
-    t: float
-    robot: int
     type: ClassVar[str] = "restart"
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "t", _time("t", self.t))
-        object.__setattr__(self, "robot", _robot_id("robot", self.robot))
-
-    @property
-    def time(self) -> float:
-        return self.t
 
 
 @dataclass(frozen=True)
