@@ -29,6 +29,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+# The study figures live in deploy/study_report.py, with the study's tables and report;
+# _cases and make_study_figures are re-exported here.
+from deploy.study_report import _cases, make_study_figures, new_figure, save_figure  # noqa: F401
 from world import analysis, metric_table
 
 if TYPE_CHECKING:
@@ -72,11 +75,9 @@ _ARRAYS = (
     "beacons_delivered",
     "beacons_lost",
 )
-_DPI = 110
 _MAX_PLOTTED_SAMPLES = 2000  # trajectories / velocity lines are decimated beyond this
 _MAX_DEGREE_SAMPLES = 800  # physical degree is evaluated on at most this many samples
 _MAX_LABELLED_ROBOTS = 60  # beyond this, robot ids are not written on the plots
-_MISSING = {"", "none", "null", "nan", "na"}
 
 
 # --------------------------------------------------------------------------- loading
@@ -708,21 +709,6 @@ def _nearest_samples(t: np.ndarray, times: Sequence[float]) -> list[int]:
 # --------------------------------------------------------------------------- drawing
 
 
-def _new_figure(width_in: float, height_in: float) -> Figure:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width_in, height_in), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Figure, path: Path) -> Path:
-    fig.savefig(path, dpi=_DPI, format="png")
-    fig.clear()
-    return path
-
-
 def _robot_colours(n: int) -> np.ndarray:
     from matplotlib import colormaps
 
@@ -911,7 +897,7 @@ def _connectivity_text(components: int, reported: int | None = None) -> str:
 
 
 def _fig7(run: _Run, path: Path) -> Path:
-    fig = _new_figure(11.0, 10.5)
+    fig = new_figure(11.0, 10.5)
     axes = fig.subplots(2, 2)
     alive0 = np.flatnonzero(run.alive[0])
     p0 = run.pos[0, alive0] if alive0.size else np.zeros((1, 2))
@@ -926,7 +912,7 @@ def _fig7(run: _Run, path: Path) -> Path:
     _draw_initial_flooding(axes[0, 1], run, p0, pad)
     _draw_initial_lmst(axes[1, 0], run, p0, pad)
     _draw_trajectories(axes[1, 1], run)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _draw_initial_flooding(ax: Axes, run: _Run, p0: np.ndarray, pad: float) -> None:
@@ -1044,7 +1030,7 @@ def _draw_trajectories(ax: Axes, run: _Run) -> None:
 def _fig8(run: _Run, spread: np.ndarray, path: Path) -> Path:
     from matplotlib.collections import LineCollection
 
-    fig = _new_figure(10.0, 9.5)
+    fig = new_figure(10.0, 9.5)
     axes = fig.subplots(3, 1, sharex=True, height_ratios=[3, 3, 2])
     ks = _decimate(run.n_samples, _MAX_PLOTTED_SAMPLES)
     t = run.t[ks]
@@ -1090,7 +1076,7 @@ def _fig8(run: _Run, spread: np.ndarray, path: Path) -> Path:
     )
     _draw_events(axes, run)
     fig.suptitle("Velocity profiles of each robot (navigation frame)", fontsize=13)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _reported_convergence(run: _Run, spread: np.ndarray) -> tuple[float | None, str]:
@@ -1126,7 +1112,7 @@ def _fmt(value: float) -> str:
 def _fig9(run: _Run, samples: list[int], path: Path) -> Path:
     cols = {1: 1, 2: 2, 3: 3, 4: 2}[len(samples)]
     rows = 2 if len(samples) == 4 else 1
-    fig = _new_figure(5.2 * cols, 5.0 * rows + 0.6)
+    fig = new_figure(5.2 * cols, 5.0 * rows + 0.6)
     axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False).ravel())
     for panel, (ax, k) in enumerate(zip(axes, samples, strict=True)):
         n_links, n_one_way, comps = _draw_lmst(ax, run, k)
@@ -1155,11 +1141,11 @@ def _fig9(run: _Run, samples: list[int], path: Path) -> Path:
         handles=_lmst_handles(), loc="outside lower center", ncols=2, fontsize=9, frameon=False
     )
     fig.suptitle("Snapshots of the LMST topology", fontsize=13)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _degree_fig(run: _Run, path: Path) -> Path:
-    fig = _new_figure(10.0, 4.8)
+    fig = new_figure(10.0, 4.8)
     ax = fig.subplots()
     mean_l, max_l = _logical_degree(run)
     ks, mean_p = _physical_degree(run)
@@ -1186,11 +1172,11 @@ def _degree_fig(run: _Run, path: Path) -> Path:
         f"{np.nanmean(mean_l):.2f}, max logical {int(np.max(max_l))} (bound {LMST_DEGREE_BOUND})"
     )
     _draw_events([ax], run)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _loss_fig(run: _Run, path: Path) -> Path:
-    fig = _new_figure(10.0, 7.0)
+    fig = new_figure(10.0, 7.0)
     ax_rate, ax_loss = fig.subplots(2, 1, sharex=True)
     duration = float(run.t[-1] - run.t[0])
     width = max(1.0, duration / 200.0)
@@ -1267,11 +1253,11 @@ def _loss_fig(run: _Run, path: Path) -> Path:
     ax_loss.legend(fontsize=8, loc="best")
     ax_loss.set_title(f"Observed loss rate: {_fmt(overall)} over the run", fontsize=10)
     _draw_events([ax_rate, ax_loss], run)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _separation_fig(run: _Run, path: Path) -> Path:
-    fig = _new_figure(10.0, 4.8)
+    fig = new_figure(10.0, 4.8)
     ax = fig.subplots()
     rr, ro = _separation(run)
     both = np.fmin(rr, ro)
@@ -1332,7 +1318,7 @@ def _separation_fig(run: _Run, path: Path) -> Path:
         fontsize=11,
     )
     _draw_events([ax], run)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _symlog_ticks(ax: Axes, lo: float, hi: float, linthresh: float) -> None:
@@ -1427,7 +1413,7 @@ def _load_radius(run_dir: Path) -> float:
 
 
 def _compare_axes(title: str, ylabel: str, series: list[dict[str, Any]]) -> tuple[Figure, Axes]:
-    fig = _new_figure(10.0, 4.8)
+    fig = new_figure(10.0, 4.8)
     ax = fig.subplots()
     lo = min(float(s["t"][0]) for s in series)
     hi = max(float(s["t"][-1]) for s in series)
@@ -1457,7 +1443,7 @@ def _compare_spread(
             threshold, color="tab:red", ls="--", lw=1.0, label=f"threshold {threshold:g} m/s"
         )
     ax.legend(fontsize=8, loc="best")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _compare_gap(
@@ -1478,7 +1464,7 @@ def _compare_gap(
         ax.plot(s["t"], gap, color=colour, lw=1.3, label=f"{name} ({low} at the samples)")
     ax.axhline(0.0, color="tab:red", lw=1.2, label="contact (gap 0)")
     ax.legend(fontsize=8, loc="best")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _compare_degree(
@@ -1498,7 +1484,7 @@ def _compare_degree(
     ax.axhline(LMST_DEGREE_BOUND, color="tab:red", ls=":", lw=1.0, label="LMST bound 6")
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=8, loc="best", ncols=2)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------- public API
@@ -1534,7 +1520,3 @@ def make_run_figures(
         _loss_fig(run, out / "loss.png"),
         _separation_fig(run, out / "separation.png"),
     ]
-
-
-# The study figures moved to deploy/study_report.py, with the study's tables and report.
-from deploy.study_report import _cases, make_study_figures  # noqa: E402, F401  (re-exported)

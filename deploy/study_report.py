@@ -254,7 +254,7 @@ def make_study_figures(
                 ) from exc
         axes = _Axes(x, numeric, categories, log_x, ", ".join(groups_by))
         fig = _study_figure(metric, axes, _cases(x_pos, groups, values), _runs_text(x_pos, groups))
-        paths.append(_save(fig, out / f"study_{metric}.png"))
+        paths.append(save_figure(fig, out / f"study_{metric}.png"))
     return paths
 
 
@@ -317,7 +317,9 @@ class _Axes:
     legend_title: str
 
 
-def _new_figure(width_in: float, height_in: float) -> Figure:
+def new_figure(width_in: float, height_in: float) -> Figure:
+    """A constrained-layout figure of that size (inches) on the Agg canvas (no GUI);
+    every figure of figures.py and of the study report starts here."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -326,7 +328,8 @@ def _new_figure(width_in: float, height_in: float) -> Figure:
     return fig
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path) -> Path:
+    """Write ``fig`` to ``path`` as a PNG at the figures' one resolution, then free it."""
     fig.savefig(path, dpi=_DPI, format="png")
     fig.clear()
     return path
@@ -342,7 +345,7 @@ def _study_figure(metric: str, axes: _Axes, cases: _Cases, runs_text: str) -> Fi
     convergence = metric == "convergence_time_s"
     any_missing = any(v is None for by_x in cases.values() for vals in by_x.values() for v in vals)
     two_panels = convergence or any_missing
-    fig = _new_figure(8.0, 6.2 if two_panels else 5.0)
+    fig = new_figure(8.0, 6.2 if two_panels else 5.0)
     if two_panels:
         ax, ax_miss = fig.subplots(2, 1, sharex=True, height_ratios=[3, 1.2])
     else:

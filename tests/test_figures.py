@@ -702,7 +702,7 @@ def test_time_plots_shade_and_label_the_events(
         ]  # fmt: skip
         return path
 
-    monkeypatch.setattr(figures, "_save", keep)
+    monkeypatch.setattr(figures, "save_figure", keep)
     figures.make_run_figures(tmp_path)
     spans = sum(not iv.instant for iv in expected)
     labels = [iv.label for iv in expected]
