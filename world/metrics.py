@@ -32,6 +32,7 @@ from world.analysis import (
 )
 from world.initial import KIND_OBSTACLE, unsafe_pairs
 from world.metric_table import COMPUTED_KEYS, DERIVED_KEYS, EXTRA_KEYS, SPEC_KEYS
+from world.sensing import per_robot
 from world.swept import swept_obstacle_gaps, swept_robot_gaps
 
 __all__ = [
@@ -69,17 +70,6 @@ def json_ready(value: Any) -> Any:
     if value is None or isinstance(value, str):
         return value
     raise ValueError(f"metrics: value {value!r} of type {type(value).__name__} is not JSON data")
-
-
-def _per_robot(name: str, value: ArrayLike, n: int, positive: bool) -> NDArray[np.float64]:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
-    if not np.isfinite(arr).all() or (arr < 0.0).any() or (positive and (arr == 0.0).any()):
-        raise ValueError(f"{name}: must be finite and {'> 0' if positive else '>= 0'}")
-    return arr
 
 
 def _vectors(name: str, value: ArrayLike, n: int) -> NDArray[np.float64]:
@@ -147,14 +137,14 @@ class MetricsAccumulator:
         if n_robots < 1:
             raise ValueError(f"n_robots: must be >= 1, got {n_robots}")
         n = self._n = int(n_robots)
-        self._radii = _per_robot("radii", radii, n, positive=True)
-        self._comm = _per_robot("comm_range", comm_range, n, positive=True)
-        self._sense = _per_robot("sense_range", sense_range, n, positive=True)
-        self._a_max = _per_robot("a_max", a_max, n, positive=True)
-        self._v_max = _per_robot("v_max", v_max, n, positive=True)
+        self._radii = per_robot("radii", radii, n, positive=True)
+        self._comm = per_robot("comm_range", comm_range, n, positive=True)
+        self._sense = per_robot("sense_range", sense_range, n, positive=True)
+        self._a_max = per_robot("a_max", a_max, n, positive=True)
+        self._v_max = per_robot("v_max", v_max, n, positive=True)
         orad = np.asarray(obstacle_radius, dtype=np.float64).reshape(-1)
         self._m = orad.size
-        self._orad = _per_robot("obstacle_radius", orad, self._m, positive=False)
+        self._orad = per_robot("obstacle_radius", orad, self._m, positive=False)
         if obstacle_ids is None:
             self._oids = np.arange(self._m, dtype=np.int64)
         else:

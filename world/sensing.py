@@ -13,7 +13,15 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-__all__ = ["KIND_OBSTACLE", "KIND_ROBOT", "SensedArrays", "SensedBatch", "Sensors", "sense"]
+__all__ = [
+    "KIND_OBSTACLE",
+    "KIND_ROBOT",
+    "SensedArrays",
+    "SensedBatch",
+    "Sensors",
+    "per_robot",
+    "sense",
+]
 
 KIND_ROBOT = "robot"
 KIND_OBSTACLE = "obstacle"
@@ -50,7 +58,9 @@ def _vectors(name: str, value: ArrayLike, n: int | None) -> NDArray[np.float64]:
     return arr
 
 
-def _scalars(name: str, value: ArrayLike, n: int, positive: bool) -> NDArray[np.float64]:
+def per_robot(name: str, value: ArrayLike, n: int, positive: bool) -> NDArray[np.float64]:
+    """``value`` as ``n`` finite float64s (a scalar is broadcast), each > 0 if
+    ``positive`` else >= 0; a ValueError naming ``name`` otherwise."""
     arr = np.asarray(value, dtype=np.float64)
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
@@ -92,12 +102,12 @@ def sense(
     pos = _vectors("positions", positions, None)
     n = pos.shape[0]
     vel = _vectors("velocities", velocities, n)
-    rad = _scalars("radii", radii, n, positive=False)
-    rng_s = _scalars("sense_range", sense_range, n, positive=True)
+    rad = per_robot("radii", radii, n, positive=False)
+    rng_s = per_robot("sense_range", sense_range, n, positive=True)
     opos = _vectors("obstacles_pos", obstacles_pos, None)
     m = opos.shape[0]
     ovel = _vectors("obstacles_vel", obstacles_vel, m)
-    orad = _scalars("obstacles_radius", obstacles_radius, m, positive=False)
+    orad = per_robot("obstacles_radius", obstacles_radius, m, positive=False)
     live = _alive(alive, n)
     oids = _obstacle_ids(obstacle_ids, m)
     if n == 0:
@@ -164,11 +174,11 @@ class Sensors:
         if rad.ndim != 1:
             raise ValueError(f"radii: expected shape (N,), got {rad.shape}")
         self.n = rad.shape[0]
-        self._rad = _scalars("radii", rad, self.n, positive=False)
-        self._range = _scalars("sense_range", sense_range, self.n, positive=True)
+        self._rad = per_robot("radii", rad, self.n, positive=False)
+        self._range = per_robot("sense_range", sense_range, self.n, positive=True)
         orad = np.asarray(obstacles_radius, dtype=np.float64).reshape(-1)
         self.m = orad.shape[0]
-        self._orad = _scalars("obstacles_radius", orad, self.m, positive=False)
+        self._orad = per_robot("obstacles_radius", orad, self.m, positive=False)
         self._oids = _obstacle_ids(obstacle_ids, self.m)
 
     def sense_all(
