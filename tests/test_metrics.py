@@ -529,6 +529,24 @@ def test_recorder_round_trip(tmp_path) -> None:  # type: ignore[no-untyped-def]
     np.testing.assert_array_equal(traj.beacons_delivered, np.arange(samples) // 2)
     assert traj.comm_range.tolist() == [5.0] * n and traj.obstacle_radius.tolist() == [0.5, 0.7]
     assert sum(len(s) for lg in logicals for s in lg) == traj.logical_edges.shape[0]
+    # A standard compressed .npz: every member deflated, and plain np.load reads it.
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        members = zf.infolist()
+    assert sorted(m.filename for m in members) == sorted(f"{name}.npy" for name in _TRAJ_NAMES)
+    assert {m.compress_type for m in members} == {zipfile.ZIP_DEFLATED}
+    with np.load(path, allow_pickle=False) as z:
+        np.testing.assert_array_equal(z["pos"], traj.pos)
+        assert z["logical_edges"].dtype == np.int32
+
+
+#: the arrays of trajectory.npz (world/recorder.py's docstring)
+_TRAJ_NAMES = (
+    "t", "k", "pos", "vel", "u", "alive", "logical_edges", "obstacle_pos", "radius",
+    "comm_range", "sense_range", "obstacle_radius", "beacons_in_range",
+    "beacons_delivered", "beacons_lost",
+)  # fmt: skip
 
 
 def test_event_log_lines_are_flushed_json(tmp_path) -> None:  # type: ignore[no-untyped-def]

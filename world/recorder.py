@@ -14,6 +14,7 @@ import itertools
 import json
 import math
 import os
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,23 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = ["EventLog", "Recorder", "Trajectory", "load_trajectory", "plain_data"]
 
 _STATIC = ("radius", "comm_range", "sense_range", "obstacle_radius")
+#: zlib level of trajectory.npz. numpy's savez_compressed uses 6; at 1 the default run's
+#: file is 1 % larger (0.846 against 0.838 MB) and written 3x faster (21 against 70 ms,
+#: best of 3; 1000 robots for 20 s at 0.5 s: 2.12 against 2.01 MB, 54 against 150 ms).
+#: The world writes it after the last tick while the command waits, and in a profile of
+#: the default run the write took ~0.23 s of the world's shutdown.
+NPZ_LEVEL = 1
+
+
+def _save_npz(fh: Any, arrays: dict[str, NDArray[Any]]) -> None:
+    """``np.savez_compressed(fh, **arrays)`` at zlib level :data:`NPZ_LEVEL`: the same
+    members (``<name>.npy``, deflated, zip64), read back by ``np.load`` alike."""
+    with zipfile.ZipFile(
+        fh, mode="w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL, allowZip64=True
+    ) as zf:
+        for name, value in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 class _Buffer:
@@ -216,7 +234,7 @@ class Recorder:
             **static,
         }
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+            _save_npz(fh, arrays)
         os.replace(tmp, out)
         return out
 
