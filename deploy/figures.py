@@ -21,8 +21,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import subprocess
+import sys
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -1491,13 +1494,16 @@ def _compare_degree(
 
 
 def make_run_figures(
-    run_dir: Path, snapshot_times: Sequence[float] = (5, 10, 20, 30)
+    run_dir: Path, snapshot_times: Sequence[float] = (5, 10, 20, 30), *, jobs: int = 1
 ) -> list[Path]:
     """Write the figures of a run into ``run_dir/figures/`` and return their paths.
 
     run_dir holds ``trajectory.npz`` (recorder format) and optionally ``metrics.json``.
     snapshot_times (s) are the times of the LMST snapshots of fig9 (1 to 4 of them);
     each is clipped to the run and the nearest sample is shown, duplicates merged.
+    ``jobs`` >= 2: fig7 and fig8, about half of the drawing, are drawn by a second
+    interpreter while this one draws the rest (the same files, byte for byte; `swarm
+    run` and `swarm report` pass 2, since nothing else runs then).
 
     Figures: fig7_overview, fig8_velocity, fig9_lmst_snapshots, degree, loss, separation
     (``.png``). Raises FileNotFoundError without trajectory.npz, ValueError on malformed
@@ -1508,15 +1514,59 @@ def make_run_figures(
         raise ValueError(f"snapshot_times: give 1 to 4 times, got {len(times)}")
     if not all(math.isfinite(x) for x in times):
         raise ValueError(f"snapshot_times: times must be finite, got {times}")
-    run = _load(Path(run_dir))
-    out = Path(run_dir) / "figures"
+    if type(jobs) is not int or jobs < 1:
+        raise ValueError(f"jobs: must be an int >= 1, got {jobs!r}")
+    run_dir = Path(run_dir)
+    if jobs == 1:
+        return _draw(run_dir, _FIGURES, times)
+    # A second interpreter, not a fork: the launcher still has zenoh's threads, and a
+    # fork copies none of them but every lock they may hold.
+    there = [name for name in _FIGURES if name in _SECOND]
+    worker = subprocess.Popen(
+        [sys.executable, "-c", _WORKER, str(run_dir), json.dumps([there, times])],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        here = _draw(run_dir, [name for name in _FIGURES if name not in _SECOND], times)
+    finally:
+        _, err = worker.communicate()
+    if worker.returncode != 0:
+        raise ValueError(f"{', '.join(there)}: not drawn: {err.strip()[-2000:]}")
+    drawn = {path.stem: path for path in here}
+    return [drawn.get(name, run_dir / "figures" / f"{name}.png") for name in _FIGURES]
+
+
+_WORKER = (
+    "import json, sys\n"
+    "from pathlib import Path\n"
+    "from deploy.figures import _draw\n"
+    "names, times = json.loads(sys.argv[2])\n"
+    "_draw(Path(sys.argv[1]), names, times)\n"
+)
+
+
+#: ``jobs`` for a command that has nothing else to do while it draws (swarm run, report)
+IDLE_JOBS = min(2, os.cpu_count() or 1)
+#: the run figures in their order
+_FIGURES = ("fig7_overview", "fig8_velocity", "fig9_lmst_snapshots", "degree", "loss", "separation")
+#: drawn by the second interpreter when jobs >= 2: ~0.94 of the ~2.1 s of drawing (warm,
+#: the default run), the rest ~1.16 s here, each side also paying matplotlib's start
+_SECOND = frozenset({"fig7_overview", "fig8_velocity"})
+
+
+def _draw(run_dir: Path, names: Sequence[str], times: Sequence[float]) -> list[Path]:
+    """Draw the figures ``names`` of the run in ``run_dir`` (see make_run_figures)."""
+    run = _load(run_dir)
+    out = run_dir / "figures"
     out.mkdir(parents=True, exist_ok=True)
-    spread = _spread(run)
-    return [
-        _fig7(run, out / "fig7_overview.png"),
-        _fig8(run, spread, out / "fig8_velocity.png"),
-        _fig9(run, _nearest_samples(run.t, times), out / "fig9_lmst_snapshots.png"),
-        _degree_fig(run, out / "degree.png"),
-        _loss_fig(run, out / "loss.png"),
-        _separation_fig(run, out / "separation.png"),
-    ]
+    draw: dict[str, Callable[[Path], Path]] = {
+        "fig7_overview": lambda path: _fig7(run, path),
+        "fig8_velocity": lambda path: _fig8(run, _spread(run), path),
+        "fig9_lmst_snapshots": lambda path: _fig9(run, _nearest_samples(run.t, times), path),
+        "degree": lambda path: _degree_fig(run, path),
+        "loss": lambda path: _loss_fig(run, path),
+        "separation": lambda path: _separation_fig(run, path),
+    }
+    return [draw[name](out / f"{name}.png") for name in names]

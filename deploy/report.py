@@ -226,9 +226,9 @@ def rebuild(
         (out / "events.jsonl").write_text(lines)
     if figures:
         try:
-            from deploy.figures import make_run_figures
+            from deploy.figures import IDLE_JOBS, make_run_figures
 
-            make_run_figures(out)
+            make_run_figures(out, jobs=IDLE_JOBS)
         except (ValueError, OSError) as exc:
             log.warning("figures not written: %s", exc)
     return metrics

@@ -157,9 +157,9 @@ def _finish(
     _write_json(out / "metrics.json", metrics)
     if figures:
         try:
-            from deploy.figures import make_run_figures
+            from deploy.figures import IDLE_JOBS, make_run_figures
 
-            make_run_figures(out)
+            make_run_figures(out, jobs=IDLE_JOBS)
         except (ValueError, OSError) as exc:
             print(f"swarm run: figures not written: {exc}", file=sys.stderr)
     if not quiet:

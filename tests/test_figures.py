@@ -261,6 +261,30 @@ def test_one_sample_one_robot_run(tmp_path: Path) -> None:
         figures.make_run_figures(tmp_path)
 
 
+def test_two_jobs_draw_the_same_files(
+    rendered: tuple[Path, list[Path], float], tmp_path: Path
+) -> None:
+    # fig7 in a second interpreter, the rest here: byte for byte what one process draws.
+    run_dir, paths, _ = rendered
+    one = {p.name: p.read_bytes() for p in paths}
+    for path in run_dir.iterdir():  # the run's files (trajectory, metrics, events)
+        if path.is_file():
+            (tmp_path / path.name).write_bytes(path.read_bytes())
+    two = figures.make_run_figures(tmp_path, snapshot_times=(5, 10, 15, 100), jobs=2)
+    assert [p.name for p in two] == list(RUN_FIGURES)
+    assert {p.name: p.read_bytes() for p in two} == one
+
+
+def test_two_jobs_fail_as_one_does(tmp_path: Path) -> None:
+    arrays = write_synthetic_run(tmp_path, n=2, k=3, obstacles=False)
+    arrays["alive"][:] = False
+    np.savez(tmp_path / "trajectory.npz", **arrays)
+    with pytest.raises(ValueError, match="'alive' is all False"):
+        figures.make_run_figures(tmp_path, jobs=2)
+    with pytest.raises(ValueError, match="jobs"):
+        figures.make_run_figures(tmp_path, jobs=0)
+
+
 def test_import_does_not_load_matplotlib() -> None:
     code = "import sys, deploy.figures; sys.exit('matplotlib' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
