@@ -1527,6 +1527,8 @@ def make_run_figures(
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        # this process's import path, so that it imports this deploy.figures
+        env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
     )
     try:
         here = _draw(run_dir, [name for name in _FIGURES if name not in _SECOND], times)
