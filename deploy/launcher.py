@@ -50,6 +50,7 @@ log = logging.getLogger("swarm.launcher")
 #: after the world's `done`, how long the processes get to exit by themselves, s
 EXIT_TIMEOUT_S = 15.0
 
+
 def agent_groups(cfg: SwarmConfig) -> list[list[int]]:
     """The robots of each agent process: ``cfg.agents_per_process`` at a time."""
     ids = [r.id for r in cfg.robots]
