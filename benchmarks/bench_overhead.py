@@ -80,9 +80,7 @@ def main() -> None:
         try:
             for rep in range(a.repeats):
                 walls["default"].append(_run(REPO, common, Path(tmp) / f"d{rep}"))
-                walls["insecure"].append(
-                    _run(REPO, [*common, "--insecure"], Path(tmp) / f"i{rep}")
-                )
+                walls["insecure"].append(_run(REPO, [*common, "--insecure"], Path(tmp) / f"i{rep}"))
                 walls["baseline"].append(_run(base, common, Path(tmp) / f"b{rep}"))
         finally:
             subprocess.run(

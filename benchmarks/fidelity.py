@@ -79,9 +79,7 @@ def main() -> None:
     ap.add_argument("--periods", default="0.1,0.5")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument(
-        "--beacon-period", type=float, default=None, help="ΔT, s (default: ΔT = ΔT_c)"
-    )
+    ap.add_argument("--beacon-period", type=float, default=None, help="ΔT, s (default: ΔT = ΔT_c)")
     a = ap.parse_args()
     periods = [float(p) for p in a.periods.split(",")]
     with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(a.jobs) as pool:
