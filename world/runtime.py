@@ -529,14 +529,13 @@ class WorldRuntime:
                 self.beacon_latency.negative,
                 self.beacon_latency.samples,
             )
-        wait = self.beacon_loop_wait
+        wait = self.beacon_loop_wait.metrics("wait_ms")
         ms = metric("beacon_latency_ms_max").format  # the summary's ms, "—" for none
         log.info(
             "beacon latency p50 %s, p99 %s ms to their arrival; then they waited for the "
             "world's loop: p50 %s, p99 %s, max %s ms",
             *(ms(lat[f"beacon_latency_ms_{q}"]) for q in ("p50", "p99")),
-            *(ms(x) for x in (wait.percentile(50), wait.percentile(99))),
-            ms(wait.max_ms if wait.samples else None),
+            *(ms(wait[f"wait_ms_{q}"]) for q in ("p50", "p99", "max")),
         )
         return lat
 
