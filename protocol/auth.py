@@ -254,8 +254,8 @@ class _Mac:
         if len(key) > _SHA256_BLOCK:
             key = hashlib.sha256(key).digest()
         key = key.ljust(_SHA256_BLOCK, b"\0")
-        self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in key))
-        self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in key))
+        self._inner = hashlib.sha256(key.translate(hmac.trans_36))  # hmac's own pads
+        self._outer = hashlib.sha256(key.translate(hmac.trans_5C))
         _feed(self._inner, prefix)
 
     def tag(self, header: bytes, payload: bytes) -> bytes:
