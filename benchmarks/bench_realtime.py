@@ -112,9 +112,27 @@ def run(n: int, duration: float, out: Path, packing: str | None) -> dict:
         "collisions": m["collisions"],
         "collisions_from_safe_starts": m["collisions_from_safe_starts"],
         "world_tick_ms": {k: round(v, 3) for k, v in m.get("world_tick_ms", {}).items()},
+        **_targets(frac, p99),
+    }
+
+
+def _targets(frac: float | None, p99: float | None) -> dict[str, bool]:
+    """Whether a miss fraction and a p99 (of one run, or medians) meet the targets."""
+    return {
         "misses_ok": frac is not None and frac < MAX_MISS_FRACTION,
         "latency_ok": p99 is not None and p99 < MAX_P99_MS,
     }
+
+
+def _verdict_lines(
+    misses_ok: bool, frac: float | None, latency_ok: bool, p99: float | None
+) -> tuple[str, str]:
+    """The two target lines' verdicts: misses (%), then latency (ms)."""
+    misses = None if frac is None else 100 * frac
+    return (
+        _verdict(misses_ok, misses, 100 * MAX_MISS_FRACTION, " %"),
+        _verdict(latency_ok, p99, MAX_P99_MS, " ms"),
+    )
 
 
 def _verdict(ok: bool, value: float | None, limit: float, unit: str) -> str:
@@ -146,13 +164,11 @@ def report(r: dict) -> str:
         + "  ".join(f"{k} {v}" for k, v in w.items() if k != "overrun_fraction")
         + f"  overran {100 * w.get('overrun_fraction', 0.0):.1f} % of periods",
         "  CPU s by role        " + "  ".join(f"{k} {v}" for k, v in r["cpu_s_by_role"].items()),
-        "  target < 1 % misses:  "
-        + _verdict(
-            r["misses_ok"], None if frac is None else 100 * frac, 100 * MAX_MISS_FRACTION, " %"
-        ),
-        "  target p99 < 20 ms:   "
-        + _verdict(r["latency_ok"], r["beacon_latency_ms_p99"], MAX_P99_MS, " ms"),
     ]
+    misses, latency = _verdict_lines(
+        r["misses_ok"], frac, r["latency_ok"], r["beacon_latency_ms_p99"]
+    )
+    lines += ["  target < 1 % misses:  " + misses, "  target p99 < 20 ms:   " + latency]
     return "\n".join(lines)
 
 
@@ -172,25 +188,24 @@ def summary(rows: list[dict]) -> dict:
         "deadline_miss_fraction_median": frac,
         "latency_ok_runs": sum(r["latency_ok"] for r in rows),
         "misses_ok_runs": sum(r["misses_ok"] for r in rows),
-        "misses_ok": frac is not None and frac < MAX_MISS_FRACTION,
-        "latency_ok": p99 is not None and p99 < MAX_P99_MS,
+        **_targets(frac, p99),
     }
 
 
 def summary_report(s: dict) -> str:
     runs = ", ".join(f"{x:.1f}" if x is not None else "—" for x in s["beacon_latency_ms_p99_runs"])
-    frac = s["deadline_miss_fraction_median"]
+    misses, latency = _verdict_lines(
+        s["misses_ok"],
+        s["deadline_miss_fraction_median"],
+        s["latency_ok"],
+        s["beacon_latency_ms_p99_median"],
+    )
+    n = s["runs"]
     return "\n".join(
         [
-            f"N = {s['robots']}, {s['runs']} runs: beacon latency p99 (ms) {runs}",
-            "  median p99 < 20 ms:     "
-            + _verdict(s["latency_ok"], s["beacon_latency_ms_p99_median"], MAX_P99_MS, " ms")
-            + f"; met in {s['latency_ok_runs']} of {s['runs']} runs",
-            "  median misses < 1 %:   "
-            + _verdict(
-                s["misses_ok"], None if frac is None else 100 * frac, 100 * MAX_MISS_FRACTION, " %"
-            )
-            + f"; met in {s['misses_ok_runs']} of {s['runs']} runs",
+            f"N = {s['robots']}, {n} runs: beacon latency p99 (ms) {runs}",
+            f"  median p99 < 20 ms:     {latency}; met in {s['latency_ok_runs']} of {n} runs",
+            f"  median misses < 1 %:   {misses}; met in {s['misses_ok_runs']} of {n} runs",
         ]
     )
 
