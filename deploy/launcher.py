@@ -302,6 +302,25 @@ def _authenticated(
     return SecureTransport(raw, ring, counting(bad, log))
 
 
+def _supervisor(
+    cfg: SwarmConfig, out_dir: Path, starter: Starter, tr: Any, world: _WorldMessages
+) -> Supervisor:
+    """The run's supervisor: it starts the roles through ``starter``, reports agent exits
+    on ``tr``, and hears from ``world`` when the agents are told to leave; it watches
+    the zygote too."""
+    sup = Supervisor(
+        cfg.faults,
+        starter,
+        out_dir / "logs",
+        publish_exit=_agent_exit_publisher(tr, cfg.run_id),
+        complete=(out_dir / "metrics.json").exists,
+    )
+    world.on_shutdown = sup.shutdown_seen
+    if starter.zygote is not None:
+        sup.adopt(starter.zygote)
+    return sup
+
+
 async def launch(
     cfg: SwarmConfig,
     out_dir: Path,
@@ -355,16 +374,7 @@ async def launch(
         bad = BadMessageCounter()
         tr = _authenticated(raw, cfg.run_id, swarm_key, bad)
         world = _WorldMessages(tr, cfg.run_id, on_progress, t_start, bad)
-        sup = Supervisor(
-            cfg.faults,
-            Starter(zygote, fork_env, spawn_env),
-            log_dir,
-            publish_exit=_agent_exit_publisher(tr, cfg.run_id),
-            complete=(out_dir / "metrics.json").exists,
-        )
-        world.on_shutdown = sup.shutdown_seen
-        if zygote is not None:
-            sup.adopt(zygote)
+        sup = _supervisor(cfg, out_dir, Starter(zygote, fork_env, spawn_env), tr, world)
         specs = role_specs(
             cfg, out_dir, connect, ready_timeout, swarm_key, access, tls_ca, live_port=live_port
         )
