@@ -606,10 +606,11 @@ def resolve(cfg: SwarmConfig) -> SwarmConfig:
 
     ``agents_per_process = "auto"`` becomes a number (:func:`auto_packing`).
 
-    Explicit robots may start outside the safety region: the run goes on, and a
-    warning names the pairs (:func:`deploy.placement.warn_unsafe_starts`).
+    Explicit robots may start outside the safety region, and any robot may sense too
+    short for eq. 11: the run goes on, and a warning names the pairs or robots
+    (:func:`deploy.placement.warn_unsafe_starts`, :func:`~deploy.placement.warn_short_sensing`).
     """
-    from deploy.placement import warn_unsafe_starts
+    from deploy.placement import warn_short_sensing, warn_unsafe_starts
 
     robots = cfg.robots or sample_robots(cfg.world, cfg.obstacles)
     k = cfg.agents_per_process
@@ -628,6 +629,7 @@ def resolve(cfg: SwarmConfig) -> SwarmConfig:
     except ValueError as exc:
         raise ConfigError(f"[[events]]: {exc}") from exc
     warn_unsafe_starts(out)
+    warn_short_sensing(out)
     return out
 
 

@@ -37,10 +37,18 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from deploy.config import ConfigError, SwarmConfig
-from world.initial import describe, pairs_inside, unsafe_pairs, unsafe_reach
+from world.initial import describe, pairs_inside, sensing_needed, unsafe_pairs, unsafe_reach
 from world.physics import clip_norm
 
-__all__ = ["Placement", "max_candidates", "place_robots", "unsafe_starts", "warn_unsafe_starts"]
+__all__ = [
+    "Placement",
+    "max_candidates",
+    "place_robots",
+    "short_sensing",
+    "unsafe_starts",
+    "warn_short_sensing",
+    "warn_unsafe_starts",
+]
 
 _LOG = logging.getLogger(__name__)
 
@@ -252,3 +260,46 @@ def warn_unsafe_starts(cfg: SwarmConfig) -> list[tuple[str, int, int]]:
             describe(pairs),
         )
     return pairs
+
+
+def short_sensing(cfg: SwarmConfig) -> list[tuple[int, float, float]]:
+    """(robot id, l^s, the l^s it needs) of every robot of ``cfg`` (resolved) whose
+    sensing range is shorter than eq. 11 asks (:func:`world.initial.sensing_needed`)."""
+    robots, obstacles = cfg.robots, cfg.obstacles
+    if not robots:
+        return []
+    needed = sensing_needed(
+        np.array([r.v_max for r in robots], dtype=float),
+        np.array([r.radius for r in robots], dtype=float),
+        np.array([r.a_max for r in robots], dtype=float),
+        np.array([o.vel for o in obstacles], dtype=float).reshape(-1, 2),
+        np.array([o.radius for o in obstacles], dtype=float),
+    )
+    return [
+        (r.id, r.sense_range, float(need))
+        for r, need in zip(robots, needed.tolist(), strict=True)
+        if r.sense_range < need
+    ]
+
+
+def warn_short_sensing(cfg: SwarmConfig) -> list[tuple[int, float, float]]:
+    """Log a warning naming the robots of ``cfg`` that sense too short; return them.
+
+    The run goes on (a short l^s is a legitimate thing to study), and metrics.json
+    counts them in ``sense_range_short_robots``: the paper's guarantee does not hold
+    for them, whatever ``collisions_from_safe_starts`` says.
+    """
+    short = short_sensing(cfg)
+    if short:
+        shown = ", ".join(f"{i} ({have:g} < {need:.2f} m)" for i, have, need in short[:10])
+        more = f", … (+{len(short) - 10} more)" if len(short) > 10 else ""
+        _LOG.warning(
+            "scenario %s: %d robot(s) sense less far than the head-on safe distance of "
+            "eq. 11 at their largest relative speed, so a pair outside the safety region "
+            "can go unseen and the paper's guarantee does not hold: %s%s",
+            cfg.name,
+            len(short),
+            shown,
+            more,
+        )
+    return short

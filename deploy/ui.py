@@ -53,7 +53,13 @@ __all__ = [
 
 #: Summary rows that flag an unsafe run when > 0 (red on a terminal, green at 0).
 UNSAFE_KEYS = frozenset(
-    {"collisions", "collisions_from_safe_starts", "initial_unsafe_pairs", "deadline_misses"}
+    {
+        "collisions",
+        "collisions_from_safe_starts",
+        "initial_unsafe_pairs",
+        "sense_range_short_robots",
+        "deadline_misses",
+    }
 )
 #: Summary rows of faults and drops: yellow on a terminal when > 0.
 FAULT_KEYS = frozenset(

@@ -618,6 +618,31 @@ def test_obstacle_pairs_start_unsafe_with_the_obstacles_own_velocity() -> None:
     assert out["initial_unsafe_pair_list"] == [{"kind": "obstacle", "i": 0, "j": 7}]
 
 
+def test_robots_sensing_shorter_than_eq_11_needs_are_counted() -> None:
+    """Robots 0-1 at v_max 2 m/s need 8.0 m against each other, robot 2 at 0.5 m/s
+    needs eq. 11 at 2.5 m/s (5.0 m); with l^s = 6 m only robot 2 is covered. An
+    obstacle of radius 0.5 m coming at 1 m/s raises what every robot needs: 10.4 m
+    for robots 0-1, 5.2 m for robot 2."""
+    from agents.safety import head_on_safe_distance
+
+    v_max = np.array([2.0, 2.0, 0.5])
+    acc = _acc(3, v_max=v_max, sense_range=np.full(3, 6.0))
+    _tick(acc, 0, [[0.0, 0.0], [50.0, 0.0], [0.0, 50.0]])
+    out = acc.computed()
+    assert out["sense_range_short_robots"] == 2
+    assert out["sense_range_needed_m"] == pytest.approx(head_on_safe_distance(4.0, 0.1, 0.2))
+    assert float(head_on_safe_distance(2.5, 0.1, 0.2)) < 6.0
+    acc = _acc(3, m=1, v_max=v_max, sense_range=np.full(3, 8.5))
+    _tick(acc, 0, [[0.0, 0.0], [50.0, 0.0], [0.0, 50.0]], opos=[[90.0, 90.0]], ovel=[[0.0, 1.0]])
+    out = acc.computed()
+    assert out["sense_range_short_robots"] == 2
+    assert out["sense_range_needed_m"] == pytest.approx(head_on_safe_distance(3.0, 0.1, 0.6))
+    lone = _acc(1)
+    _tick(lone, 0, [[0.0, 0.0]])
+    assert lone.computed()["sense_range_needed_m"] is None
+    assert lone.computed()["sense_range_short_robots"] == 0
+
+
 def test_initial_unsafe_matches_the_pure_function_and_is_bounded() -> None:
     from world.initial import unsafe_pairs
     from world.metrics import MAX_INITIAL_UNSAFE_RECORDS

@@ -21,8 +21,9 @@ from deploy.config import (
     resolve,
     with_overrides,
 )
-from deploy.placement import place_robots, unsafe_starts, warn_unsafe_starts
-from world.initial import unsafe_pairs
+from agents.safety import head_on_safe_distance
+from deploy.placement import place_robots, unsafe_starts, warn_short_sensing, warn_unsafe_starts
+from world.initial import sensing_needed, unsafe_pairs
 
 PAPER = load_scenario(None)
 
@@ -215,3 +216,36 @@ def test_an_explicit_unsafe_start_runs_with_a_warning(
     assert warn_unsafe_starts(cfg) == [("robot", 0, 1), ("obstacle", 2, 0)]
     text = caplog.text
     assert "2 pair(s)" in text and "robot 0–1" in text and "obstacle 2–0" in text
+
+
+# -- the sensing range eq. 11 asks for (SPEC §8) ------------------------------------------
+
+
+def test_the_sensing_needed_is_eq_11_at_the_largest_relative_speed_of_each_robot() -> None:
+    """Robot 2 is the fastest (3 m/s): the others' worst partner is robot 2, robot 2's
+    is the next fastest (2 m/s); the pair's smaller a_max and the widest partner count."""
+    v_max, radius, a_max = [1.0, 2.0, 3.0], [0.1, 0.3, 0.2], [0.2, 0.1, 0.4]
+    got = sensing_needed(v_max, radius, a_max)
+    want = [
+        head_on_safe_distance(1.0 + 3.0, 0.1, 0.1 + 0.3),
+        head_on_safe_distance(2.0 + 3.0, 0.1, 0.3 + 0.2),
+        head_on_safe_distance(3.0 + 2.0, 0.1, 0.2 + 0.3),
+    ]
+    assert got == pytest.approx(want, rel=1e-12)
+    # a lone robot needs nothing; an obstacle coming at 1 m/s does, with the robot's a_max
+    assert sensing_needed([2.0], [0.1], [0.1]).tolist() == [0.0]
+    lone = sensing_needed([2.0], [0.1], [0.1], [[0.0, -1.0]], [0.5])
+    assert lone == pytest.approx([head_on_safe_distance(3.0, 0.1, 0.6)])
+
+
+def test_a_short_sensing_range_runs_with_a_warning(caplog: pytest.LogCaptureFixture) -> None:
+    """The paper's limits need l^s >= 8.0 m (head-on at 2 v_max = 4 m/s): 10 m passes,
+    6 m is named for every robot."""
+    base = with_overrides(PAPER, robots=5, seed=1)
+    with caplog.at_level(logging.WARNING, logger="deploy.placement"):
+        assert warn_short_sensing(resolve(base)) == []
+        assert "sense less far" not in caplog.text
+        short = warn_short_sensing(resolve(with_overrides(base, sense_range=6.0)))
+    assert [i for i, _have, _need in short] == [0, 1, 2, 3, 4]
+    assert all(have == 6.0 and need == pytest.approx(8.0025, abs=1e-4) for _i, have, need in short)
+    assert "5 robot(s) sense less far" in caplog.text and "0 (6 < 8.00 m)" in caplog.text

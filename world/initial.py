@@ -27,6 +27,7 @@ __all__ = [
     "KIND_ROBOT",
     "describe",
     "pairs_inside",
+    "sensing_needed",
     "unsafe_pairs",
     "unsafe_reach",
 ]
@@ -159,6 +160,53 @@ def unsafe_pairs(
                 for x, y in zip(i[~ok][bad], o[~ok][bad], strict=True)
             ]
     return out
+
+
+def _others(values: FloatArray, pick: str) -> FloatArray:
+    """Per robot i, the max (``pick="max"``) or min of ``values`` over every j != i."""
+    sign = 1.0 if pick == "max" else -1.0
+    x = sign * values
+    if x.size < 2:
+        return np.full(x.size, -np.inf * sign)
+    top = int(np.argmax(x))
+    second = float(np.max(np.delete(x, top)))
+    out = np.full(x.size, float(x[top]))
+    out[top] = second
+    return sign * out
+
+
+def sensing_needed(
+    v_max: ArrayLike,
+    radius: ArrayLike,
+    a_max: ArrayLike,
+    obstacle_vel: ArrayLike | None = None,
+    obstacle_radius: ArrayLike | None = None,
+) -> FloatArray:
+    """The sensing range l^s each robot needs (m), shape (N,).
+
+    SPEC §8: a robot must sense another body at least as far as the head-on safe
+    distance of eq. 11 at the largest relative speed the pair can have; beyond l^s a
+    pair outside X^S goes unseen, and no controller can keep the guarantee. Robot i
+    against the other robots: v_max_i + the largest other v_max, l = s_i + the largest
+    other radius, the smallest a_max of the pair (Δr^C grows with speed and l and
+    shrinks with a_max, so these extremes bound every pair). Against an obstacle
+    (which does not brake): v_max_i + the fastest obstacle's speed, l = s_i + the
+    largest obstacle radius, a_max_i. 0 for a robot with nothing else in the world.
+    """
+    vm = _per_body("v_max", v_max, np.size(v_max))
+    n = vm.size
+    s = _per_body("radius", radius, n)
+    a = _per_body("a_max", a_max, n)
+    needed = np.zeros(n)
+    if n >= 2:
+        a_pair = np.minimum(a, _others(a, "min"))
+        needed = head_on_safe_distance(vm + _others(vm, "max"), a_pair, s + _others(s, "max"))
+    ov = _vectors("obstacle_vel", obstacle_vel, None)
+    if ov.shape[0]:
+        orad = _per_body("obstacle_radius", obstacle_radius, ov.shape[0], positive=False)
+        fastest, widest = float(_speeds(ov).max()), float(orad.max())
+        needed = np.maximum(needed, head_on_safe_distance(vm + fastest, a, s + widest))
+    return np.asarray(needed, dtype=np.float64).reshape(n)
 
 
 def describe(pairs: list[tuple[str, int, int]], limit: int = 10) -> str:

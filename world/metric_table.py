@@ -279,7 +279,8 @@ METRICS: tuple[Metric, ...] = (
         summary=True,
         study=True,
         description="Contact events of pairs that started inside the safety region "
-        "X^S (eqs. 10–14): the failures the paper's guarantee covers.",
+        "X^S (eqs. 10–14): the failures the paper's guarantee covers, when every robot "
+        "senses far enough (sense_range_short_robots = 0).",
     ),
     Metric(
         name="collisions",
@@ -308,6 +309,33 @@ METRICS: tuple[Metric, ...] = (
         study=True,
         description="Pairs (robot–robot, robot–obstacle) outside X^S in the first state "
         "(world/initial.py): no controller is guaranteed to avoid them.",
+    ),
+    Metric(
+        name="sense_range_short_robots",
+        kind=int,
+        label="robots sensing shorter than eq. 11 needs",
+        fmt="{:d}",
+        origin=_A,
+        summary=True,
+        study=True,
+        description="Robots whose sensing range l^s is shorter than the head-on safe "
+        "distance of eq. 11 at the largest relative speed they can have with another "
+        "body (world/initial.py, sensing_needed): a pair outside X^S can go unseen, so "
+        "the paper's guarantee does not hold for them, whatever "
+        "collisions_from_safe_starts says.",
+    ),
+    Metric(
+        name="sense_range_needed_m",
+        kind=float,
+        unit="m",
+        label="sensing range eq. 11 needs (largest)",
+        fmt="{:.2f}",
+        nullable=True,
+        origin=_A,
+        summary=True,
+        indent=True,
+        description="The largest l^s any robot needs by eq. 11 (see "
+        "sense_range_short_robots); null for a lone robot.",
     ),
     Metric(
         name="collision_pairs",

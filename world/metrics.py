@@ -30,7 +30,7 @@ from world.analysis import (
     realised,
     velocity_spread,
 )
-from world.initial import KIND_OBSTACLE, unsafe_pairs
+from world.initial import KIND_OBSTACLE, sensing_needed, unsafe_pairs
 from world.metric_table import COMPUTED_KEYS, DERIVED_KEYS, EXTRA_KEYS, SPEC_KEYS
 from world.sensing import per_robot
 from world.swept import swept_obstacle_gaps, swept_robot_gaps
@@ -184,6 +184,9 @@ class MetricsAccumulator:
         # Pairs of the first state outside X^S (world/initial.py): (kind, i, j index).
         self._initial_unsafe: list[tuple[str, int, int]] | None = None
         self._initial_unsafe_set: set[tuple[str, int, int]] = set()
+        # l^s each robot needs by eq. 11 (world/initial.py), once the obstacles' speeds
+        # are known (the first state).
+        self._sensing_needed: NDArray[np.float64] | None = None
         self._min_gap = math.inf
         # Positions of the last state seen, for the swept check of the step since then.
         self._prev_pos: NDArray[np.float64] | None = None
@@ -355,6 +358,9 @@ class MetricsAccumulator:
                 p, v, self._radii, self._a_max, op, ov, self._orad, v_max=self._v_max
             )
             self._initial_unsafe_set = set(self._initial_unsafe)
+            self._sensing_needed = sensing_needed(
+                self._v_max, self._radii, self._a_max, ov, self._orad
+            )
         prev = self._prev_pos
         self._robot_contacts(t, p, prev, tree, near)
         self._prev_pos = p.copy()
@@ -528,6 +534,15 @@ class MetricsAccumulator:
         """(t (K,) s, velocity spread (K,) m/s) over ticks, plus the final state if given."""
         return self._t_series.view(), self._spread_series.view()
 
+    def _sensing_metrics(self) -> dict[str, Any]:
+        needed = self._sensing_needed
+        if needed is None or not needed.any():  # before the first state, or a lone robot
+            return {"sense_range_needed_m": None, "sense_range_short_robots": 0}
+        return {
+            "sense_range_needed_m": float(needed.max()),
+            "sense_range_short_robots": int(np.count_nonzero(self._sense < needed)),
+        }
+
     def computed(self) -> dict[str, Any]:
         """The metrics this accumulator computes (JSON-ready): COMPUTED_KEYS."""
         t, spread = self.spread_series()
@@ -548,6 +563,7 @@ class MetricsAccumulator:
                 }
                 for kind, i, j in initial[:MAX_INITIAL_UNSAFE_RECORDS]
             ],
+            **self._sensing_metrics(),
             "min_separation_m": self._min_gap,
             "safety_region_violations": self._violations,
             "max_speed": self._max_speed,
