@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.safety import in_safety_region, pair_geometry
+from agents.safety import head_on_safe_distance, in_safety_region, pair_geometry
 from deploy.config import (
     ConfigError,
     ObstacleSpec,
@@ -21,7 +21,6 @@ from deploy.config import (
     resolve,
     with_overrides,
 )
-from agents.safety import head_on_safe_distance
 from deploy.placement import place_robots, unsafe_starts, warn_short_sensing, warn_unsafe_starts
 from world.initial import sensing_needed, unsafe_pairs
 
