@@ -1,6 +1,6 @@
 """`swarm inject`: change a running swarm over `swarm/<run>/ctl/inject` (SPEC §5).
 
-    swarm inject --run-id ID [--connect EP[,EP...]] [--timeout S] EVENT
+    swarm inject --run-id ID [--run-dir DIR] [--connect EP[,EP...]] [--timeout S] EVENT
       EVENT:  loss P [--model bernoulli|gilbert_elliott|distance]
               channel --file CHANNEL.toml
               blackout (--ids 3-7 | --region x0,y0,x1,y1) [--for S]
@@ -13,6 +13,12 @@ The command line becomes an injection document (world/inject.py, the wire form);
 a patch over the channel in force: `loss P` builds the loss model as `swarm run --loss
 P --loss-model M` does and keeps the world's current delay and jitter; a channel file
 changes exactly the keys it gives (world/inject.py).
+
+What to connect to and with which keys comes from the run directory (``--run-dir``,
+default ``runs/<run-id>`` when it exists): its ``connect.txt`` (the embedded router's
+port is random), ``swarm.key`` and, for ``swarm run --secure``,
+``keys/operator.cred``. ``--connect``, ``--swarm-key`` and ``--credentials`` override
+them; without either, the endpoint is ``tcp/127.0.0.1:7447``.
 """
 
 from __future__ import annotations
@@ -155,9 +161,14 @@ def add_inject_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     parser.add_argument("--run-id", required=True, dest="run_id", help="the running swarm's id")
     parser.add_argument(
+        "--run-dir",
+        dest="run_dir",
+        help="the run's directory, for its endpoints and keys (default runs/<run-id> if it exists)",
+    )
+    parser.add_argument(
         "--connect",
-        default=DEFAULT_CONNECT,
-        help=f"router endpoint(s), comma-separated (default {DEFAULT_CONNECT})",
+        help="router endpoint(s), comma-separated (default: the run directory's "
+        f"connect.txt, else {DEFAULT_CONNECT})",
     )
     parser.add_argument(
         "--timeout",
@@ -168,15 +179,16 @@ def add_inject_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument(
         "--swarm-key",
         dest="swarm_key",
-        help="the run's swarm key file (runs/<run-id>/swarm.key); required unless --insecure",
+        help="the run's swarm key file (default: the run directory's swarm.key); required "
+        "unless --insecure",
     )
     parser.add_argument(
         "--insecure", action="store_true", help="the run is unauthenticated (swarm run --insecure)"
     )
     parser.add_argument(
         "--credentials",
-        help="the operator's user:password file for a router with --auth (swarm run --secure: "
-        "runs/<run-id>/keys/operator.cred)",
+        help="the operator's user:password file for a router with --auth (default: the run "
+        "directory's keys/operator.cred, which swarm run --secure writes)",
     )
     parser.add_argument(
         "--tls-ca", dest="tls_ca", help="the CA that signed the tls/ router's certificate"
@@ -184,6 +196,28 @@ def add_inject_parser(subparsers: Any) -> argparse.ArgumentParser:
     _add_event_forms(parser)
     parser.set_defaults(func=cmd_inject)
     return parser
+
+
+def _from_run_dir(args: argparse.Namespace) -> None:
+    """Fill ``--connect``, ``--swarm-key`` and ``--credentials`` from the run directory
+    where the command line leaves them out. ValueError for a named --run-dir that is
+    not there."""
+    from deploy.rundir import read_connect
+
+    if args.run_dir is not None:
+        run_dir = Path(args.run_dir)
+        if not run_dir.is_dir():
+            raise ValueError(f"--run-dir: no such directory {run_dir}")
+    else:
+        run_dir = Path("runs") / args.run_id
+    recorded = read_connect(run_dir)
+    if args.connect is None:
+        args.connect = ",".join(recorded) or DEFAULT_CONNECT
+    key, cred = run_dir / "swarm.key", run_dir / "keys" / "operator.cred"
+    if args.swarm_key is None and not args.insecure and key.is_file():
+        args.swarm_key = str(key)
+    if args.credentials is None and cred.is_file():
+        args.credentials = str(cred)
 
 
 def event_document(args: argparse.Namespace) -> dict[str, Any]:
@@ -334,6 +368,7 @@ def cmd_inject(args: argparse.Namespace) -> int:
     """`swarm inject`: 0 once applied, 1 if it failed or was rejected, 2 for a bad command line."""
     try:
         keys.validate_run_id(args.run_id)
+        _from_run_dir(args)
         connect = [ep.strip() for ep in args.connect.split(",") if ep.strip()]
         if not connect:
             raise ValueError("--connect: needs at least one endpoint, e.g. tcp/127.0.0.1:7447")
@@ -342,7 +377,10 @@ def cmd_inject(args: argparse.Namespace) -> int:
         keyring = None
         if not args.insecure:
             if not args.swarm_key:
-                raise ValueError("--swarm-key FILE is required (or --insecure)")
+                raise ValueError(
+                    "--swarm-key FILE is required (or --insecure): no swarm.key in the run "
+                    "directory (--run-dir)"
+                )
             keyring = Keyring(args.run_id, read_swarm_key(Path(args.swarm_key)))
     except ValueError as exc:
         print(f"swarm inject: {exc}", file=sys.stderr)

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 from deploy.children import Starter, Zygote
 from deploy.roles import RoleSpec
+from deploy.rundir import write_connect
 from deploy.supervisor import DONE_GRACE_S, Interrupted, RunFailed, Supervisor
 
 if TYPE_CHECKING:
@@ -368,6 +369,7 @@ async def launch(
             router = EmbeddedRouter(access=access.router if access else None).open()
             connect = [router.endpoint]
             log.info("embedded router on %s", router.endpoint)
+        write_connect(out_dir, connect)  # for `swarm inject` (the port is random)
         raw = await Transport.open(connect, access=_launcher_access(access, tls_ca))
         from protocol.messages import BadMessageCounter
 

@@ -29,6 +29,25 @@ if TYPE_CHECKING:
 log = logging.getLogger("swarm.run")
 
 
+#: the endpoints a run's clients connect to, one per line: the embedded router's port
+#: is chosen at random, and `swarm inject` finds it here
+CONNECT_FILE = "connect.txt"
+
+
+def write_connect(out_dir: Path, connect: list[str]) -> None:
+    """Record ``connect`` in ``out_dir``/connect.txt."""
+    (out_dir / CONNECT_FILE).write_text("".join(f"{ep}\n" for ep in connect))
+
+
+def read_connect(out_dir: Path) -> list[str]:
+    """The endpoints recorded in ``out_dir``/connect.txt; [] when there is none."""
+    try:
+        text = (out_dir / CONNECT_FILE).read_text()
+    except FileNotFoundError:
+        return []
+    return [line.strip() for line in text.splitlines() if line.strip()]
+
+
 def run_status(metrics: dict[str, Any]) -> str:
     """One line: complete or not, and why a complete run is degraded (faults it had)."""
     if not metrics.get("complete", True):

@@ -384,7 +384,8 @@ def _key(tmp_path: Path) -> tuple[Path, bytes]:
 
 
 def test_injected_loss_is_observed(tmp_path: Path) -> None:
-    """`swarm inject … loss 0.6` at t ≈ 10 s of a realtime run: no loss before, 0.6 after."""
+    """`swarm inject … loss 0.6` at t ≈ 10 s of a realtime run: no loss before, 0.6 after.
+    The command finds the router in the run directory."""
     key_file, _ = _key(tmp_path)
     run_id = "inject-loss"
     sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=30.0))
@@ -402,7 +403,8 @@ def test_injected_loss_is_observed(tmp_path: Path) -> None:
         tmp_path / "run",
     )
     run.wait_progress(0.3)  # ~9 s
-    endpoint = _router_of(run)["endpoint"]
+    # The embedded router's random port, found where `swarm inject` looks for it.
+    assert (run.out / "connect.txt").read_text() == _router_of(run)["endpoint"] + "\n"
     cli = subprocess.run(
         [
             sys.executable,
@@ -411,8 +413,8 @@ def test_injected_loss_is_observed(tmp_path: Path) -> None:
             "inject",
             "--run-id",
             run_id,
-            "--connect",
-            endpoint,
+            "--run-dir",
+            str(run.out),
             "--swarm-key",
             str(key_file),
             "loss",

@@ -22,6 +22,7 @@ import pytest
 
 from deploy.config import channel_overrides
 from deploy.inject import (
+    DEFAULT_CONNECT,
     InjectError,
     InjectRejected,
     add_inject_parser,
@@ -169,7 +170,7 @@ def _cli() -> argparse.ArgumentParser:
 
 def test_inject_subparser_defaults_and_errors(capsys: pytest.CaptureFixture[str]) -> None:
     args = _cli().parse_args(["inject", "--run-id", "r1", "kill", "3"])
-    assert (args.run_id, args.connect, args.timeout) == ("r1", "tcp/127.0.0.1:7447", 10.0)
+    assert (args.run_id, args.run_dir, args.connect, args.timeout) == ("r1", None, None, 10.0)
     assert args.func.__name__ == "cmd_inject"
     with pytest.raises(SystemExit) as info:
         _cli().parse_args(["inject", "kill", "3"])  # --run-id is required
@@ -600,7 +601,52 @@ def test_cmd_inject_prints_the_ack_or_the_error(
     assert "restarted while alive" in capsys.readouterr().err
 
 
-def test_cmd_inject_needs_the_swarm_key_or_insecure(capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_run_directory_gives_the_endpoints_and_keys(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``runs/<run-id>`` (or --run-dir) supplies --connect, --swarm-key and
+    --credentials; flags on the command line win; a named --run-dir must exist."""
+    from deploy.inject import _from_run_dir
+    from deploy.rundir import write_connect
+
+    monkeypatch.chdir(tmp_path)
+    run_dir = tmp_path / "runs" / "r1"
+    (run_dir / "keys").mkdir(parents=True)
+    write_connect(run_dir, ["tcp/127.0.0.1:50001", "tcp/127.0.0.1:50002"])
+    (run_dir / "swarm.key").write_text("00" * 32)
+    (run_dir / "keys" / "operator.cred").write_text("operator:pw\n")
+
+    args = _cli().parse_args(["inject", "--run-id", "r1", "kill", "3"])
+    _from_run_dir(args)
+    assert args.connect == "tcp/127.0.0.1:50001,tcp/127.0.0.1:50002"
+    assert args.swarm_key == str(Path("runs/r1/swarm.key"))
+    assert args.credentials == str(Path("runs/r1/keys/operator.cred"))
+
+    argv = ["inject", "--run-id", "r1", "--connect", "tcp/10.0.0.1:7447", "--insecure"]
+    args = _cli().parse_args([*argv, "kill", "3"])
+    _from_run_dir(args)
+    assert (args.connect, args.swarm_key) == ("tcp/10.0.0.1:7447", None)
+
+    args = _cli().parse_args(["inject", "--run-id", "r2", "kill", "3"])  # no runs/r2
+    _from_run_dir(args)
+    assert (args.connect, args.swarm_key, args.credentials) == (DEFAULT_CONNECT, None, None)
+
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    write_connect(other, ["tcp/127.0.0.1:50003"])
+    args = _cli().parse_args(["inject", "--run-id", "r2", "--run-dir", str(other), "kill", "3"])
+    _from_run_dir(args)
+    assert args.connect == "tcp/127.0.0.1:50003"
+
+    args = _cli().parse_args(["inject", "--run-id", "r1", "--run-dir", "nowhere", "kill", "3"])
+    assert args.func(args) == 2
+    assert "--run-dir: no such directory nowhere" in capsys.readouterr().err
+
+
+def test_cmd_inject_needs_the_swarm_key_or_insecure(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.chdir(tmp_path)  # no runs/r1 to take the key from
     args = _cli().parse_args(["inject", "--run-id", "r1", "kill", "3"])
     assert args.func(args) == 2
     assert "--swarm-key FILE is required" in capsys.readouterr().err
