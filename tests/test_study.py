@@ -159,8 +159,11 @@ def test_an_invalid_case_names_the_key_and_the_case() -> None:
         StudyError, match=r"case world.beacon_period=0.25, seed=0: world.beacon_period"
     ):
         plan_study(spec)
-    with pytest.raises(StudyError, match=r"p_gb: unknown key for loss model 'none'"):
+    with pytest.raises(StudyError, match=r"p_gb: unknown key for loss model 'none'") as info:
         plan_study(StudySpec(scenario="paper", sweep={"channel.p_gb": [0.1]}))
+    assert """(a key of 'gilbert_elliott': set loss = "gilbert_elliott" too)""" in str(info.value)
+    with pytest.raises(StudyError, match=r"p_xy: unknown key for loss model 'none'$"):
+        plan_study(StudySpec(scenario="paper", sweep={"channel.p_xy": [0.1]}))
 
 
 def test_the_plan_is_the_product_with_seeds_last() -> None:

@@ -213,7 +213,9 @@ class ChannelConfig:
         allowed = {"loss", *_DELAY_KEYS, *_REQUIRED[name], *_OPTIONAL[name]}
         unknown = sorted(str(k) for k in d if k not in allowed)
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown key for loss model {name!r}")
+            owners = [m for m in sorted(_LOSS_MODELS) if unknown[0] in _REQUIRED[m] + _OPTIONAL[m]]
+            hint = f' (a key of {owners[0]!r}: set loss = "{owners[0]}" too)' if owners else ""
+            raise ValueError(f"{unknown[0]}: unknown key for loss model {name!r}{hint}")
         for key in _REQUIRED[name]:
             if key not in d:
                 raise ValueError(f"{key}: required by loss model {name!r}")
