@@ -149,8 +149,12 @@ class AgentRunner:
             self._rx = rx
 
     def _on_restart(self, _key: str, payload: bytes) -> None:
-        if decode_or_count(payload, Shutdown, self.bad, log) is not None:
-            log.info("agent %d: restart", self.id)
+        """The world's ctl/restart/<id>: start afresh (reason "restart"), or forget and
+        fall silent after a kill event (reason "kill"): no odometry comes for a dead
+        robot, and without one the timers send nothing."""
+        msg = decode_or_count(payload, Shutdown, self.bad, log)
+        if msg is not None:
+            log.info("agent %d: %s", self.id, msg.reason)
             with self._lock:
                 self.agent.reset()
                 # Its odometry too: the wall clock's timers wait for a fresh state

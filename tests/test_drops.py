@@ -191,3 +191,52 @@ def test_the_wall_clock_world_sends_every_state_before_any_rx_batch() -> None:
     rxs = [sent.index(key) for key in sent if "/rx/" in key]
     assert rxs and max(states) < min(rxs)
     assert sent[-1] == keys.clock(run)
+
+
+def test_a_kill_event_silences_the_robots_agent() -> None:
+    # A kill event models the agent's death, but its process runs on: the world tells
+    # it to forget (ctl/restart/<i>, reason "kill") before the tick's states, so that
+    # under the wall clock it does not command from its last odometry, every command
+    # a "from_dead_robot" drop. A restart event starts it afresh the same way.
+    from agents.runtime import AgentRunner
+    from protocol.messages import BadMessageCounter, Shutdown, decode
+
+    events = [{"type": "kill", "t": 0.1, "robot": 1}, {"type": "restart", "t": 0.3, "robot": 1}]
+    cfg = resolve(config_from_dict({**SCENARIO, "events": events}, name="drops"))
+    rt = WorldRuntime(setup_from_config(cfg), cfg.run_id, "realtime", 1.0)
+    sent: list[tuple[int, str, bytes]] = []
+
+    class Wire:
+        def publish(self, key: str, payload: bytes) -> None:
+            sent.append((rt.core.k, key, payload))
+
+    rt._tr = Wire()  # type: ignore[assignment]
+    for _ in range(5):
+        sent.extend((rt.core.k, key, payload) for key, payload in rt._prepare_tick())
+        rt.core.advance()
+    control = keys.ctl(cfg.run_id, "restart/1")
+    told = [(k, decode(p, Shutdown).reason) for k, key, p in sent if key == control]
+    assert told == [(1, "kill"), (3, "restart")]  # at the ticks of t = 0.1 and 0.3 s
+    first = [key for k, key, _ in sent if k == 1]
+    assert first.index(control) < first.index(keys.state(cfg.run_id, 0))
+    assert keys.state(cfg.run_id, 1) not in first  # a dead robot gets no odometry
+
+    class Agent:
+        def __init__(self) -> None:
+            self.sent: list[str] = []
+
+        def publish(self, key: str, payload: bytes) -> None:
+            self.sent.append(key)
+
+    wire = Agent()
+    runner = AgentRunner(make_agent(cfg, 1), wire, cfg.run_id, "realtime", BadMessageCounter())  # type: ignore[arg-type]
+    runner._on_state(
+        keys.state(cfg.run_id, 1), encode(State(id=1, k=1, t=0.1, pos=(1.0, 1.0), vel=(0.0, 0.0)))
+    )
+    runner._control_due()
+    assert wire.sent == [keys.cmd(cfg.run_id, 1)]
+    runner._on_restart(control, encode(Shutdown(reason="kill")))
+    for _ in range(3):  # the timers fire on, the robot stays silent
+        runner._beacon_due()
+        runner._control_due()
+    assert wire.sent == [keys.cmd(cfg.run_id, 1)]

@@ -506,6 +506,11 @@ def test_every_kind_of_injection_acts_and_a_bad_one_changes_nothing(tmp_path: Pa
     # kill / restart
     assert alive[(k >= k_kill) & (k < k_restart), 3].sum() == 0
     assert alive[k < k_kill, 3].all() and alive[k >= k_restart, 3].all()
+    # The killed robot's agent fell silent (told so, it waits for odometry) instead of
+    # commanding for the whole window (>= 10 commands at 10 Hz); only what was in
+    # flight when the kill took effect reaches the world.
+    assert "agent 3: kill" in (run.out / "logs" / "agent-3.log").read_text()
+    assert run.metrics["bad_messages_by_reason"].get("from_dead_robot", 0) <= 3
     # blackout of everyone: nothing delivered in its window, in range beacons lost
     window = (k >= k_black) & (k < k_black + 10)
     assert rng[window].sum() > 0 and dlv[window].sum() == 0

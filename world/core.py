@@ -82,6 +82,8 @@ class WorldCore:
         self.events = setup.events
         self.log = event_log
         self.restarted: set[int] = set()
+        #: robots killed by an event since the last take_kills(): their agents must fall silent
+        self.killed: set[int] = set()
         # Beacons in flight: one _Flight per transmitting tick (what is left of it).
         self._pending: list[_Flight] = []
         self._beacons: dict[int, Beacon] = {}
@@ -389,6 +391,7 @@ class WorldCore:
             self.channel.set_config(ChannelConfig.from_dict(ev.channel))
         elif isinstance(ev, Kill):
             self.fail_robot(ev.robot)
+            self.killed.add(ev.robot)
         elif isinstance(ev, Restart):
             self.revive_robot(ev.robot)
         if self.log is not None:
@@ -397,6 +400,13 @@ class WorldCore:
     def take_restarts(self) -> set[int]:
         """Robots restarted since the last call: their agents must start afresh."""
         out, self.restarted = self.restarted, set()
+        return out
+
+    def take_kills(self) -> set[int]:
+        """Robots killed by an event since the last call. Their agent processes still
+        run: told to forget everything, they wait for odometry, which a dead robot gets
+        no more, instead of commanding from the last one under the wall clock."""
+        out, self.killed = self.killed, set()
         return out
 
     # --- the end ----------------------------------------------------------------------
