@@ -220,21 +220,55 @@ def test_an_explicit_unsafe_start_runs_with_a_warning(
 # -- the sensing range eq. 11 asks for (SPEC §8) ------------------------------------------
 
 
-def test_the_sensing_needed_is_eq_11_at_the_largest_relative_speed_of_each_robot() -> None:
-    """Robot 2 is the fastest (3 m/s): the others' worst partner is robot 2, robot 2's
-    is the next fastest (2 m/s); the pair's smaller a_max and the widest partner count."""
+def _needed_by_brute_force(v_max, radius, a_max, ovel=(), orad=()):  # type: ignore[no-untyped-def]
+    n = len(v_max)
+    out = []
+    for i in range(n):
+        needs = [
+            float(
+                head_on_safe_distance(
+                    v_max[i] + v_max[j], min(a_max[i], a_max[j]), radius[i] + radius[j]
+                )
+            )
+            for j in range(n)
+            if j != i
+        ]
+        needs += [
+            float(head_on_safe_distance(v_max[i] + math.hypot(*vo), a_max[i], radius[i] + so))
+            for vo, so in zip(ovel, orad, strict=True)
+        ]
+        out.append(max(needs, default=0.0))
+    return out
+
+
+def test_the_sensing_needed_is_eq_11_against_each_robots_worst_partner() -> None:
+    """Robot 2 is the fastest (3 m/s): its worst partner is robot 1 (2 m/s, the widest,
+    the smallest a_max), not a mix of the extremes of different robots."""
     v_max, radius, a_max = [1.0, 2.0, 3.0], [0.1, 0.3, 0.2], [0.2, 0.1, 0.4]
     got = sensing_needed(v_max, radius, a_max)
-    want = [
-        head_on_safe_distance(1.0 + 3.0, 0.1, 0.1 + 0.3),
-        head_on_safe_distance(2.0 + 3.0, 0.1, 0.3 + 0.2),
-        head_on_safe_distance(3.0 + 2.0, 0.1, 0.2 + 0.3),
-    ]
-    assert got == pytest.approx(want, rel=1e-12)
-    # a lone robot needs nothing; an obstacle coming at 1 m/s does, with the robot's a_max
+    assert got[2] == pytest.approx(float(head_on_safe_distance(5.0, 0.1, 0.5)), rel=1e-12)
+    assert got == pytest.approx(_needed_by_brute_force(v_max, radius, a_max), rel=1e-12)
+    # A lone robot needs nothing; an obstacle coming at 1 m/s does, with the robot's a_max;
+    # a static wide obstacle and a fast narrow one are two partners, not one fast wide one.
     assert sensing_needed([2.0], [0.1], [0.1]).tolist() == [0.0]
     lone = sensing_needed([2.0], [0.1], [0.1], [[0.0, -1.0]], [0.5])
-    assert lone == pytest.approx([head_on_safe_distance(3.0, 0.1, 0.6)])
+    assert lone == pytest.approx([float(head_on_safe_distance(3.0, 0.1, 0.6))])
+    two = sensing_needed([2.0], [0.1], [0.1], [[0.0, 0.0], [-0.4, 0.0]], [0.8, 0.5])
+    assert two == pytest.approx([float(head_on_safe_distance(2.0, 0.1, 0.9))])
+    # Robots of one kind are each other's partners (two identical robots: not left out).
+    pair = sensing_needed([2.0, 2.0], [0.1, 0.1], [0.1, 0.1])
+    assert pair == pytest.approx([float(head_on_safe_distance(4.0, 0.1, 0.2))] * 2)
+
+
+def test_the_sensing_needed_matches_brute_force_on_mixed_swarms() -> None:
+    rng = np.random.default_rng(7)
+    for n, kinds in ((2, 2), (7, 3), (40, 40), (300, 4)):
+        pick = rng.integers(kinds, size=n)
+        table = rng.uniform([0.5, 0.05, 0.05], [3.0, 0.4, 0.5], size=(kinds, 3))[pick]
+        ovel, orad = rng.uniform(-1, 1, (3, 2)), rng.uniform(0.1, 1.0, 3)
+        got = sensing_needed(table[:, 0], table[:, 1], table[:, 2], ovel, orad)
+        want = _needed_by_brute_force(*table.T.tolist(), ovel.tolist(), orad.tolist())
+        assert got == pytest.approx(want, rel=1e-12)
 
 
 def test_a_short_sensing_range_runs_with_a_warning(caplog: pytest.LogCaptureFixture) -> None:

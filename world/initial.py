@@ -162,17 +162,32 @@ def unsafe_pairs(
     return out
 
 
-def _others(values: FloatArray, pick: str) -> FloatArray:
-    """Per robot i, the max (``pick="max"``) or min of ``values`` over every j != i."""
-    sign = 1.0 if pick == "max" else -1.0
-    x = sign * values
-    if x.size < 2:
-        return np.full(x.size, -np.inf * sign)
-    top = int(np.argmax(x))
-    second = float(np.max(np.delete(x, top)))
-    out = np.full(x.size, float(x[top]))
-    out[top] = second
-    return sign * out
+def _worst_partner(
+    mine: FloatArray, theirs: FloatArray, own: NDArray[np.intp] | None, brakes: bool
+) -> FloatArray:
+    """Per row i of ``mine`` (K, 3: v_max, radius, a_max), the largest Δr^C (eq. 11)
+    against the rows of ``theirs`` (L, 3): v_max_i + v_j, s_i + s_j, and the smaller
+    a_max if the partner ``brakes`` (a robot), a_max_i if not (an obstacle, whose row
+    has a_max 0). ``own[i]``: a column of ``theirs`` to leave out of row i (the robot
+    itself, if no other robot shares its limits), -1 for none. Rows in chunks, so
+    that N distinct robots cost O(N) memory, not O(N²)."""
+    out = np.zeros(mine.shape[0])
+    for lo in range(0, mine.shape[0], 256):
+        rows = mine[lo : lo + 256]
+        v = rows[:, :1] + theirs[:, 0]
+        ll = rows[:, 1:2] + theirs[:, 1]
+        a = (
+            np.minimum(rows[:, 2:], theirs[:, 2])
+            if brakes
+            else np.repeat(rows[:, 2:], len(theirs), 1)
+        )
+        need = head_on_safe_distance(v, a, ll).reshape(len(rows), len(theirs))
+        if own is not None:
+            mask = own[lo : lo + 256]
+            hit = mask >= 0
+            need[np.nonzero(hit)[0], mask[hit]] = 0.0
+        out[lo : lo + 256] = need.max(axis=1) if need.shape[1] else 0.0
+    return out
 
 
 def sensing_needed(
@@ -187,25 +202,26 @@ def sensing_needed(
     SPEC §8: a robot must sense another body at least as far as the head-on safe
     distance of eq. 11 at the largest relative speed the pair can have; beyond l^s a
     pair outside X^S goes unseen, and no controller can keep the guarantee. Robot i
-    against the other robots: v_max_i + the largest other v_max, l = s_i + the largest
-    other radius, the smallest a_max of the pair (Δr^C grows with speed and l and
-    shrinks with a_max, so these extremes bound every pair). Against an obstacle
-    (which does not brake): v_max_i + the fastest obstacle's speed, l = s_i + the
-    largest obstacle radius, a_max_i. 0 for a robot with nothing else in the world.
+    needs the largest Δr^C over its partners: another robot j at v_max_i + v_max_j,
+    l = s_i + s_j and the pair's smaller a_max; an obstacle o (which does not brake) at
+    v_max_i + its speed, l = s_i + s_o and a_max_i. 0 for a robot with nothing else in
+    the world. Robots with the same limits, and obstacles with the same speed and
+    radius, are one partner each: a swarm of a few kinds costs a few evaluations.
     """
     vm = _per_body("v_max", v_max, np.size(v_max))
     n = vm.size
-    s = _per_body("radius", radius, n)
-    a = _per_body("a_max", a_max, n)
-    needed = np.zeros(n)
-    if n >= 2:
-        a_pair = np.minimum(a, _others(a, "min"))
-        needed = head_on_safe_distance(vm + _others(vm, "max"), a_pair, s + _others(s, "max"))
+    robots = np.column_stack([vm, _per_body("radius", radius, n), _per_body("a_max", a_max, n)])
+    kinds, which, count = np.unique(robots, axis=0, return_inverse=True, return_counts=True)
+    which = which.reshape(-1)
+    # A kind of one robot is not its own partner; a kind of several is.
+    own = np.where(count == 1, np.arange(len(kinds)), -1)
+    needed = _worst_partner(kinds, kinds, own, brakes=True)[which]
     ov = _vectors("obstacle_vel", obstacle_vel, None)
     if ov.shape[0]:
         orad = _per_body("obstacle_radius", obstacle_radius, ov.shape[0], positive=False)
-        fastest, widest = float(_speeds(ov).max()), float(orad.max())
-        needed = np.maximum(needed, head_on_safe_distance(vm + fastest, a, s + widest))
+        obstacles = np.unique(np.column_stack([_speeds(ov), orad, np.zeros(len(orad))]), axis=0)
+        versus = _worst_partner(kinds, obstacles, None, brakes=False)[which]
+        needed = np.maximum(needed, versus)
     return np.asarray(needed, dtype=np.float64).reshape(n)
 
 
