@@ -30,6 +30,7 @@ from mcap.stream_reader import StreamReader
 
 from deploy.config import config_from_json
 from world.core import WorldSetup, setup_from_config
+from world.metric_table import LAUNCHER_KEYS
 from world.recording import RECORDING_NAME, TOPICS
 from world.tick import RunRecord, TickRecord, tick_from_plain
 
@@ -194,8 +195,11 @@ def rebuild(
 
     Written to ``out_dir`` (default ``run_dir``), which also gets config.json and
     events.jsonl from the recording when it has none. Metrics: everything
-    :meth:`RunRecord.summary` computes is recomputed; the run-level keys only the world
-    knew (wall_s, bad messages, faults, timings) come from the recorded summary. A
+    :meth:`RunRecord.summary` computes is recomputed, area_m2 and density_per_m2 come
+    from the recorded config; the run-level keys only the world knew (wall_s, bad
+    messages, faults, timings) come from the recorded summary, and the launcher's own
+    timings (wall_total_s, real_time_factor) from the metrics.json it replaces, if that
+    is of the same complete run. A
     recording without the summary or the final sample gives ``complete: false`` with
     ``incomplete_reason`` (the caller's, else where the recording ends); wall_s is then
     the writer's clock at the last tick and bad_messages null. A whole recording keeps
@@ -203,20 +207,21 @@ def rebuild(
     metrics.
     Raises :class:`RecordingError` if there is nothing to rebuild from.
     """
-    from deploy.rundir import write_world_outputs
+    from deploy.rundir import density_metrics, write_world_outputs
 
     run_dir = Path(run_dir)
     out = Path(out_dir) if out_dir is not None else run_dir
     contents = read_recording(run_dir / RECORDING_NAME)
     if not contents.ticks and contents.final is None:
         raise RecordingError(f"{run_dir / RECORDING_NAME}: no tick recorded")
-    setup = setup_from_config(config_from_json(contents.config_json))
-    rr = RunRecord(setup)
+    cfg = config_from_json(contents.config_json)
+    rr = RunRecord(setup_from_config(cfg))
     for rec in contents.ticks:
         rr.add(rec)
     if contents.final is not None:
         rr.finish(contents.final)
-    metrics = _metrics(rr, contents, incomplete_reason)
+    metrics = {**_metrics(rr, contents, incomplete_reason), **density_metrics(cfg)}
+    metrics = dict(sorted({**_launcher_timings(out, metrics), **metrics}.items()))
     out.mkdir(parents=True, exist_ok=True)
     write_world_outputs(_Rebuilt(rr), metrics, out)
     if not (out / "config.json").exists():
@@ -232,6 +237,21 @@ def rebuild(
         except (ValueError, OSError) as exc:
             log.warning("figures not written: %s", exc)
     return metrics
+
+
+def _launcher_timings(out: Path, metrics: dict[str, Any]) -> dict[str, Any]:
+    """What `swarm run` measured of this run and no recording holds (wall_total_s,
+    real_time_factor), from the metrics.json about to be replaced, when that one is of
+    the same complete run (the same duration_s); else nothing."""
+    try:
+        old = json.loads((out / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(old, dict) or not metrics["complete"] or not old.get("complete"):
+        return {}
+    if old.get("duration_s") != metrics["duration_s"]:
+        return {}
+    return {k: old[k] for k in LAUNCHER_KEYS if k in old}
 
 
 def _metrics(rr: RunRecord, contents: Contents, incomplete_reason: str | None) -> dict[str, Any]:

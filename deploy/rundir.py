@@ -172,7 +172,7 @@ def _finish(
     """A complete run's last steps: the launcher's metrics, the figures, the summary."""
     metrics["wall_total_s"] = wall
     metrics["real_time_factor"] = metrics["duration_s"] / wall if wall > 0 else None
-    metrics.update(_density(cfg))
+    metrics.update(density_metrics(cfg))
     _write_json(out / "metrics.json", metrics)
     if figures:
         try:
@@ -186,8 +186,9 @@ def _finish(
         print(f"run directory: {out}")
 
 
-def _density(cfg: SwarmConfig) -> dict[str, float]:
-    """The area of the scenario (m²) and its density (robots per m²)."""
+def density_metrics(cfg: SwarmConfig) -> dict[str, float]:
+    """area_m2 and density_per_m2 of a resolved config: the area of the scenario (m²)
+    and its density (robots per m²)."""
     w, h = cfg.world.area
     return {"area_m2": w * h, "density_per_m2": len(cfg.robots) / (w * h)}
 

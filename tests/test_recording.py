@@ -181,7 +181,16 @@ def test_rebuild_equals_the_run(run: Run, tmp_path: Path) -> None:
         assert m[key] == run.metrics[key], key  # exact, floats included
     assert m["wall_s"] == run.metrics["wall_s"]
     assert m["bad_messages"] == run.metrics["bad_messages"]
-    assert m == {**run.metrics, "complete": True}
+    # The launcher adds the config's area and density; a rebuild does so from the
+    # recorded config (a salvaged run has them too).
+    w, h = run.cfg.world.area
+    assert (m["area_m2"], m["density_per_m2"]) == (w * h, len(run.cfg.robots) / (w * h))
+    assert m == {
+        **run.metrics,
+        "complete": True,
+        "area_m2": w * h,
+        "density_per_m2": m["density_per_m2"],
+    }
     with np.load(run.out / "trajectory.npz") as a, np.load(tmp_path / "trajectory.npz") as b:
         assert sorted(a.files) == sorted(b.files)
         for name in a.files:
@@ -190,6 +199,21 @@ def test_rebuild_equals_the_run(run: Run, tmp_path: Path) -> None:
     # An empty directory gets the run's config and events from the recording too.
     assert (tmp_path / "config.json").read_text() == run.cfg.to_json()
     assert (tmp_path / "events.jsonl").read_text().count("\n") == 3
+
+
+def test_a_rebuild_in_place_keeps_the_launchers_timings(run: Run, tmp_path: Path) -> None:
+    """`swarm report RUN_DIR` replaces metrics.json: what only `swarm run` measured
+    (wall_total_s, real_time_factor) is kept when the old file is of the same run."""
+    (tmp_path / RECORDING_NAME).write_bytes(run.data)
+    timings = {"wall_total_s": 3.5, "real_time_factor": 0.25}
+    old = {**run.metrics, "complete": True, **timings}
+    (tmp_path / "metrics.json").write_text(json.dumps(old))
+    m = rebuild(tmp_path, figures=False)
+    assert {k: m[k] for k in timings} == timings
+    assert json.loads((tmp_path / "metrics.json").read_text())["real_time_factor"] == 0.25
+    other = {**old, "duration_s": old["duration_s"] + 1.0}  # not this recording's run
+    (tmp_path / "metrics.json").write_text(json.dumps(other))
+    assert not set(timings) & set(rebuild(tmp_path, figures=False))
 
 
 def test_swarm_report_cli(run: Run, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -23,6 +23,7 @@ __all__ = [
     "COMPUTED_KEYS",
     "DERIVED_KEYS",
     "EXTRA_KEYS",
+    "LAUNCHER_KEYS",
     "METRICS",
     "SPEC_KEYS",
     "STUDY_COLUMNS",
@@ -1012,6 +1013,8 @@ COMPUTED_KEYS = _names(lambda m: m.origin is Origin.ACCUMULATOR)
 DERIVED_KEYS = _names(lambda m: m.origin is Origin.DERIVED)
 #: SPEC keys the caller of MetricsAccumulator.result must give (RunRecord.summary does).
 EXTRA_KEYS = _names(lambda m: m.spec and m.origin in (_C, _R, Origin.CORE))
+#: Keys the launcher adds to the world's metrics (`swarm run`).
+LAUNCHER_KEYS = _names(lambda m: m.origin is Origin.LAUNCHER)
 #: Keys computed from the tick records alone (rebuilt exactly by `swarm report`).
 TICK_KEYS = _names(lambda m: m.from_ticks)
 #: Keys timed on the wall clock: all others are fixed by the seed.
