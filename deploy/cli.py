@@ -145,6 +145,27 @@ def _add_live_arg(p: argparse.ArgumentParser, *, optional_port: bool) -> None:
     )
 
 
+def _live_port_taken(port: int, command: str) -> bool:
+    """Print why ``--live PORT`` cannot be served (something listens there) and return
+    True, before any process starts: the world would otherwise die binding it."""
+    import socket
+
+    if not port:
+        return False
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server does
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as exc:
+            print(
+                f"swarm {command}: --live {port}: 127.0.0.1:{port} is taken ({exc.strerror}); "
+                "give another port",
+                file=sys.stderr,
+            )
+            return True
+    return False
+
+
 def _key_path(args: argparse.Namespace) -> str:
     """The key file of a single role, or "" for --insecure (a clear error if neither)."""
     if args.insecure:
@@ -231,6 +252,8 @@ def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    if _live_port_taken(args.live, "run"):
+        return 2
     from deploy.ui import RunProgress
 
     # A rich bar on a terminal, `progress: 30% (tick …)` lines elsewhere (deploy/ui.py).
@@ -254,6 +277,8 @@ def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
 def cmd_world(args: argparse.Namespace) -> int:
     """`swarm world`: this process is the world of a run (deploy.roles)."""
     cfg = config_from_args(args)
+    if _live_port_taken(args.live, "world"):
+        return 2
     out = Path(args.out) if args.out else Path("runs") / cfg.run_id
     recorded = out / "config.json"  # the run directory records the world's config
     if not args.config or not recorded.exists():

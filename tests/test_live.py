@@ -326,3 +326,26 @@ def test_a_taken_port_is_a_clear_error(tmp_path: Path) -> None:
         port = taken.getsockname()[1]
         with pytest.raises(OSError, match=f"127.0.0.1:{port}"):
             Recording(tmp_path / "r.mcap", cfg.to_json(), setup_from_config(cfg), live_port=port)
+
+
+@pytest.mark.parametrize("command", ["run", "world"])
+def test_a_taken_port_stops_the_command_before_anything_starts(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """Not a traceback from the world process after the launch: a one-line error, status
+    2, and no run directory."""
+    from deploy.cli import cmd_world
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        out = tmp_path / "run"
+        argv = [command, "--robots", "3", "--out", str(out), "--live", str(port), "--insecure"]
+        if command == "world":
+            argv += ["--connect", "tcp/127.0.0.1:7447"]
+        args = build_parser().parse_args(argv)
+        assert (cmd_run if command == "run" else cmd_world)(args) == 2
+    err = capsys.readouterr().err
+    assert f"swarm {command}: --live {port}: 127.0.0.1:{port} is taken" in err
+    assert not out.exists()
