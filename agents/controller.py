@@ -302,7 +302,8 @@ class ControlResult:
     ``u`` (2,) m/s^2 is the command to apply; ``weights`` (L,) the paper's a_ij over the
     given logical neighbours (on the simplex; uniform when the gain is ~0; 0 for
     neighbours dropped by truncation); ``gain`` = sum b; ``w`` (2,) m/s^2 the avoidance
-    term; ``safety_slack`` (S,) in m/s^2 per given sensed object; ``range_slack`` (L,) in m
+    term, with the projection onto the limits that ``u`` got (so that u = Σ gain·a_j
+    (v_j − v_i) + w holds to the solver's tolerance); ``safety_slack`` (S,) in m/s^2 per given sensed object; ``range_slack`` (L,) in m
     per given logical neighbour; ``slack_active`` when any safety slack exceeds 1e-6
     a_max; ``status`` "solved", "almost_solved" or "failsafe:<clarabel status>";
     ``solve_ms`` wall time of the whole step; ``truncated`` when more than l_max
@@ -1231,12 +1232,15 @@ class SafeController:
         weights = [v / b_sum for v in b] if b_sum > 1e-9 else [1.0 / max(m, 1)] * m
         rho = [max(fx * ux + fy * uy - f, 0.0) * self._k_range for fx, fy, f in prep.range_rows]
         sigma = [max(ex * ux + ey * uy - h, 0.0) for ex, ey, h in prep.safety_rows]
+        # w takes up the correction _enforce_limits made, so that the result keeps the
+        # paper's structure u = Σ b_j (v_j − v_i) + w to the solver's tolerance.
         wx, wy = x[self._x_w]
+        dx, dy = float(u[0]) - ux * cfg.a_max, float(u[1]) - uy * cfg.a_max
         return ControlResult(
             u=u,
             weights=_scatter(weights, prep.keep_n, n_given),
             gain=min(b_sum, 1.0),
-            w=np.array((wx * cfg.a_max, wy * cfg.a_max)),
+            w=np.array((wx * cfg.a_max + dx, wy * cfg.a_max + dy)),
             safety_slack=_scatter([s * cfg.a_max for s in sigma], prep.keep_s, s_given),
             range_slack=_scatter(rho, prep.keep_n, n_given),
             slack_active=max(sigma, default=0.0) > _SLACK_ACTIVE,

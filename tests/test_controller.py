@@ -213,6 +213,8 @@ def test_consensus_command_respects_the_limits(seed: int, m: int, a: float, dt: 
 )
 # clarabel answers AlmostSolved here (reduced accuracy); the limits must hold all the same.
 @example(seed=679335, n=6, s=11, paper=True, shortcut=False)
+# _enforce_limits moves u by 1.3e-7 onto ||v + u dt|| <= v_max here; w must take that up.
+@example(seed=4, n=3, s=4, paper=True, shortcut=False)
 def test_solution_respects_limits_and_simplex(
     compiled: CompiledController, seed: int, n: int, s: int, paper: bool, shortcut: bool
 ) -> None:
