@@ -303,8 +303,9 @@ class ControlResult:
     given logical neighbours (on the simplex; uniform when the gain is ~0; 0 for
     neighbours dropped by truncation); ``gain`` = sum b; ``w`` (2,) m/s^2 the avoidance
     term, with the projection onto the limits that ``u`` got (so that u = Σ gain·a_j
-    (v_j − v_i) + w holds to the solver's tolerance); ``safety_slack`` (S,) in m/s^2 per given sensed object; ``range_slack`` (L,) in m
-    per given logical neighbour; ``slack_active`` when any safety slack exceeds 1e-6
+    (v_j − v_i) + w holds to the solver's tolerance); ``safety_slack`` (S,) in m/s^2 per
+    given sensed object; ``range_slack`` (L,) in m per given logical neighbour;
+    ``slack_active`` when any safety slack exceeds 1e-6
     a_max; ``status`` "solved", "almost_solved" or "failsafe:<clarabel status>";
     ``solve_ms`` wall time of the whole step; ``truncated`` when more than l_max
     neighbours (the nearest are kept) or s_max objects (those that matter for safety
