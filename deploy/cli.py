@@ -229,7 +229,7 @@ def _setup_logging(verbose: bool, role: str, quiet: bool = False) -> None:
 def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
     """`swarm run`; ``zygote``: one started already (main starts it first thing)."""
     from deploy.config import ConfigError
-    from deploy.rundir import run_swarm
+    from deploy.rundir import run_swarm, set_aside
 
     try:
         cfg = config_from_args(args)
@@ -254,6 +254,13 @@ def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
         return 2
     if _live_port_taken(args.live, "run"):
         return 2
+    try:
+        aside = set_aside(out)
+    except ValueError as exc:
+        print(f"swarm run: {exc}", file=sys.stderr)
+        return 2
+    if aside is not None:
+        print(f"swarm run: {out} held an earlier run: moved it to {aside}", file=sys.stderr)
     from deploy.ui import RunProgress
 
     # A rich bar on a terminal, `progress: 30% (tick …)` lines elsewhere (deploy/ui.py).

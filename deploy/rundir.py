@@ -48,6 +48,27 @@ def read_connect(out_dir: Path) -> list[str]:
     return [line.strip() for line in text.splitlines() if line.strip()]
 
 
+#: what makes a directory hold a run (`swarm run` moves such a directory aside)
+RUN_MARKERS = ("metrics.json", "recording.mcap", "trajectory.npz", "events.jsonl")
+
+
+def set_aside(out: Path) -> Path | None:
+    """Move an earlier run out of the way of a new one in ``out``: to ``out.1`` (or the
+    first free ``out.N``). A re-run into the same directory would otherwise overwrite
+    the earlier run and leave its other files (figures, logs of more agents, keys) mixed
+    with the new run's. None when ``out`` holds no run (absent, empty, anything else).
+    ValueError when ``out`` is the working directory or holds it (it cannot move)."""
+    if not any((out / name).exists() for name in RUN_MARKERS):
+        return None
+    if Path.cwd().resolve().is_relative_to(out.resolve()):
+        raise ValueError(f"{out} holds an earlier run and the working directory: give --out")
+    n = 1
+    while (aside := out.with_name(f"{out.name}.{n}")).exists():
+        n += 1
+    out.rename(aside)
+    return aside
+
+
 def run_status(metrics: dict[str, Any]) -> str:
     """One line: complete or not, and why a complete run is degraded (faults it had)."""
     if not metrics.get("complete", True):

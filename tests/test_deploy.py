@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 from hypothesis import given
@@ -265,3 +266,41 @@ def test_verbose_goes_before_or_after_the_command(argv: list[str], verbose: bool
     from deploy.cli import build_parser
 
     assert build_parser().parse_args(argv).verbose is verbose
+
+
+# -- a re-run into the same directory -----------------------------------------------------
+
+
+def test_an_earlier_run_is_moved_aside_not_overwritten(
+    tmp_path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:  # type: ignore[no-untyped-def]
+    """`swarm run --run-id X` twice: the first run is kept whole in runs/X.1 (its files
+    not overwritten, none of the second's mixed in); the newest is always runs/X."""
+    from deploy.cli import build_parser, cmd_run
+    from deploy.rundir import set_aside
+
+    monkeypatch.chdir(tmp_path)
+    argv = ["run", "--backend", "inproc", "--robots", "3", "--duration", "1"]
+    argv += ["--no-figures", "--quiet", "--run-id", "again"]
+    assert cmd_run(build_parser().parse_args([*argv, "--seed", "1"])) == 0
+    first = (tmp_path / "runs/again/metrics.json").read_text()
+    (tmp_path / "runs/again/note.txt").write_text("mine")
+    assert cmd_run(build_parser().parse_args([*argv, "--seed", "2"])) == 0
+    assert "runs/again held an earlier run: moved it to runs/again.1" in capsys.readouterr().err
+    assert (tmp_path / "runs/again.1/metrics.json").read_text() == first
+    assert (tmp_path / "runs/again.1/note.txt").read_text() == "mine"
+    assert not (tmp_path / "runs/again/note.txt").exists()
+    assert (tmp_path / "runs/again/metrics.json").read_text() != first  # another seed
+    assert cmd_run(build_parser().parse_args([*argv, "--seed", "3"])) == 0
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["again", "again.1", "again.2"]
+    # What holds no run stays where it is; the working directory cannot move.
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other/data.csv").write_text("1,2\n")
+    assert set_aside(tmp_path / "empty") is None and set_aside(tmp_path / "other") is None
+    assert set_aside(tmp_path / "absent") is None
+    monkeypatch.chdir(tmp_path / "runs/again")
+    with pytest.raises(ValueError, match="working directory"):
+        set_aside(Path("."))
+    assert cmd_run(build_parser().parse_args([*argv[:-2], "--out", "."])) == 2
+    assert "give --out" in capsys.readouterr().err
