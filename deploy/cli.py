@@ -483,7 +483,11 @@ def build_parser(extra: frozenset[str] = frozenset()) -> argparse.ArgumentParser
 
     run = sub.add_parser("run", help="run a whole swarm (router, world, agents)")
     _add_scenario_args(run)
-    run.add_argument("--out", help="run directory (default: runs/<run-id>)")
+    run.add_argument(
+        "--out",
+        help="run directory (default: runs/<run-id>); an earlier run there is first moved "
+        "to DIR.1 (.2, ...)",
+    )
     run.add_argument("--connect", help="existing zenoh router endpoint(s), comma-separated")
     run.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     run.add_argument("--quiet", action="store_true", help="no progress bar or table")
