@@ -66,7 +66,7 @@ FloatArray = NDArray[np.float64]
 _LOG = logging.getLogger(__name__)
 
 #: Bump whenever the cvxpy model, the parameter layout or the stored format changes.
-MODEL_VERSION = "safe-qp-3"
+MODEL_VERSION = "safe-qp-4"
 
 _SPEED_TOLERANCE = 1e-6  # relative excess of ||v_i|| over v_max accepted as round-off
 _SLACK_ACTIVE = 1e-6  # normalised safety slack above which slack_active is reported
@@ -139,7 +139,10 @@ class ControllerConfig:
     docstring): ``weight_regulariser`` mu pulls b to the uniform weights of the nominal
     command, ``weight_avoid`` prices w, ``weight_range`` one full-acceleration step of
     predicted range violation, ``weight_safety`` one unit of normalised safety slack;
-    ``weight_safety >> weight_range >> weight_avoid``. ``l_max`` / ``s_max`` are the padded
+    ``weight_safety >> weight_range >> weight_avoid``. ``noncooperative_priority`` >= 1
+    multiplies the safety slack's price for an object that does not run this controller
+    (an obstacle): when rows conflict, the robot gives way to what cannot give way
+    (docs/safety.md, "When rows conflict"). ``l_max`` / ``s_max`` are the padded
     numbers of logical neighbours and sensed objects.
     """
 
@@ -155,6 +158,7 @@ class ControllerConfig:
     weight_avoid: float = 1.0
     weight_range: float = 10.0
     weight_safety: float = 1.0e3
+    noncooperative_priority: float = 10.0
     l_max: int = 8
     s_max: int = 12
     max_iter: int = 100
@@ -172,6 +176,10 @@ class ControllerConfig:
             raise ValueError(
                 "weights must satisfy weight_safety > weight_range > weight_avoid, got "
                 f"{self.weight_safety!r}, {self.weight_range!r}, {self.weight_avoid!r}"
+            )
+        if not (math.isfinite(self.noncooperative_priority) and self.noncooperative_priority >= 1):
+            raise ValueError(
+                f"noncooperative_priority must be >= 1, got {self.noncooperative_priority!r}"
             )
         for name in ("l_max", "s_max", "max_iter"):
             value = getattr(self, name)
@@ -419,7 +427,7 @@ def _parameter_layout(l_max: int, s_max: int) -> list[tuple[str, tuple[int, ...]
         ("lin_b", (l_max,), False),  # -2 mu (target of b)
         ("w_avoid", (), True),
         ("range_scale", (), True),  # 1 / weight_range: rho column scale
-        ("safety_scale", (), True),  # 1 / weight_safety: sigma column scale
+        ("safety_scale", (s_max,), True),  # 1 / (weight_safety · priority): sigma column scales
     ]
 
 
@@ -450,7 +458,7 @@ def build_problem(
         rho >= 0,
         cp.norm(u) <= 1,
         cp.norm(par["vel"] + par["kappa"] * u) <= 1,
-        par["G"] @ u <= par["h"] + par["safety_scale"] * sigma,
+        par["G"] @ u <= par["h"] + cp.multiply(par["safety_scale"], sigma),
         par["F"] @ u <= par["f"] + par["range_scale"] * rho,
     ]
     objective = (
@@ -778,6 +786,7 @@ class _Prepared(NamedTuple):
     keep_s: NDArray[np.intp] | None
     range_rows: list[tuple[float, float, float]]  # unfolded (F_x, F_y, f) per neighbour
     safety_rows: list[tuple[float, float, float]]  # unfolded (e_x, e_y, h) per object
+    cooperative: list[bool]  # per safety row: the object runs this controller
     vx: float  # v_i (m/s), checked against v_max
     vy: float
     dv: list[tuple[float, float]]  # v_j - v_i (m/s) per kept neighbour
@@ -952,7 +961,8 @@ class SafeController:
         if len(safety_rows) > S:
             keep_s = self._safety_first(vx, vy, s_rel, s_vel, s_rad, safety_rows)[:S]
             safety_rows = [safety_rows[k] for k in keep_s.tolist()]
-        return _Prepared(keep_n, keep_s, range_rows, safety_rows, vx, vy, dv)
+            coop = coop[keep_s]
+        return _Prepared(keep_n, keep_s, range_rows, safety_rows, coop.tolist(), vx, vy, dv)
 
     def _range_rows(
         self, vx: float, vy: float, rel: FloatArray, vel: FloatArray, radius: FloatArray
@@ -1104,14 +1114,21 @@ class SafeController:
                 lin_uy += cfg.weight_range * fy
             else:
                 f_rows[2 * j], f_rows[2 * j + 1], f_rhs[j] = fx, fy, min(rhs, _H_CLIP)
+        # A non-cooperative object's slack is priced noncooperative_priority times higher
+        # (docs/safety.md, "When rows conflict"): its column scale is that much smaller.
+        high = cfg.weight_safety * cfg.noncooperative_priority
         g_rows = [0.0] * (2 * S)
         g_rhs = [1.0] * S
-        for k, (ex, ey, rhs) in enumerate(prep.safety_rows):
+        g_scale = [1.0 / cfg.weight_safety] * S
+        rows = zip(prep.safety_rows, prep.cooperative, strict=True)
+        for k, ((ex, ey, rhs), cooperative) in enumerate(rows):
+            weight = cfg.weight_safety if cooperative else high
             if rhs <= -1.0:
-                lin_ux += cfg.weight_safety * ex
-                lin_uy += cfg.weight_safety * ey
+                lin_ux += weight * ex
+                lin_uy += weight * ey
             else:
                 g_rows[2 * k], g_rows[2 * k + 1], g_rhs[k] = ex, ey, min(rhs, _H_CLIP)
+                g_scale[k] = 1.0 / weight
 
         p[sl["D"]] = d_row0 + d_row1
         p[sl["vel"]] = (vx / cfg.v_max, vy / cfg.v_max)
@@ -1119,6 +1136,7 @@ class SafeController:
         p[sl["f"]] = f_rhs
         p[sl["G"]] = g_rows
         p[sl["h"]] = g_rhs
+        p[sl["safety_scale"]] = g_scale
         p[sl["lin_u"]] = (lin_ux, lin_uy)
         p[sl["lin_b"]] = lin_b
 

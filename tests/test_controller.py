@@ -825,6 +825,32 @@ def test_unavoidable_violation_escapes_at_full_authority(paper_controller) -> No
         assert float(res.u @ direction) <= 0.0
 
 
+def test_a_robot_gives_way_to_what_cannot_give_way(compiled: CompiledController) -> None:
+    """A robot at -0.2 m/s between an obstacle coming at -0.35 m/s 0.3 m behind and a
+    slower robot 0.1 m ahead: both rows cannot hold. At equal prices it stands still and
+    lets the obstacle's row slip; with the obstacle priced higher it moves away from the
+    obstacle and takes the slack on the neighbour's row, whose robot can brake too."""
+    inp = ControllerInput(
+        v_i=np.array([-0.2, 0.0]),
+        sensed_rel_pos=np.array([[0.9, 0.0], [-0.3, 0.0]]),
+        sensed_vel=np.array([[-0.35, 0.0], [-0.1, 0.0]]),
+        sensed_radius=np.array([0.5, 0.1]),
+        sensed_a_max=np.array([0.0, 0.1]),
+        sensed_cooperative=np.array([False, True]),
+    )
+    equal = SafeController(
+        dataclasses.replace(PAPER, noncooperative_priority=1.0), compiled, shortcut=False
+    )
+    ctl = SafeController(PAPER, compiled, shortcut=False)  # the default: 10
+    assert PAPER.noncooperative_priority == 10.0
+    at_par, given_way = equal.solve(inp), ctl.solve(inp)
+    assert at_par.safety_slack[0] > 1e-3 and at_par.u[0] > -1e-3
+    assert given_way.safety_slack[0] < 1e-6 < given_way.safety_slack[1]
+    assert given_way.u[0] < at_par.u[0] - 0.01  # away from the obstacle
+    with pytest.raises(ValueError, match="noncooperative_priority"):
+        dataclasses.replace(PAPER, noncooperative_priority=0.5)
+
+
 def test_iteration_budget(compiled: CompiledController) -> None:
     """Guards the conditioning work of docs/controller.md (typical solves take ~10).
 

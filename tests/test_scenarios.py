@@ -268,6 +268,23 @@ def test_a_robot_sensing_more_than_the_cap_stays_collision_free() -> None:
     assert m_wide["min_separation_m"] == pytest.approx(m["min_separation_m"], abs=1e-6)
 
 
+@pytest.mark.parametrize(("robots", "seed", "t_contact"), [(30, 106, 27.2), (60, 106, 25.6)])
+def test_a_crowd_does_not_push_a_robot_into_an_obstacle(
+    robots: int, seed: int, t_contact: float
+) -> None:
+    """The obstacles scenario with more robots: a crowd squeezes a robot against an
+    obstacle, and its rows conflict. When the obstacle's slack cost what a neighbour's
+    did, the robot hit obstacle 0 at t_contact (found by a sweep of seeds and sizes,
+    docs/safety.md "When rows conflict"); priced higher, it gives way to the obstacle
+    and its neighbours, which run the same controller, make room."""
+    base = resolve(with_overrides(load_scenario("obstacles"), robots=robots, seed=seed))
+    cfg = resolve(with_overrides(base, duration=math.ceil(t_contact + AFTER)))
+    m = _run(cfg)
+    assert m["initial_unsafe_pairs"] == 0 and m["sense_range_short_robots"] == 0
+    assert m["collisions"] == 0, m["collision_pairs"]
+    assert m["min_separation_m"] > 0.0
+
+
 def test_the_baselines_count_no_truncation() -> None:
     """Only the safe controller uses sensed objects: the baselines drop nothing."""
     cfg = resolve(with_overrides(config_from_dict(_capped_scenario()), controller="consensus"))
