@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from agents.safety import head_on_safe_distance, in_safety_region, pair_geometry
+from world.sensing import per_robot
 
 __all__ = [
     "KIND_OBSTACLE",
@@ -72,18 +73,6 @@ def unsafe_reach(speed: float, other_speed: float, a_min: float, l_max: float) -
     return reach * (1.0 + 1e-9) + 1e-9
 
 
-def _per_body(name: str, value: ArrayLike, n: int, positive: bool = True) -> FloatArray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
-    low = (arr <= 0.0) if positive else (arr < 0.0)
-    if not np.isfinite(arr).all() or low.any():
-        raise ValueError(f"{name}: must be finite and {'> 0' if positive else '>= 0'}")
-    return arr
-
-
 def _vectors(name: str, value: ArrayLike | None, n: int | None) -> FloatArray:
     arr = np.zeros((0, 2)) if value is None else np.asarray(value, dtype=np.float64)
     if arr.size == 0:
@@ -121,15 +110,18 @@ def unsafe_pairs(
     p = _vectors("pos", pos, None)
     n = p.shape[0]
     v = _vectors("vel", vel, n)
-    s = _per_body("radius", radius, n)
-    a = _per_body("a_max", a_max, n)
+    s = per_robot("radius", radius, n, positive=True)
+    a = per_robot("a_max", a_max, n, positive=True)
     op = _vectors("obstacle_pos", obstacle_pos, None)
     m = op.shape[0]
     ov = _vectors("obstacle_vel", obstacle_vel if m else None, m)
-    orad = _per_body("obstacle_radius", obstacle_radius if m else np.zeros(0), m, positive=False)
+    orad = per_robot("obstacle_radius", obstacle_radius if m else np.zeros(0), m, positive=False)
     speed = _speeds(v)
     # Without v_max: slightly above the actual speeds (|Δṙ| <= ||v_i|| + ||v_j||).
-    vm = speed * (1.0 + 1e-9) + 1e-12 if v_max is None else _per_body("v_max", v_max, n)
+    if v_max is None:
+        vm = speed * (1.0 + 1e-9) + 1e-12
+    else:
+        vm = per_robot("v_max", v_max, n, positive=True)
     out: list[tuple[str, int, int]] = []
     if n == 0:
         return out
@@ -167,21 +159,17 @@ def _worst_partner(
 ) -> FloatArray:
     """Per row i of ``mine`` (K, 3: v_max, radius, a_max), the largest Δr^C (eq. 11)
     against the rows of ``theirs`` (L, 3): v_max_i + v_j, s_i + s_j, and the smaller
-    a_max if the partner ``brakes`` (a robot), a_max_i if not (an obstacle, whose row
-    has a_max 0). ``own[i]``: a column of ``theirs`` to leave out of row i (the robot
-    itself, if no other robot shares its limits), -1 for none. Rows in chunks, so
-    that N distinct robots cost O(N) memory, not O(N²)."""
+    a_max if the partner ``brakes`` (a robot), a_max_i if not (an obstacle: its
+    a_max column is not read). ``own[i]``: a column of ``theirs`` to leave out of row
+    i (the robot itself, if no other robot shares its limits), -1 for none. Rows in
+    chunks, so that N distinct robots cost O(N) memory, not O(N²)."""
     out = np.zeros(mine.shape[0])
     for lo in range(0, mine.shape[0], 256):
         rows = mine[lo : lo + 256]
         v = rows[:, :1] + theirs[:, 0]
         ll = rows[:, 1:2] + theirs[:, 1]
-        a = (
-            np.minimum(rows[:, 2:], theirs[:, 2])
-            if brakes
-            else np.repeat(rows[:, 2:], len(theirs), 1)
-        )
-        need = head_on_safe_distance(v, a, ll).reshape(len(rows), len(theirs))
+        a = np.minimum(rows[:, 2:], theirs[:, 2]) if brakes else rows[:, 2:]
+        need = np.broadcast_to(head_on_safe_distance(v, a, ll), v.shape).copy()
         if own is not None:
             mask = own[lo : lo + 256]
             hit = mask >= 0
@@ -208,9 +196,10 @@ def sensing_needed(
     the world. Robots with the same limits, and obstacles with the same speed and
     radius, are one partner each: a swarm of a few kinds costs a few evaluations.
     """
-    vm = _per_body("v_max", v_max, np.size(v_max))
+    vm = per_robot("v_max", v_max, np.size(v_max), positive=True)
     n = vm.size
-    robots = np.column_stack([vm, _per_body("radius", radius, n), _per_body("a_max", a_max, n)])
+    s = per_robot("radius", radius, n, positive=True)
+    robots = np.column_stack([vm, s, per_robot("a_max", a_max, n, positive=True)])
     kinds, which, count = np.unique(robots, axis=0, return_inverse=True, return_counts=True)
     which = which.reshape(-1)
     # A kind of one robot is not its own partner; a kind of several is.
@@ -218,7 +207,7 @@ def sensing_needed(
     needed = _worst_partner(kinds, kinds, own, brakes=True)[which]
     ov = _vectors("obstacle_vel", obstacle_vel, None)
     if ov.shape[0]:
-        orad = _per_body("obstacle_radius", obstacle_radius, ov.shape[0], positive=False)
+        orad = per_robot("obstacle_radius", obstacle_radius, ov.shape[0], positive=False)
         obstacles = np.unique(np.column_stack([_speeds(ov), orad, np.zeros(len(orad))]), axis=0)
         versus = _worst_partner(kinds, obstacles, None, brakes=False)[which]
         needed = np.maximum(needed, versus)
