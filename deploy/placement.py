@@ -30,14 +30,23 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from deploy.config import ConfigError, SwarmConfig
-from world.initial import describe, pairs_inside, sensing_needed, unsafe_pairs, unsafe_reach
+from world.initial import (
+    describe,
+    listed,
+    pairs_inside,
+    sensing_needed,
+    unsafe_pairs,
+    unsafe_reach,
+)
 from world.physics import clip_norm
 
 __all__ = [
@@ -227,21 +236,23 @@ class _Checker:
         return rows[taken].tolist()
 
 
+def _arrays(items: Sequence[Any], *names: str) -> list[FloatArray]:
+    """Each named field of ``items`` (robot or obstacle specs) as one float array:
+    (K, 2) for ``pos`` and ``vel`` (also when K = 0), (K,) for the others."""
+    out = []
+    for name in names:
+        arr = np.array([getattr(x, name) for x in items], dtype=float)
+        out.append(arr.reshape(-1, 2) if name in ("pos", "vel") else arr)
+    return out
+
+
 def unsafe_starts(cfg: SwarmConfig) -> list[tuple[str, int, int]]:
     """The pairs of ``cfg``'s start (robots must be resolved) outside X^S (world/initial.py)."""
-    robots, obstacles = cfg.robots, cfg.obstacles
-    if not robots:
+    if not cfg.robots:
         return []
-    return unsafe_pairs(
-        np.array([r.pos for r in robots], dtype=float),
-        np.array([r.vel for r in robots], dtype=float),
-        np.array([r.radius for r in robots], dtype=float),
-        np.array([r.a_max for r in robots], dtype=float),
-        np.array([o.pos for o in obstacles], dtype=float).reshape(-1, 2),
-        np.array([o.vel for o in obstacles], dtype=float).reshape(-1, 2),
-        np.array([o.radius for o in obstacles], dtype=float),
-        v_max=np.array([r.v_max for r in robots], dtype=float),
-    )
+    pos, vel, radius, a_max, v_max = _arrays(cfg.robots, "pos", "vel", "radius", "a_max", "v_max")
+    o_pos, o_vel, o_radius = _arrays(cfg.obstacles, "pos", "vel", "radius")
+    return unsafe_pairs(pos, vel, radius, a_max, o_pos, o_vel, o_radius, v_max=v_max)
 
 
 def warn_unsafe_starts(cfg: SwarmConfig) -> list[tuple[str, int, int]]:
@@ -265,19 +276,14 @@ def warn_unsafe_starts(cfg: SwarmConfig) -> list[tuple[str, int, int]]:
 def short_sensing(cfg: SwarmConfig) -> list[tuple[int, float, float]]:
     """(robot id, l^s, the l^s it needs) of every robot of ``cfg`` (resolved) whose
     sensing range is shorter than eq. 11 asks (:func:`world.initial.sensing_needed`)."""
-    robots, obstacles = cfg.robots, cfg.obstacles
-    if not robots:
+    if not cfg.robots:
         return []
     needed = sensing_needed(
-        np.array([r.v_max for r in robots], dtype=float),
-        np.array([r.radius for r in robots], dtype=float),
-        np.array([r.a_max for r in robots], dtype=float),
-        np.array([o.vel for o in obstacles], dtype=float).reshape(-1, 2),
-        np.array([o.radius for o in obstacles], dtype=float),
+        *_arrays(cfg.robots, "v_max", "radius", "a_max"), *_arrays(cfg.obstacles, "vel", "radius")
     )
     return [
         (r.id, r.sense_range, float(need))
-        for r, need in zip(robots, needed.tolist(), strict=True)
+        for r, need in zip(cfg.robots, needed.tolist(), strict=True)
         if r.sense_range < need
     ]
 
@@ -291,15 +297,12 @@ def warn_short_sensing(cfg: SwarmConfig) -> list[tuple[int, float, float]]:
     """
     short = short_sensing(cfg)
     if short:
-        shown = ", ".join(f"{i} ({have:g} < {need:.2f} m)" for i, have, need in short[:10])
-        more = f", … (+{len(short) - 10} more)" if len(short) > 10 else ""
         _LOG.warning(
             "scenario %s: %d robot(s) sense less far than the head-on safe distance of "
             "eq. 11 at their largest relative speed, so a pair outside the safety region "
-            "can go unseen and the paper's guarantee does not hold: %s%s",
+            "can go unseen and the paper's guarantee does not hold: %s",
             cfg.name,
             len(short),
-            shown,
-            more,
+            listed([f"{i} ({have:g} < {need:.2f} m)" for i, have, need in short]),
         )
     return short

@@ -27,6 +27,7 @@ __all__ = [
     "KIND_OBSTACLE",
     "KIND_ROBOT",
     "describe",
+    "listed",
     "pairs_inside",
     "sensing_needed",
     "unsafe_pairs",
@@ -214,8 +215,12 @@ def sensing_needed(
     return np.asarray(needed, dtype=np.float64).reshape(n)
 
 
+def listed(items: list[str], limit: int = 10) -> str:
+    """``a, b, … (+5 more)``: the first ``limit`` items, for a log line."""
+    more = len(items) - limit
+    return ", ".join(items[:limit]) + (f", … (+{more} more)" if more > 0 else "")
+
+
 def describe(pairs: list[tuple[str, int, int]], limit: int = 10) -> str:
     """``robot 3–7, obstacle 2–0, … (+5 more)``: a short list for a log line."""
-    shown = ", ".join(f"{kind} {i}–{j}" for kind, i, j in pairs[:limit])
-    more = len(pairs) - limit
-    return shown + (f", … (+{more} more)" if more > 0 else "")
+    return listed([f"{kind} {i}–{j}" for kind, i, j in pairs], limit)
