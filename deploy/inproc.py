@@ -59,7 +59,7 @@ def _loop(
     """The ticks: every live robot's step on its wire inputs, then the world's advance."""
     while not world.done:
         k, t = world.k, world.t
-        for i in world.take_kills() | world.take_restarts():  # as the agents' runtime does
+        for i, _why in world.take_resets():  # as the agents' runtime does
             agents[i].reset()
         for i, (state, rx) in world.observe().items():
             beacon, cmd = agents[i].step_sim(

@@ -81,9 +81,9 @@ class WorldCore:
         self.channel = Channel(setup.channel, n, np.random.default_rng([setup.seed, 0xC4A7]))
         self.events = setup.events
         self.log = event_log
-        self.restarted: set[int] = set()
-        #: robots killed by an event since the last take_kills(): their agents must fall silent
-        self.killed: set[int] = set()
+        #: robot -> why its agent must forget everything before the next tick ("kill":
+        #: killed by an event, its process runs on and must fall silent; "restart": back)
+        self._resets: dict[int, str] = {}
         # Beacons in flight: one _Flight per transmitting tick (what is left of it).
         self._pending: list[_Flight] = []
         self._beacons: dict[int, Beacon] = {}
@@ -380,7 +380,7 @@ class WorldCore:
     def revive_robot(self, i: int) -> None:
         """Robot i is back (a restart event, or a fresh agent): it starts afresh."""
         self.alive[i] = True
-        self.restarted.add(i)
+        self._resets[i] = "restart"
 
     def _apply_events(self, t_prev: float, t_now: float) -> None:
         for ev in self.events.due(t_prev, t_now):
@@ -391,22 +391,19 @@ class WorldCore:
             self.channel.set_config(ChannelConfig.from_dict(ev.channel))
         elif isinstance(ev, Kill):
             self.fail_robot(ev.robot)
-            self.killed.add(ev.robot)
+            self._resets[ev.robot] = "kill"
         elif isinstance(ev, Restart):
             self.revive_robot(ev.robot)
         if self.log is not None:
             self.log.log(t_now, "event", event=type(ev).__name__, tick=self.k, detail=repr(ev))
 
-    def take_restarts(self) -> set[int]:
-        """Robots restarted since the last call: their agents must start afresh."""
-        out, self.restarted = self.restarted, set()
-        return out
-
-    def take_kills(self) -> set[int]:
-        """Robots killed by an event since the last call. Their agent processes still
-        run: told to forget everything, they wait for odometry, which a dead robot gets
-        no more, instead of commanding from the last one under the wall clock."""
-        out, self.killed = self.killed, set()
+    def take_resets(self) -> list[tuple[int, str]]:
+        """(robot, why) of the agents to reset since the last call, by robot: "restart"
+        (a restart event or a fresh agent: start afresh) or "kill" (killed by an event:
+        the agent process still runs; told to forget everything, it waits for odometry,
+        which a dead robot gets no more, instead of commanding from the last one under
+        the wall clock). A kill and a restart before one tick are one restart."""
+        out, self._resets = sorted(self._resets.items()), {}
         return out
 
     # --- the end ----------------------------------------------------------------------

@@ -368,9 +368,8 @@ class WorldRuntime:
         core = self.core
         # A kill event silences the robot's agent (it forgets and waits for odometry);
         # a restart starts it afresh. Both go before the tick's states.
-        for reason, robots in (("kill", core.take_kills()), ("restart", core.take_restarts())):
-            for i in sorted(robots):
-                tr.publish(keys.ctl(self.run_id, f"restart/{i}"), encode(Shutdown(reason=reason)))
+        for i, reason in core.take_resets():
+            tr.publish(keys.ctl(self.run_id, f"restart/{i}"), encode(Shutdown(reason=reason)))
         observations = core.observe()
         self._owed = {i for i in observations if i in self.agents_alive}
         self._beacon_owed = {}
