@@ -26,6 +26,16 @@ def _cfg():  # type: ignore[no-untyped-def]
     return resolve(config_from_dict(SCENARIO, name="drops"))
 
 
+class _Keys:
+    """A transport that keeps the keys it is asked to publish on."""
+
+    def __init__(self) -> None:
+        self.sent: list[str] = []
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.sent.append(key)
+
+
 def _beacon(i: int, seq: int = 0) -> Beacon:
     return Beacon(
         id=i, seq=seq, t=0.0, pos=(0.0, 0.0), vel=(0.0, 0.0), range=8.0, radius=0.1,
@@ -103,15 +113,8 @@ def test_a_restarted_wall_clock_agent_waits_for_fresh_odometry(tmp_path: Path) -
     from agents.runtime import AgentRunner
     from protocol.messages import BadMessageCounter, Shutdown
 
-    class Wire:
-        def __init__(self) -> None:
-            self.sent: list[str] = []
-
-        def publish(self, key: str, payload: bytes) -> None:
-            self.sent.append(key)
-
     cfg = _cfg()
-    wire = Wire()
+    wire = _Keys()
     runner = AgentRunner(make_agent(cfg, 0), wire, cfg.run_id, "realtime", BadMessageCounter())  # type: ignore[arg-type]
     own = State(id=0, k=0, t=0.0, pos=(0.0, 0.0), vel=(0.0, 0.0))
     runner._on_state(keys.state(cfg.run_id, 0), encode(own))
@@ -221,14 +224,7 @@ def test_a_kill_event_silences_the_robots_agent() -> None:
     assert first.index(control) < first.index(keys.state(cfg.run_id, 0))
     assert keys.state(cfg.run_id, 1) not in first  # a dead robot gets no odometry
 
-    class Agent:
-        def __init__(self) -> None:
-            self.sent: list[str] = []
-
-        def publish(self, key: str, payload: bytes) -> None:
-            self.sent.append(key)
-
-    wire = Agent()
+    wire = _Keys()
     runner = AgentRunner(make_agent(cfg, 1), wire, cfg.run_id, "realtime", BadMessageCounter())  # type: ignore[arg-type]
     runner._on_state(
         keys.state(cfg.run_id, 1), encode(State(id=1, k=1, t=0.1, pos=(1.0, 1.0), vel=(0.0, 0.0)))
