@@ -40,11 +40,15 @@ def write_connect(out_dir: Path, connect: list[str]) -> None:
 
 
 def read_connect(out_dir: Path) -> list[str]:
-    """The endpoints recorded in ``out_dir``/connect.txt; [] when there is none."""
+    """The endpoints recorded in ``out_dir``/connect.txt; [] when there is none.
+    ValueError naming the file when it is there but cannot be read."""
+    path = out_dir / CONNECT_FILE
     try:
-        text = (out_dir / CONNECT_FILE).read_text()
+        text = path.read_text()
     except FileNotFoundError:
         return []
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot be read ({exc})") from exc
     return [line.strip() for line in text.splitlines() if line.strip()]
 
 
@@ -57,7 +61,8 @@ def set_aside(out: Path) -> Path | None:
     first free ``out.N``). A re-run into the same directory would otherwise overwrite
     the earlier run and leave its other files (figures, logs of more agents, keys) mixed
     with the new run's. None when ``out`` holds no run (absent, empty, anything else).
-    ValueError when ``out`` is the working directory or holds it (it cannot move)."""
+    ValueError when ``out`` is the working directory or holds it (it cannot move), or
+    the move fails."""
     if not any((out / name).exists() for name in RUN_MARKERS):
         return None
     if Path.cwd().resolve().is_relative_to(out.resolve()):
@@ -65,7 +70,10 @@ def set_aside(out: Path) -> Path | None:
     n = 1
     while (aside := out.with_name(f"{out.name}.{n}")).exists():
         n += 1
-    out.rename(aside)
+    try:
+        out.rename(aside)
+    except OSError as exc:
+        raise ValueError(f"{out} holds an earlier run, not moved to {aside}: {exc}") from exc
     return aside
 
 

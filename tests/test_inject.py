@@ -641,6 +641,11 @@ def test_the_run_directory_gives_the_endpoints_and_keys(
     args = _cli().parse_args(["inject", "--run-id", "r1", "--run-dir", "nowhere", "kill", "3"])
     assert args.func(args) == 2
     assert "--run-dir: no such directory nowhere" in capsys.readouterr().err
+    (other / "connect.txt").unlink()
+    (other / "connect.txt").mkdir()  # there, but not a file that can be read
+    args = _cli().parse_args(["inject", "--run-id", "r2", "--run-dir", str(other), "kill", "3"])
+    assert args.func(args) == 2
+    assert "connect.txt: cannot be read" in capsys.readouterr().err
 
 
 def test_cmd_inject_needs_the_swarm_key_or_insecure(
