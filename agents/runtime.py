@@ -247,11 +247,15 @@ class AgentRunner:
 
 
 def _fault_tick(robot_id: int) -> int | None:
-    """Fault injection for tests: LMST_SWARM_FAULT=agent:<id>:tick:<k> crashes that agent."""
+    """Fault injection for tests: LMST_SWARM_FAULT=agent:<id>:tick:<k> crashes that
+    agent at tick k; ``agent:<id>:start`` crashes it before it is ready (tick -1)."""
     spec = os.environ.get("LMST_SWARM_FAULT", "")
     parts = spec.split(":")
-    if len(parts) == 4 and parts[0] == "agent" and parts[2] == "tick" and parts[1] == str(robot_id):
-        return int(parts[3])
+    if len(parts) >= 3 and parts[0] == "agent" and parts[1] == str(robot_id):
+        if parts[2] == "start" and len(parts) == 3:
+            return -1
+        if parts[2] == "tick" and len(parts) == 4:
+            return int(parts[3])
     return None
 
 
@@ -272,6 +276,9 @@ async def run_agents(
     on. A vanished world while the link stays up means the world is gone: stop.
     """
     for a in agents:
+        if _fault_tick(a.params.id) == -1:
+            log.error("agent %d: injected fault before start (LMST_SWARM_FAULT)", a.params.id)
+            os._exit(3)
         a.warm_up()
     raw = await Transport.open(connect)
     bad = BadMessageCounter()

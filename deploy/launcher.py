@@ -165,18 +165,41 @@ class _WorldMessages:
             self.done.set_result(d)
 
 
-def _agent_exit_publisher(tr: Any, run_id: str) -> Callable[[AgentExit], None]:
-    from protocol import keys
-    from protocol.messages import encode
-    from protocol.transport import TransportError
+class _ExitPublisher:
+    """Publishes the supervisor's agent exits (``ctl/agent_exit``) to the world, holding
+    them until the world is present: an agent can die before the world has subscribed
+    (for example while it starts), and the world must hear of it to stop waiting for
+    that robot. The world declares its token after its subscriptions, so a held exit
+    published on the token's arrival reaches it."""
 
-    def publish(msg: AgentExit) -> None:
+    def __init__(self, tr: Any, run_id: str) -> None:
+        from protocol import keys
+
+        self._tr = tr
+        self._key = keys.ctl(run_id, "agent_exit")
+        self._held: list[AgentExit] | None = []  # None once the world is here
+        tr.watch_alive(keys.alive(run_id, "world", 0), self._on_world)
+
+    def __call__(self, msg: AgentExit) -> None:
+        if self._held is None:
+            self._publish(msg)
+        else:
+            self._held.append(msg)
+
+    def _on_world(self, _key: str, alive: bool) -> None:
+        if alive and self._held is not None:
+            held, self._held = self._held, None
+            for msg in held:
+                self._publish(msg)
+
+    def _publish(self, msg: AgentExit) -> None:
+        from protocol.messages import encode
+        from protocol.transport import TransportError
+
         try:
-            tr.publish(keys.ctl(run_id, "agent_exit"), encode(msg))
+            self._tr.publish(self._key, encode(msg))
         except TransportError as exc:
             log.warning("agent exit of robot(s) %s not published: %s", msg.ids, exc)
-
-    return publish
 
 
 def _catch_signals(loop: asyncio.AbstractEventLoop) -> asyncio.Future[int]:
@@ -313,7 +336,7 @@ def _supervisor(
         cfg.faults,
         starter,
         out_dir / "logs",
-        publish_exit=_agent_exit_publisher(tr, cfg.run_id),
+        publish_exit=_ExitPublisher(tr, cfg.run_id),
         complete=(out_dir / "metrics.json").exists,
     )
     world.on_shutdown = sup.shutdown_seen

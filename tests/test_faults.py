@@ -232,6 +232,42 @@ def test_killed_agent_under_fail_fails_the_run(tmp_path: Path) -> None:
     assert processes_mentioning("swarm agent faults-sim-fail") == []
 
 
+@pytest.mark.parametrize("policy", ["continue", "restart"])
+def test_an_agent_that_dies_before_the_start_does_not_hold_the_run(
+    tmp_path: Path, policy: str
+) -> None:
+    """An agent process that dies before it is ready (LMST_SWARM_FAULT=agent:3:start):
+    its robot fails at tick 0 and the run starts without it (``continue``), or with its
+    fresh agent (``restart``) — instead of waiting out the ready timeout."""
+    run = Run(
+        [
+            *("--scenario", str(scenario(tmp_path, 5.0))),
+            *("--run-id", f"faults-early-{policy}", "--on-agent-failure", policy),
+        ],
+        tmp_path / "run",
+        env={"LMST_SWARM_FAULT": "agent:3:start"},
+    )
+    code, stdout, stderr = run.finish(timeout=90.0)
+    assert code == 0, stderr[-3000:]
+    m = run.metrics
+    assert m["complete"] is True and m["degraded"] is True
+    assert "DEGRADED" in stdout
+    (failure,) = m["agent_failures"]
+    assert failure["robot"] == 3 and failure["tick"] == 0, failure
+    assert "before the run started" in failure["reason"] and failure["status"] == 3
+    traj = run.trajectory()
+    others = traj["alive"][:, [0, 1, 2, 4, 5]]
+    assert others.all()
+    if policy == "continue":
+        assert m["agent_restarts"] == 0
+        assert not traj["alive"][:, 3].any()
+        np.testing.assert_array_equal(traj["u"][:, 3], 0.0)
+    else:  # the fresh agent was there from the first tick
+        assert m["agent_restarts"] == 1
+        assert traj["alive"][:, 3].all()
+        assert np.abs(traj["u"][:, 3]).max() > 0.0
+
+
 # --- the router goes away and comes back ------------------------------------------------
 
 

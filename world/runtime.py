@@ -108,6 +108,7 @@ class WorldRuntime:
         self._tick_payloads: list[tuple[str, bytes]] = []  # this tick's, for a re-send
         self._missed: dict[int, int] = {}  # consecutive missed deadlines per robot
         self._failed: set[int] = set()  # robots whose agent failed (not scenario kills)
+        self._gone_before_start: set[int] = set()  # failed before the start, no restart
         self._confirming: dict[int, asyncio.TimerHandle] = {}
         self._back_by: float | None = None  # realtime: agents must be back by then
         self._fatal: RunAborted | None = None
@@ -194,11 +195,10 @@ class WorldRuntime:
         pending = self._confirming.pop(rid, None)
         if pending is not None:
             pending.cancel()
-        if not self._started:
-            if self.agents_alive >= set(range(self.core.setup.n)):
-                self._all_alive.set()
-        elif rid in self._failed:
+        if rid in self._failed:
             self._revive(rid)
+        if not self._started:
+            self._check_ready()
         if self._back_by is not None and not self._away():
             self._back_by = None  # everyone is back after the outage
         self._link_changed.set()  # an outage's recovery waits for agents coming back
@@ -245,6 +245,15 @@ class WorldRuntime:
             if self._started and not self._over and core.alive[rid] and rid not in self._failed:
                 failure = self._agent_failed(rid, f"agent process {exit_reason(msg.status)}")
                 failure.status = msg.status
+            elif not self._started and rid not in self._failed:
+                # Died before the run started: failed at tick 0. The start waits for a
+                # fresh agent if one is coming (revived on arrival), else not for it.
+                reason = f"agent process {exit_reason(msg.status)} before the run started"
+                failure = self._agent_failed(rid, reason)
+                failure.status = msg.status
+                if not msg.restarting:
+                    self._gone_before_start.add(rid)
+                    self._check_ready()
             else:
                 self.faults.agent_exited(rid, msg.status)
 
@@ -308,6 +317,11 @@ class WorldRuntime:
         if self._reported >= self.agents_alive:
             self._reports_in.set()
 
+    def _check_ready(self) -> None:
+        """Before the start: every robot's agent is present, or failed for good."""
+        if self.agents_alive | self._gone_before_start >= set(range(self.core.setup.n)):
+            self._all_alive.set()
+
     def _check_answered(self) -> None:
         if not self._owed and not self._beacon_owed:
             self._answered.set()
@@ -335,6 +349,7 @@ class WorldRuntime:
     def _revive(self, rid: int) -> None:
         core = self.core
         self._failed.discard(rid)
+        self._gone_before_start.discard(rid)
         core.revive_robot(rid)
         self.faults.agent_restarted(rid)
         log.info("robot %d: a fresh agent took over at tick %d", rid, core.k)
@@ -487,12 +502,18 @@ class WorldRuntime:
         try:
             await asyncio.wait_for(self._all_alive.wait(), ready_timeout)
         except TimeoutError:
-            missing = sorted(set(range(self.core.setup.n)) - self.agents_alive)
+            gone = self.agents_alive | self._gone_before_start
+            missing = sorted(set(range(self.core.setup.n)) - gone)
             raise TimeoutError(
                 f"{len(missing)} agent(s) not ready after {ready_timeout:.0f} s: {missing[:10]}"
             ) from None
+        self._raise_if_fatal()  # --on-agent-failure fail: an agent died before the start
         self._started = True
-        log.info("all %d agents ready; starting (%s clock)", self.core.setup.n, self.clock)
+        n, failed = self.core.setup.n, len(self._gone_before_start)
+        if failed:
+            log.warning("%d agents ready, %d failed before the start; starting", n - failed, failed)
+        else:
+            log.info("all %d agents ready; starting (%s clock)", n, self.clock)
 
     async def _collect_reports(self, timeout: float) -> None:
         """After the shutdown: every present agent's report, or what came in ``timeout``."""
