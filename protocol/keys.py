@@ -12,6 +12,7 @@ from collections.abc import Iterable
 from typing import Final
 
 __all__ = [
+    "MAX_ROBOTS",
     "PREFIX",
     "ROLES",
     "alive",
@@ -36,6 +37,9 @@ __all__ = [
 PREFIX: Final = "swarm"
 ROLES: Final = frozenset({"world", "agent", "launcher"})
 PER_ROBOT_KINDS: Final = frozenset({"tx", "rx", "state", "cmd"})
+#: the most robots a swarm has (deploy/config.py checks world.robots against it): robot
+#: ids are 0..MAX_ROBOTS-1, which bounds what :func:`parse_ids` builds
+MAX_ROBOTS: Final = 5000
 
 _RUN_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -145,11 +149,12 @@ def compact_ids(ids: Iterable[int]) -> str:
 
 def parse_ids(text: str) -> list[int]:
     """Robot ids from "0-9", "1,3,5-7" (ranges inclusive), the inverse of
-    :func:`compact_ids`; ValueError for anything malformed, a backwards range or a
-    repeated id."""
+    :func:`compact_ids`; ValueError for anything malformed, a backwards range, a
+    repeated id or an id no swarm has (>= :data:`MAX_ROBOTS`), before the list is built."""
     if not isinstance(text, str) or not text.strip():
         raise ValueError(f"expected robot ids like 0-9 or 1,3,5-7, got {text!r}")
     out: list[int] = []
+    seen: set[int] = set()
     for part in text.split(","):
         lo, sep, hi = part.strip().partition("-")
         if not lo.isdigit() or (sep and not hi.isdigit()):
@@ -159,9 +164,16 @@ def parse_ids(text: str) -> list[int]:
         a, b = int(lo), int(hi) if sep else int(lo)
         if b < a:
             raise ValueError(f"empty range {part!r} in {text!r}: it runs backwards")
-        out.extend(range(a, b + 1))
-    if len(set(out)) != len(out):
-        raise ValueError(f"robot ids repeat in {text!r}")
+        if b >= MAX_ROBOTS:
+            raise ValueError(
+                f"robot id {b} in {text!r}: a swarm has at most {MAX_ROBOTS} robots "
+                f"(ids 0-{MAX_ROBOTS - 1})"
+            )
+        ids = range(a, b + 1)
+        if not seen.isdisjoint(ids):
+            raise ValueError(f"robot ids repeat in {text!r}")
+        seen.update(ids)
+        out.extend(ids)
     return out
 
 
