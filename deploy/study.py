@@ -321,6 +321,7 @@ def run_study(args: argparse.Namespace) -> int:
     try:
         spec = spec_from_args(args, out)
         plan = plan_study(spec)
+        _study_dir(out)
         with study_exec.study_lock(out):
             study_exec.clean_partials(out)
             (out / STUDY_FILE).write_text(spec_to_toml(spec))
@@ -362,6 +363,18 @@ def run_study(args: argparse.Namespace) -> int:
         )
         return 1
     return 0
+
+
+def _study_dir(out: Path) -> None:
+    """Make the study directory ``out``; a StudyError if it cannot be one."""
+    from deploy.sweep import StudyError
+
+    if out.exists() and not out.is_dir():
+        raise StudyError(f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StudyError(f"--out {out}: cannot make it ({exc.strerror or exc})") from None
 
 
 def plan_sizes(plan: Plan) -> dict[str, int]:

@@ -369,7 +369,7 @@ def run_dask(
         ) from exc
     try:
         client = Client(scheduler, timeout="30s")
-    except OSError as exc:
+    except (OSError, ValueError) as exc:  # ValueError: not an address ("missing port")
         raise StudyError(f"--scheduler {scheduler}: cannot connect ({exc})") from exc
     token = uuid.uuid4().hex[:8]
     futures: dict[Any, Case] = {}

@@ -375,10 +375,13 @@ class StudySpec:
                 f"metrics: {unknown[0]!r} is not a study column; choose from "
                 f"{', '.join(STUDY_COLUMNS)}"
             )
+        for key, values in self.sweep.items():
+            _distinct(f"sweep {key}", values)
         seeds = self.seeds
         if isinstance(seeds, list):
             if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
                 raise StudyError(f"seeds: expected a count or a list of integers, got {seeds!r}")
+            _distinct("seeds", seeds)
         elif seeds is not None and (isinstance(seeds, bool) or not isinstance(seeds, int)):
             raise StudyError(f"seeds: expected a count or a list of integers, got {seeds!r}")
         elif seeds is not None and seeds < 1:
@@ -387,6 +390,17 @@ class StudySpec:
     @property
     def plot_metrics(self) -> tuple[str, ...]:
         return self.metrics or STUDY_PLOTS
+
+
+def _distinct(where: str, values: Sequence[Any]) -> None:
+    """A StudyError naming the first value given twice in ``values`` (``1`` and ``1.0``
+    alike): a repeated value would be one run counted as several cases."""
+    seen: set[str] = set()
+    for value in values:
+        text = json.dumps(_canonical(value), sort_keys=True)
+        if text in seen:
+            raise StudyError(f"{where}: {value_text(value)} is given twice (each value is a case)")
+        seen.add(text)
 
 
 _FILE_KEYS = {
@@ -450,6 +464,12 @@ def load_study_file(path: Path | str) -> StudySpec:
             f"study file {p}: unknown key(s) {unknown}; known: "
             f"{sorted(_FILE_KEYS | set(_FILE_SHORTCUTS))}"
         )
+    for table in ("set", "sweep"):
+        if not isinstance(doc.get(table, {}), dict):
+            raise StudyError(
+                f"study file {p}: {table}: expected a table ([{table}] with key = value"
+                f"{'s' if table == 'sweep' else ''} lines), got {doc[table]!r}"
+            )
     fixed = _flatten(doc.get("set", {}), "set", lists=False)
     for name in _FILE_SHORTCUTS:
         if name in doc:
@@ -551,8 +571,10 @@ def case_config(
     try:
         cfg = with_overrides(config_from_dict(doc, name=name), **over, run_id=run_id)
         return resolve(cfg)
-    except (TypeError, ValueError) as exc:  # ConfigError is a ValueError
-        raise StudyError(str(exc)) from exc
+    except (TypeError, ValueError, ArithmeticError) as exc:  # ConfigError is a ValueError
+        # ArithmeticError: a value the config takes but cannot place robots with
+        # (world.v_init = [1, inf] overflows the sampler)
+        raise StudyError(str(exc) or type(exc).__name__) from exc
 
 
 def _canonical(obj: Any) -> Any:

@@ -146,11 +146,12 @@ def test_dotted_keys_go_into_the_document_and_shortcuts_act_as_flags() -> None:
     assert case_config(doc, name, {"world.robots": 12}).world.area == (20.0, 20.0)
     # --loss picks the model's parameters; channel.* keys are written as they are.
     lossy, lossy_name = scenario_document("lossy")
-    cfg = case_config(lossy, lossy_name, {"channel.p_gb": 0.2, "world.robots": 6})
+    # (lossy's own 30 robots: its partition names robots up to 29)
+    cfg = case_config(lossy, lossy_name, {"channel.p_gb": 0.2})
     assert cfg.channel["p_gb"] == 0.2 and cfg.channel["loss"] == "gilbert_elliott"
     assert case_config(doc, name, {"loss": 0.2}).channel == {"loss": "bernoulli", "p": 0.2}
     assert lossy["channel"]["p_gb"] == 0.05  # the document itself is not changed
-    assert len(cfg.robots) == 6  # resolved: the robots are placed
+    assert len(cfg.robots) == 30  # resolved: the robots are placed
 
 
 def test_an_invalid_case_names_the_key_and_the_case() -> None:
@@ -198,9 +199,9 @@ def test_the_digest_is_the_resolved_config_without_its_run_id() -> None:
     b = case_config(doc, name, {"world.beacon_period": 1.0}, run_id="b")
     c = case_config(doc, name, {"world.beacon_period": 1, "seed": 1})
     assert config_digest(a) == config_digest(b) != config_digest(c)
-    # Cases that are the same run share it.
-    plan = plan_study(StudySpec(scenario="crossing", sweep={"world.beacon_period": [1, 1.0]}))
-    assert len(plan.cases) == 2 and len(plan.runs) == 1
+    # A value given twice (1 and 1.0 alike) would be one run counted as two cases.
+    with pytest.raises(StudyError, match=r"sweep world.beacon_period: 1.0 is given twice"):
+        StudySpec(scenario="crossing", sweep={"world.beacon_period": [1, 1.0]})
 
 
 # --------------------------------------------------------------------------- the study file
