@@ -24,6 +24,12 @@ if TYPE_CHECKING:
     from deploy.children import Zygote
     from deploy.config import SwarmConfig
 
+
+class UsageError(Exception):
+    """A user error on the command line (a flag, a file it names, a value): main prints
+    ``swarm <cmd>: <message>`` on one line and returns 2. A run that fails is 1."""
+
+
 # deploy.config (numpy, the agent code) and asyncio are imported where they are
 # needed: `swarm run` starts its zygote before paying for them (see main). The
 # CLI only parses: a role runs from its spec (deploy.roles), a run from its config
@@ -171,8 +177,53 @@ def _key_path(args: argparse.Namespace) -> str:
     if args.insecure:
         return ""
     if not args.swarm_key:
-        raise SystemExit("--swarm-key FILE is required (`swarm keygen FILE`), or --insecure")
+        raise UsageError("--swarm-key FILE is required (`swarm keygen FILE`), or --insecure")
     return str(args.swarm_key)
+
+
+def _checked_role(spec: RoleSpec) -> RoleSpec:
+    """``spec`` once its key, credentials and CA files are known to be usable (a
+    UsageError naming the file, not a traceback in the role)."""
+    from protocol.access import AccessError, ClientAccess
+    from protocol.auth import AuthError
+
+    try:
+        roles.check_files(spec)
+        ClientAccess.from_files(spec.credentials_path, spec.tls_ca)
+    except (AuthError, AccessError, ValueError) as exc:
+        raise UsageError(str(exc)) from None
+    return spec
+
+
+def _swarm_key_file(path: str) -> None:
+    """A usable swarm key in ``path`` (`swarm run --swarm-key`), else a UsageError."""
+    from protocol.auth import AuthError, read_swarm_key
+
+    try:
+        read_swarm_key(Path(path))
+    except AuthError as exc:
+        raise UsageError(f"--swarm-key: {exc}") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"--swarm-key: {path} is not a swarm key (not text)") from None
+
+
+def _timeout(value: float, flag: str) -> float:
+    if not value > 0:  # NaN too
+        raise UsageError(f"{flag}: must be a number of seconds > 0, got {value}")
+    return value
+
+
+def _writable_dir(path: Path, flag: str) -> Path:
+    """``path`` as a directory that exists (made if need be), else a UsageError."""
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag} {path}: exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot make it ({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {path}: not writable")
+    return path
 
 
 def _packing(text: str) -> int | str:
@@ -184,40 +235,81 @@ def _packing(text: str) -> int | str:
         raise argparse.ArgumentTypeError(f"expected an integer K or 'auto', got {text!r}") from None
 
 
+#: the scenario flags' destinations, each a keyword of deploy.config.with_overrides
+_OVERRIDES = (
+    "robots",
+    "area",
+    "seed",
+    "duration",
+    "beacon_period",
+    "control_period",
+    "comm_range",
+    "sense_range",
+    "loss",
+    "loss_model",
+    "delay",
+    "jitter",
+    "controller",
+    "lmst_variant",
+    "clock",
+    "backend",
+    "agents_per_process",
+    "run_id",
+    "deadline_s",
+    "on_agent_failure",
+    "max_restarts",
+)
+
+
+def _flag(dest: str) -> str:
+    return "--deadline" if dest == "deadline_s" else "--" + dest.replace("_", "-")
+
+
+def read_config_file(path: str) -> SwarmConfig:
+    """The resolved config.json of a run (``--config``); a UsageError naming the file
+    if it cannot be read or is not one."""
+    from deploy.config import ConfigError, config_from_json
+
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise UsageError(f"--config {path}: cannot read it ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"--config {path}: not a config.json (not UTF-8 text)") from None
+    try:
+        return config_from_json(text)
+    except (ConfigError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        # ValueError: JSON that does not parse; KeyError, TypeError, AttributeError: a
+        # document of the wrong shape (until config_from_json says so as ConfigError)
+        what = f"no {exc}" if isinstance(exc, KeyError) else str(exc)
+        raise UsageError(f"--config {path}: not a resolved config.json of a run ({what})") from None
+
+
 def config_from_args(args: argparse.Namespace) -> SwarmConfig:
     """The resolved config of these arguments (the one place that builds it)."""
-    from deploy.config import config_from_json, load_scenario, resolve, with_overrides
+    from deploy.config import load_scenario, resolve, with_overrides
 
     if getattr(args, "config", None):
-        cfg = config_from_json(Path(args.config).read_text())
+        cfg = read_config_file(args.config)
+        # A flag that would change the config is refused, not silently dropped; one that
+        # repeats what the config says (`--backend`, as study cases give it) is fine.
+        given = [
+            _flag(dest)
+            for dest in ("scenario", *_OVERRIDES)
+            if getattr(args, dest, None) is not None
+            and not (dest in ("backend", "clock") and getattr(args, dest) == getattr(cfg, dest))
+        ]
+        if given:
+            raise UsageError(
+                f"--config takes the run's whole config: not with {', '.join(given)} "
+                "(edit the config, or give --scenario and the flags instead)"
+            )
         return cfg
     cfg = load_scenario(args.scenario)
     run_id = args.run_id or f"{cfg.name}-{datetime.now(UTC):%Y%m%d-%H%M%S}-{os.getpid()}"
-    cfg = with_overrides(
-        cfg,
-        robots=args.robots,
-        area=args.area,
-        seed=args.seed,
-        duration=args.duration,
-        beacon_period=args.beacon_period,
-        control_period=args.control_period,
-        comm_range=args.comm_range,
-        sense_range=args.sense_range,
-        loss=args.loss,
-        loss_model=args.loss_model,
-        delay=args.delay,
-        jitter=args.jitter,
-        controller=args.controller,
-        lmst_variant=args.lmst_variant,
-        clock=args.clock,
-        backend=args.backend,
-        agents_per_process=args.agents_per_process,
-        run_id=run_id.replace(".", "_")[:64],
-        deadline_s=args.deadline_s,
-        on_agent_failure=args.on_agent_failure,
-        max_restarts=args.max_restarts,
-    )
-    return resolve(cfg)
+    overrides = {dest: getattr(args, dest) for dest in _OVERRIDES}
+    overrides["run_id"] = run_id.replace(".", "_")[:64]
+    return resolve(with_overrides(cfg, **overrides))
 
 
 def _setup_logging(verbose: bool, role: str, quiet: bool = False) -> None:
@@ -228,72 +320,88 @@ def _setup_logging(verbose: bool, role: str, quiet: bool = False) -> None:
 # --- roles ---------------------------------------------------------------------------
 def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
     """`swarm run`; ``zygote``: one started already (main starts it first thing)."""
-    from deploy.config import ConfigError
     from deploy.rundir import run_swarm, set_aside
 
-    try:
-        cfg = config_from_args(args)
-    except ConfigError as exc:
-        print(f"swarm run: invalid configuration: {exc}", file=sys.stderr)
-        return 2
+    cfg = config_from_args(args)  # a ConfigError is main's to report
     roles.set_title(f"swarm run {cfg.run_id}")
     out = Path(args.out) if args.out else Path("runs") / cfg.run_id
-    connect = args.connect.split(",") if args.connect else None
+    connect = _endpoints(args.connect) if args.connect else None
     if args.secure and connect:
-        print(
-            "swarm run: --secure is for the embedded router; with --connect, start "
-            "`swarm router --auth --acl` and the roles with --credentials (docs/deploy.md)",
-            file=sys.stderr,
+        raise UsageError(
+            "--secure is for the embedded router; with --connect, start "
+            "`swarm router --auth --acl` and the roles with --credentials (docs/deploy.md)"
         )
-        return 2
     if args.live and cfg.backend == "inproc":
-        print(
-            "swarm run: --live is served by the world process: not with --backend inproc",
-            file=sys.stderr,
+        raise UsageError("--live is served by the world process: not with --backend inproc")
+    if cfg.backend == "inproc" and cfg.clock != "sim":
+        raise UsageError(
+            f"--clock {cfg.clock}: the in-process backend runs the sim clock only "
+            "(--backend zenoh for the wall clock)"
         )
-        return 2
+    if args.swarm_key and not args.insecure:
+        _swarm_key_file(args.swarm_key)
+    _tls_ca(args.tls_ca)
     if _live_port_taken(args.live, "run"):
         return 2
     try:
         aside = set_aside(out)
     except ValueError as exc:
-        print(f"swarm run: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     if aside is not None:
         print(f"swarm run: {out} held an earlier run: moved it to {aside}", file=sys.stderr)
+    _writable_dir(out, "--out")
     from deploy.ui import RunProgress
+    from protocol.transport import TransportError
 
     # A rich bar on a terminal, `progress: 30% (tick …)` lines elsewhere (deploy/ui.py).
-    with RunProgress(not args.quiet, duration_s=cfg.world.duration) as progress:
-        return run_swarm(
-            cfg,
-            out,
-            connect=connect,
-            figures=not args.no_figures,
-            quiet=args.quiet,
-            progress=progress,
-            zygote=zygote,
-            swarm_key=Path(args.swarm_key) if args.swarm_key else None,
-            insecure=args.insecure,
-            secure=args.secure,
-            tls_ca=args.tls_ca or "",
-            live_port=args.live,
-        )
+    try:
+        with RunProgress(not args.quiet, duration_s=cfg.world.duration) as progress:
+            return run_swarm(
+                cfg,
+                out,
+                connect=connect,
+                figures=not args.no_figures,
+                quiet=args.quiet,
+                progress=progress,
+                zygote=zygote,
+                swarm_key=Path(args.swarm_key) if args.swarm_key else None,
+                insecure=args.insecure,
+                secure=args.secure,
+                tls_ca=args.tls_ca or "",
+                live_port=args.live,
+            )
+    except TransportError as exc:  # the run could not start: no router to join (status 1)
+        print(f"swarm run: {exc}", file=sys.stderr)
+        return 1
+
+
+def _tls_ca(path: str | None) -> None:
+    """A --tls-ca that names a file, else a UsageError."""
+    from protocol.access import AccessError, TlsFiles
+
+    if path:
+        try:
+            TlsFiles(ca=path)
+        except AccessError as exc:
+            raise UsageError(f"--tls-ca: {exc}") from None
 
 
 def cmd_world(args: argparse.Namespace) -> int:
     """`swarm world`: this process is the world of a run (deploy.roles)."""
     cfg = config_from_args(args)
-    if _live_port_taken(args.live, "world"):
-        return 2
+    connect = _endpoints(args.connect)
+    ready_timeout = _timeout(args.ready_timeout, "--ready-timeout")
     out = Path(args.out) if args.out else Path("runs") / cfg.run_id
     recorded = out / "config.json"  # the run directory records the world's config
+    config_path = args.config or str(recorded)
+    spec = RoleSpec.world(cfg.run_id, config_path, connect, str(out), ready_timeout)
+    spec = replace(spec, key_path=_key_path(args), live_port=args.live, **_access_fields(args))
+    _checked_role(spec)
+    if _live_port_taken(args.live, "world"):
+        return 2
+    _writable_dir(out, "--out")
     if not args.config or not recorded.exists():
         _write_config(cfg, recorded)
-    config_path = args.config or str(recorded)
-    connect = _endpoints(args.connect)
-    spec = RoleSpec.world(cfg.run_id, config_path, connect, str(out), args.ready_timeout)
-    spec = replace(spec, key_path=_key_path(args), live_port=args.live, **_access_fields(args))
     return roles.run_role(spec)
 
 
@@ -307,15 +415,18 @@ def cmd_agent(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     ids = _parse_ids(args.ids, len(cfg.robots))
     connect = _endpoints(args.connect)
+    world_timeout = _timeout(args.world_timeout, "--world-timeout")
     key_path = _key_path(args)
     access = _access_fields(args)
     if args.config:
-        spec = RoleSpec.agents(cfg.run_id, args.config, connect, ids, args.world_timeout)
-        return roles.run_role(replace(spec, key_path=key_path, **access))
+        spec = RoleSpec.agents(cfg.run_id, args.config, connect, ids, world_timeout)
+        return roles.run_role(_checked_role(replace(spec, key_path=key_path, **access)))
     with tempfile.TemporaryDirectory(prefix="swarm-agent-") as tmp:
-        config_path = _write_config(cfg, Path(tmp) / "config.json")
-        spec = RoleSpec.agents(cfg.run_id, config_path, connect, ids, args.world_timeout)
-        return roles.run_role(replace(spec, key_path=key_path, **access))
+        config_path = str(Path(tmp) / "config.json")
+        spec = RoleSpec.agents(cfg.run_id, config_path, connect, ids, world_timeout)
+        spec = _checked_role(replace(spec, key_path=key_path, **access))
+        _write_config(cfg, Path(config_path))
+        return roles.run_role(spec)
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
@@ -323,22 +434,35 @@ def cmd_keygen(args: argparse.Namespace) -> int:
     from protocol.auth import AuthError, Keyring, new_swarm_key, read_swarm_key, write_key_file
 
     out = Path(args.file)
+    if out.exists() and not out.is_file():  # a directory, a device, a FIFO: never written
+        raise UsageError(
+            f"{out} exists and is not a regular file (not overwritten, even with --force)"
+        )
     if out.exists() and not args.force:
-        print(f"swarm keygen: {out} exists (--force to overwrite)", file=sys.stderr)
-        return 2
+        raise UsageError(f"{out} exists (--force to overwrite)")
+    if args.ids and args.source is None:
+        raise UsageError("--ids needs --from SWARM_KEY (robot keys are derived from the swarm key)")
+    if args.source is not None and not args.ids:
+        raise UsageError("--from needs --ids (the robots of the agent host)")
     try:
         if args.source is None:
-            write_key_file(out, new_swarm_key().hex() + "\n")
-            print(f"swarm key written to {out} (mode 0600); give it to the world and launcher")
-            return 0
-        if not args.ids:
-            raise SystemExit("--from needs --ids (the robots of the agent host)")
-        ring = Keyring.for_robots("-", read_swarm_key(Path(args.source)), roles.parse_ids(args.ids))
-        write_key_file(out, ring.robot_key_file_text())
+            text = new_swarm_key().hex() + "\n"
+        else:
+            ids = roles.parse_ids(args.ids)
+            text = Keyring.for_robots(
+                "-", read_swarm_key(Path(args.source)), ids
+            ).robot_key_file_text()
+        write_key_file(out, text)
+    except UnicodeDecodeError:
+        raise UsageError(f"--from {args.source}: not a swarm key (not text)") from None
     except (AuthError, ValueError) as exc:
-        print(f"swarm keygen: {exc}", file=sys.stderr)
-        return 2
-    print(f"keys of robots {args.ids} written to {out} (mode 0600); give it to that agent host")
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"{out}: cannot write it ({exc.strerror or exc})") from None
+    if args.source is None:
+        print(f"swarm key written to {out} (mode 0600); give it to the world and launcher")
+    else:
+        print(f"keys of robots {args.ids} written to {out} (mode 0600); give it to that agent host")
     return 0
 
 
@@ -366,22 +490,41 @@ def cmd_users(args: argparse.Namespace) -> int:
 
     out = Path(args.dir)
     try:
-        names = [WORLD, OPERATOR, *(agent_user(roles.parse_ids(ids)) for ids in args.agents)]
+        groups = [roles.parse_ids(ids) for ids in args.agents]
+    except ValueError as exc:
+        raise UsageError(f"--agents: {exc}") from None
+    _disjoint(args.agents, groups)
+    try:
+        names = [WORLD, OPERATOR, *(agent_user(ids) for ids in groups)]
         names += [f"router-{name}" for name in args.routers]
         names += [LAUNCHER] if args.launcher else []
         if (out / "users").exists() and not args.force:
             raise AccessError(f"{out / 'users'} exists (--force to overwrite)")
         creds = [Credentials.generate(name) for name in names]
+        _writable_dir(out, "DIR")
         users = write_users_file(out / "users", creds)
         for c in creds:
             write_credentials(out / f"{c.user}.cred", c)
     except (AccessError, ValueError) as exc:
-        print(f"swarm users: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"{out}: cannot write it ({exc.strerror or exc})") from None
     print(f"users file {users} (mode 0600): give it to the router (--auth); to each process")
     for c in creds:
         print(f"  {c.user}: {out / (c.user + '.cred')}")
     return 0
+
+
+def _disjoint(texts: list[str], groups: list[list[int]]) -> None:
+    """Each robot in one agent process only (`swarm users --agents`), else a UsageError."""
+    for j, later in enumerate(groups):
+        for i in range(j):
+            both = set(groups[i]) & set(later)
+            if both:
+                raise UsageError(
+                    f"--agents {texts[i]} and --agents {texts[j]}: robots "
+                    f"{roles.compact_ids(both)} in both (each robot is in one agent process)"
+                )
 
 
 def _router_access(args: argparse.Namespace) -> Any:
@@ -407,7 +550,7 @@ def _parse_listen(listen: str) -> tuple[str, str, int]:
     proto, _, hostport = listen.partition("/")
     host, _, port = hostport.rpartition(":")
     if proto not in ("tcp", "tls") or not host or not port.isdigit():
-        raise SystemExit(f"--listen {listen!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
+        raise UsageError(f"--listen {listen!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
     return proto, host, int(port)
 
 
@@ -457,9 +600,17 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def _endpoints(connect: str | None) -> list[str]:
-    if not connect:
-        raise SystemExit("--connect ENDPOINT is required (e.g. tcp/127.0.0.1:7447)")
-    return connect.split(",")
+    """The endpoints of ``--connect EP[,EP...]``, checked; a UsageError if malformed."""
+    from protocol.transport import client_config
+
+    endpoints = [ep.strip() for ep in (connect or "").split(",") if ep.strip()]
+    if not endpoints:
+        raise UsageError("--connect ENDPOINT is required (e.g. tcp/127.0.0.1:7447)")
+    try:
+        client_config(endpoints)  # the format check every session makes
+    except ValueError as exc:
+        raise UsageError(f"--connect {connect}: {exc}") from None
+    return endpoints
 
 
 def _parse_ids(spec: str | None, n: int) -> list[int]:
@@ -468,10 +619,10 @@ def _parse_ids(spec: str | None, n: int) -> list[int]:
     try:
         out = roles.parse_ids(spec)
     except ValueError as exc:
-        raise SystemExit(f"--ids: {exc}") from None
+        raise UsageError(f"--ids: {exc}") from None
     bad = [i for i in out if not 0 <= i < n]
     if bad:
-        raise SystemExit(f"--ids: no such robot(s) {bad} (the swarm has {n})")
+        raise UsageError(f"--ids: no such robot(s) {roles.compact_ids(bad)} (the swarm has {n})")
     return out
 
 
@@ -653,6 +804,9 @@ def _main(argv: list[str], zygote: Zygote | None) -> int:
         return int(args.func(args))
     except ConfigError as exc:
         print(f"swarm {args.command}: invalid configuration: {exc}", file=sys.stderr)
+        return 2
+    except UsageError as exc:
+        print(f"swarm {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(

@@ -372,6 +372,12 @@ def cmd_inject(args: argparse.Namespace) -> int:
         connect = [ep.strip() for ep in args.connect.split(",") if ep.strip()]
         if not connect:
             raise ValueError("--connect: needs at least one endpoint, e.g. tcp/127.0.0.1:7447")
+        from protocol.transport import client_config
+
+        try:
+            client_config(connect)  # the endpoints' format, checked before any session
+        except ValueError as exc:
+            raise ValueError(f"--connect {args.connect}: {exc}") from None
         document = event_document(args)
         Inject(request="check", event=document)  # plain data the wire can carry
         keyring = None
@@ -381,15 +387,20 @@ def cmd_inject(args: argparse.Namespace) -> int:
                     "--swarm-key FILE is required (or --insecure): no swarm.key in the run "
                     "directory (--run-dir)"
                 )
-            keyring = Keyring(args.run_id, read_swarm_key(Path(args.swarm_key)))
-    except ValueError as exc:
+            try:
+                keyring = Keyring(args.run_id, read_swarm_key(Path(args.swarm_key)))
+            except UnicodeDecodeError:
+                raise ValueError(f"swarm key {args.swarm_key}: not a key (not text)") from None
+        from protocol.access import ClientAccess
+
+        access = ClientAccess.from_files(args.credentials or "", args.tls_ca or "")
+    except ValueError as exc:  # AccessError and AuthError too
         print(f"swarm inject: {exc}", file=sys.stderr)
         return 2
-    from protocol.access import ClientAccess
     from protocol.transport import client_access
 
     try:
-        with client_access(ClientAccess.from_files(args.credentials or "", args.tls_ca or "")):
+        with client_access(access):
             ack = inject(args.run_id, document, connect, args.timeout, keyring)
     except (InjectError, ValueError) as exc:
         print(f"swarm inject: {exc}", file=sys.stderr)

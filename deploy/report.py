@@ -305,8 +305,12 @@ def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """Rebuild RUN_DIR's outputs; 0, or 1 if the recording is unreadable."""
+    """Rebuild RUN_DIR's outputs; 0, 1 if the recording is unreadable, 2 if RUN_DIR is
+    not a directory (a user error)."""
     run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        print(f"swarm report: {run_dir}: no such run directory", file=sys.stderr)
+        return 2
     try:
         metrics = rebuild(run_dir, figures=not args.no_figures)
     except (ValueError, OSError) as exc:

@@ -255,6 +255,19 @@ def run_role(spec: RoleSpec) -> int:
         return _run_agents(spec, cfg)
 
 
+def check_files(spec: RoleSpec) -> None:
+    """Read ``spec``'s key file as :func:`run_role` will: a ValueError (AuthError)
+    naming the file if it is missing, not a key, or lacks this role's keys. `swarm
+    world` and `swarm agent` call it before anything starts."""
+    from protocol.auth import AuthError
+
+    if spec.key_path:
+        try:
+            _keyring(spec)
+        except UnicodeDecodeError:
+            raise AuthError(f"key file {spec.key_path}: not a key file (not text)") from None
+
+
 def _keyring(spec: RoleSpec) -> Keyring | None:
     """This process's keys (None: unauthenticated). An agent process keeps only its own
     robots' keys, even when it was handed the swarm key (multi-host)."""

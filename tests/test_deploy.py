@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from deploy import roles
-from deploy.cli import _parse_ids
+from deploy.cli import UsageError, _parse_ids
 from deploy.config import (
     ConfigError,
     config_from_dict,
@@ -189,9 +189,9 @@ def test_id_ranges() -> None:
 def test_cli_ids_default_to_all_and_are_bounded() -> None:
     assert _parse_ids(None, 4) == [0, 1, 2, 3]
     assert _parse_ids("1-2", 4) == [1, 2]
-    with pytest.raises(SystemExit, match="no such robot"):
+    with pytest.raises(UsageError, match="no such robot"):
         _parse_ids("2-5", 4)
-    with pytest.raises(SystemExit, match="--ids"):
+    with pytest.raises(UsageError, match="--ids"):
         _parse_ids("x", 4)
 
 
@@ -276,7 +276,7 @@ def test_an_earlier_run_is_moved_aside_not_overwritten(
 ) -> None:  # type: ignore[no-untyped-def]
     """`swarm run --run-id X` twice: the first run is kept whole in runs/X.1 (its files
     not overwritten, none of the second's mixed in); the newest is always runs/X."""
-    from deploy.cli import build_parser, cmd_run
+    from deploy.cli import build_parser, cmd_run, main
     from deploy.rundir import set_aside
 
     monkeypatch.chdir(tmp_path)
@@ -302,5 +302,5 @@ def test_an_earlier_run_is_moved_aside_not_overwritten(
     monkeypatch.chdir(tmp_path / "runs/again")
     with pytest.raises(ValueError, match="working directory"):
         set_aside(Path("."))
-    assert cmd_run(build_parser().parse_args([*argv[:-2], "--out", "."])) == 2
-    assert "give --out" in capsys.readouterr().err
+    assert main([*argv[:-2], "--out", "."]) == 2  # user errors are main's to report
+    assert "swarm run: . holds an earlier run" in capsys.readouterr().err

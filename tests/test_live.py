@@ -313,9 +313,10 @@ def test_live_flags_and_specs(tmp_path: Path) -> None:
 
 
 def test_live_needs_the_world_process(capsys: pytest.CaptureFixture) -> None:
-    args = build_parser().parse_args(["run", "--backend", "inproc", "--live", "--robots", "3"])
-    assert cmd_run(args) == 2
-    assert "--live" in capsys.readouterr().err
+    from deploy.cli import main  # user errors are main's to report
+
+    assert main(["run", "--backend", "inproc", "--live", "--robots", "3"]) == 2
+    assert "swarm run: --live" in capsys.readouterr().err
 
 
 def test_a_taken_port_is_a_clear_error(tmp_path: Path) -> None:

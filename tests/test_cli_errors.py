@@ -1,0 +1,316 @@
+"""User errors on the `swarm` command line: one line `swarm <cmd>: ...` on stderr and
+exit status 2, never a traceback (a run that cannot start is status 1). Every command
+is called in-process through deploy.cli.main and fails before any process starts."""
+
+from __future__ import annotations
+
+import os
+import stat
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy.cli import build_parser, config_from_args, main
+from protocol.keys import MAX_ROBOTS, parse_ids
+
+CONNECT = "tcp/127.0.0.1:7447"
+SMALL = ["--robots", "3", "--duration", "1"]
+RUN = ["run", "--backend", "inproc", "--no-figures", "--quiet", *SMALL]
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # default run directories land here, if any
+
+
+def _fails(argv: list[str], capsys: pytest.CaptureFixture[str], code: int = 2) -> str:
+    """Run ``swarm argv``: it must return ``code`` with one `swarm <cmd>:` line on stderr."""
+    try:
+        got = main(argv)
+    except SystemExit as exc:  # argparse's own usage errors (status 2)
+        got = exc.code
+    err = capsys.readouterr().err
+    assert got == code, err
+    assert "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith(f"swarm {argv[0]}"), err
+    return err
+
+
+def _key(tmp_path: Path) -> Path:
+    assert main(["keygen", str(tmp_path / "swarm.key")]) == 0
+    return tmp_path / "swarm.key"
+
+
+# --- 1: --config ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "content",
+    [None, "dir", '{"world": ', b"\x80\x81\xff\x00", "{}", "[]", '{"world": 5}', "null"],
+)
+def test_a_bad_config_file_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: str | bytes | None
+) -> None:
+    path = tmp_path / "config.json"
+    if content == "dir":
+        path.mkdir()
+    elif isinstance(content, bytes):
+        path.write_bytes(content)
+    elif content is not None:
+        path.write_text(content)
+    err = _fails(["run", "--backend", "inproc", "--config", str(path)], capsys)
+    assert f"--config {path}" in err
+
+
+def _config_file(tmp_path: Path) -> Path:
+    cfg = config_from_args(build_parser().parse_args(RUN))
+    path = tmp_path / "config.json"
+    path.write_text(cfg.to_json())
+    return path
+
+
+def test_flags_that_change_the_config_are_refused_with_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _config_file(tmp_path)
+    argv = ["run", "--backend", "inproc", "--config", str(path), "--duration", "5"]
+    err = _fails([*argv, "--robots", "4", "--scenario", "paper"], capsys)
+    assert "--duration" in err and "--robots" in err and "--scenario" in err
+    # the study's case command repeats the config's backend: that changes nothing
+    cfg = config_from_args(build_parser().parse_args(argv[:5]))
+    assert cfg.world.duration == 1.0 and len(cfg.robots) == 3
+
+
+# --- 2: id ranges are bounded -----------------------------------------------------------
+
+
+def test_parse_ids_bounds_a_range_before_building_it() -> None:
+    assert parse_ids(f"0-{MAX_ROBOTS - 1}") == list(range(MAX_ROBOTS))
+    t0 = time.perf_counter()
+    for bad in ("0-99999999999", str(MAX_ROBOTS), "3,99999999999999999999"):
+        with pytest.raises(ValueError, match=str(MAX_ROBOTS)):
+            parse_ids(bad)
+    with pytest.raises(ValueError, match="repeat"):
+        parse_ids(",".join([f"0-{MAX_ROBOTS - 1}"] * 2000))
+    assert time.perf_counter() - t0 < 2.0
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["inject", "--run-id", "x", "--insecure", "blackout", "--ids", "0-99999999999"],
+        ["inject", "--run-id", "x", "--insecure", "partition", "--groups", "0-4/5-99999999999"],
+        ["users", "d", "--agents", "0-99999999999"],
+        ["agent", "--connect", CONNECT, "--insecure", *SMALL, "--ids", "0-99999999999"],
+    ],
+)
+def test_huge_id_ranges_are_clear_errors(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert str(MAX_ROBOTS) in _fails(argv, capsys)
+
+
+def test_keygen_huge_id_range(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    key = _key(tmp_path)
+    capsys.readouterr()
+    err = _fails(["keygen", "k", "--from", str(key), "--ids", "0-99999999999"], capsys)
+    assert str(MAX_ROBOTS) in err and not Path("k").exists()
+
+
+# --- 3: run, world, agent environment ---------------------------------------------------
+
+
+def _bad_files(tmp_path: Path) -> dict[str, Path]:
+    (tmp_path / "text").write_text("not a key\n")
+    (tmp_path / "binary").write_bytes(b"\x80\xff\x00\x81" * 8)
+    (tmp_path / "adir").mkdir()
+    return {
+        "missing": tmp_path / "missing",
+        "text": tmp_path / "text",
+        "binary": tmp_path / "binary",
+        "dir": tmp_path / "adir",
+    }
+
+
+@pytest.mark.parametrize("which", ["missing", "text", "binary", "dir"])
+def test_run_world_agent_refuse_a_bad_swarm_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], which: str
+) -> None:
+    key = str(_bad_files(tmp_path)[which])
+    for argv in (
+        [*RUN, "--swarm-key", key],
+        ["world", "--connect", CONNECT, *SMALL, "--swarm-key", key],
+        ["agent", "--connect", CONNECT, *SMALL, "--swarm-key", key],
+    ):
+        assert key in _fails(argv, capsys)
+    assert not Path("runs").exists()  # nothing written
+
+
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (["--connect", "garbage"], "garbage"),
+        (["--tls-ca", "/nonexistent"], "/nonexistent"),
+        (["--clock", "realtime"], "sim clock only"),
+        (["--out", "afile"], "afile"),
+        (["--out", "afile/sub"], "afile/sub"),
+        (["--out", "/proc/swarm-no-such/run"], "/proc/swarm-no-such/run"),
+    ],
+)
+def test_run_refuses_a_bad_environment(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], words: str
+) -> None:
+    (tmp_path / "afile").write_text("x")
+    assert words in _fails([*RUN, *extra], capsys)
+    assert (tmp_path / "afile").read_text() == "x"
+
+
+def test_an_unreachable_router_is_a_run_that_cannot_start(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Status 1 (the command line is fine, the run could not start), one line naming
+    the endpoint (the zenoh client gives up after its 5 s connect timeout)."""
+    argv = ["run", "--connect", "tcp/127.0.0.1:1", "--controller", "consensus", "--insecure"]
+    err = _fails([*argv, "--no-figures", "--quiet", *SMALL, "--out", "r"], capsys, code=1)
+    assert "tcp/127.0.0.1:1" in err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["world", "--insecure", "--connect", CONNECT, "--ready-timeout", "-5"], "--ready-timeout"),
+        (
+            ["world", "--insecure", "--connect", CONNECT, "--ready-timeout", "nan"],
+            "--ready-timeout",
+        ),
+        (["agent", "--insecure", "--connect", CONNECT, "--world-timeout", "0"], "--world-timeout"),
+        (["world", "--insecure", "--connect", "garbage"], "garbage"),
+        (["agent", "--insecure", "--connect", "udp/"], "udp/"),
+        (["world", "--insecure", "--connect", CONNECT, "--tls-ca", "/nonexistent"], "/nonexist"),
+        (["agent", "--insecure", "--connect", CONNECT, "--credentials", "/nonexistent"], "/non"),
+        (["world", "--insecure", "--connect", CONNECT, "--out", "afile"], "afile"),
+    ],
+)
+def test_world_and_agent_refuse_bad_arguments(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], words: str
+) -> None:
+    (tmp_path / "afile").write_text("x")
+    assert words in _fails([*argv, *SMALL], capsys)
+    assert not Path("runs").exists()
+
+
+# --- 4: keygen and users targets --------------------------------------------------------
+
+
+def test_keygen_refuses_what_is_not_a_regular_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo, 0o644)
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)  # the old code's write never blocks
+    try:
+        for target in (fifo, tmp_path):
+            assert "not a regular file" in _fails(["keygen", str(target), "--force"], capsys)
+        assert os.read(reader, 100) == b""  # nothing was written into it
+    finally:
+        os.close(reader)
+    assert stat.S_IMODE(fifo.stat().st_mode) == 0o644  # nor chmod-ed
+
+
+@pytest.mark.parametrize("target", ["afile/k.key", "/proc/swarm-no-such/k.key"])
+def test_keygen_and_users_to_an_unwritable_place(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], target: str
+) -> None:
+    (tmp_path / "afile").write_text("x")
+    assert target in _fails(["keygen", target], capsys)
+    users_dir = str(Path(target).parent)
+    assert users_dir in _fails(["users", users_dir, "--agents", "0-3"], capsys)
+
+
+def test_keygen_ids_need_from_and_from_needs_ids(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    key = _key(tmp_path)
+    capsys.readouterr()
+    assert "--ids" in _fails(["keygen", "robots.key", "--ids", "0-3"], capsys)
+    assert "--ids" in _fails(["keygen", "robots.key", "--from", str(key)], capsys)
+    assert not Path("robots.key").exists()
+
+
+def test_users_refuses_overlapping_agents(capsys: pytest.CaptureFixture[str]) -> None:
+    err = _fails(["users", "d", "--agents", "0-3", "--agents", "2-5"], capsys)
+    assert "0-3" in err and "2-5" in err and "2-3" in err
+    assert not Path("d").exists()
+
+
+# --- 5: user errors are status 2 with the prefix ---------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["world", "--connect", CONNECT, *SMALL], "--swarm-key"),
+        (["agent", "--connect", CONNECT, *SMALL], "--swarm-key"),
+        (["agent", "--connect", CONNECT, "--insecure", *SMALL, "--ids", "5-1"], "--ids"),
+        (["agent", "--connect", CONNECT, "--insecure", *SMALL, "--ids", "2-4"], "no such robot"),
+        (["router", "--listen", "garbage"], "--listen"),
+        (["router", "--listen", "udp/127.0.0.1:7447"], "--listen"),
+        (["report", "/nonexistent-run"], "/nonexistent-run"),
+        (["inject", "--run-id", "x", "--insecure", "--connect", "garbage", "kill", "1"], "garbage"),
+        (
+            ["inject", "--run-id", "x", "--insecure", "--credentials", "/nonexist", "kill", "1"],
+            "/n",
+        ),
+        (["inject", "--run-id", "x", "--insecure", "--tls-ca", "/nonexist", "kill", "1"], "/non"),
+    ],
+)
+def test_user_errors_are_status_2_with_the_prefix(
+    capsys: pytest.CaptureFixture[str], argv: list[str], words: str
+) -> None:
+    assert words in _fails(argv, capsys)
+
+
+# --- 6: studies -------------------------------------------------------------------------
+
+STUDY = ["study", "--backend", "inproc", "--quiet", *SMALL, "--out", "st"]
+
+
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (["--sweep", "seed=1,1"], "seed"),
+        (["--sweep", "controller=safe,safe"], "controller"),
+        (["--sweep", "world.beacon_period=1,1.0"], "world.beacon_period"),
+        (["--seeds", "2,2"], "seeds"),
+        (["--executor", "dask", "--scheduler", "garbage"], "garbage"),
+        (["--sweep", "world.v_init=[1,inf]"], "world.v_init"),
+    ],
+)
+def test_study_refuses_bad_sweeps(
+    capsys: pytest.CaptureFixture[str], extra: list[str], words: str
+) -> None:
+    assert words in _fails([*STUDY, *extra], capsys)
+    assert not Path("st/cases").exists()
+
+
+def test_repeated_values_name_the_key_and_value(capsys: pytest.CaptureFixture[str]) -> None:
+    err = _fails([*STUDY, "--sweep", "controller=safe,consensus,safe"], capsys)
+    assert "controller" in err and "safe" in err and "consensus" not in err
+
+
+@pytest.mark.parametrize(
+    "text", ["set = 5\n", "sweep = [1, 2]\n", "[sweep]\nseed = [3, 3]\n", "sweep = 'x'\n"]
+)
+def test_study_file_of_the_wrong_shape(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str
+) -> None:
+    (tmp_path / "s.toml").write_text(text)
+    assert "s.toml" in _fails(["study", "--file", "s.toml", "--out", "st"], capsys)
+
+
+def test_study_out_that_is_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "afile").write_text("x")
+    for out in ("afile", "afile/sub"):
+        assert out in _fails([*STUDY[:-1], out], capsys)
+    assert (tmp_path / "afile").read_text() == "x"
