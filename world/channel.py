@@ -21,6 +21,7 @@ if TYPE_CHECKING:  # the caller builds the tree; importing scipy here cost the l
     from scipy.spatial import cKDTree
 
 __all__ = [
+    "MAX_DELAY_S",
     "MAX_LINK_COUNTER_ROBOTS",
     "Bernoulli",
     "Channel",
@@ -36,6 +37,11 @@ __all__ = [
 #: Per-link N×N int64 counters are kept up to this many robots (3 × 8 × N² bytes: 96 MB at
 #: N = 2000); above it only per-sender and total counters are kept.
 MAX_LINK_COUNTER_ROBOTS = 2000
+
+#: The largest delay_s and jitter_s (s): a beacon an hour late is no beacon at all for a
+#: controller running at ΔT_c ~ 0.1 s, and the bound keeps the delivery tick (delay / ΔT_c)
+#: far inside int64 (a delay of 1e300 s overflowed it, and the beacon came the next tick).
+MAX_DELAY_S = 3600.0
 
 #: Partition filter: (sender id, candidate receiver ids (K,)) -> (K,) bool mask of open links.
 LinkFilter = Callable[[int, NDArray[np.intp]], NDArray[np.bool_]]
@@ -182,6 +188,11 @@ class DelayModel:
             value = _real(label, getattr(self, field))
             if value < 0.0:
                 raise ValueError(f"{label}: must be >= 0, got {value}")
+            if value > MAX_DELAY_S:
+                raise ValueError(
+                    f"{label}: must be <= {MAX_DELAY_S:g} s (MAX_DELAY_S, docs/parameters.md "
+                    f'"Input bounds"), got {value:g}'
+                )
             object.__setattr__(self, field, value)
 
 
