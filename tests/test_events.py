@@ -176,7 +176,7 @@ def test_kill_restart_sequence_is_checked() -> None:
         parse_events(
             [{"type": "kill", "t": 1.0, "robot": 0}, {"type": "kill", "t": 2.0, "robot": 0}]
         )
-    with pytest.raises(ValueError, match="n_robots"):
+    with pytest.raises(ValueError, match="names robot 7, but the run has 5 robots"):
         parse_events([{"type": "kill", "t": 1.0, "robot": 7}], n_robots=5)
     # Never restarted: dead until the end.
     assert parse_events([{"type": "kill", "t": 1.0, "robot": 0}]).killed(1e9) == {0}

@@ -233,7 +233,7 @@ def event_from_dict(d: Mapping[str, Any]) -> Event:
     if not isinstance(d, Mapping):
         raise ValueError(f"expected a table, got {type(d).__name__}")
     kind = d.get("type")
-    if kind not in _EVENT_TYPES:
+    if not isinstance(kind, str) or kind not in _EVENT_TYPES:
         raise ValueError(f"type: unknown event type {kind!r}; known: {sorted(_EVENT_TYPES)}")
     cls = _EVENT_TYPES[kind]
     known = {f.name for f in fields(cls)}
@@ -428,16 +428,28 @@ def _robots_of(event: Event) -> tuple[int, ...]:
 
 
 def parse_events(tables: Sequence[Mapping[str, Any]], n_robots: int | None = None) -> EventSchedule:
-    """EventSchedule from a list of event tables; ValueError says "events[i] (type): field: ..."."""
+    """EventSchedule from a list of event tables; ValueError says "events[i] (type): field: ...".
+
+    With `n_robots`, every robot id an event names (kill, restart, a blackout's robots, a
+    partition's groups) must be below it: "events[2] (partition): names robot 100, but
+    the run has 4 robots (0-3)".
+    """
     if isinstance(tables, Mapping | str | bytes):
         raise ValueError("events: expected a list of tables")
     events: list[Event] = []
     for i, table in enumerate(tables):
         kind = table.get("type", "?") if isinstance(table, Mapping) else "?"
         try:
-            events.append(event_from_dict(table))
+            event = event_from_dict(table)
         except ValueError as exc:
             raise ValueError(f"events[{i}] ({kind}): {exc}") from exc
+        beyond = [r for r in _robots_of(event) if n_robots is not None and r >= n_robots]
+        if beyond and n_robots is not None:
+            raise ValueError(
+                f"events[{i}] ({kind}): names robot {beyond[0]}, but the run has "
+                f"{n_robots} robots (0-{n_robots - 1})"
+            )
+        events.append(event)
     try:
         return EventSchedule(events, n_robots=n_robots)
     except ValueError as exc:
