@@ -10,14 +10,16 @@ frame.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import re
 import tomllib
-from dataclasses import asdict, dataclass, field, fields, replace
+from collections.abc import Mapping
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -28,10 +30,56 @@ CLOCKS = ("sim", "realtime")
 FAILURE_POLICIES = ("continue", "restart", "fail")
 BACKENDS = ("zenoh", "inproc")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+#: what a scenario name keeps (the CLI maps "." to "_" when it builds the run id)
+_NAME_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
+#: the longest scenario name: the default run id "<name>-<date>-<time>-<pid>" fits in 64
+NAME_MAX = 40
+
+_LOG = logging.getLogger(__name__)
 
 
 class ConfigError(ValueError):
     """A scenario or command-line value is invalid; the message names the field."""
+
+
+class Bound(NamedTuple):
+    """An input bound, inclusive: [lo, hi] in `unit` (docs/parameters.md "Input bounds")."""
+
+    lo: float
+    hi: float
+    unit: str
+
+
+# Input bounds (docs/parameters.md "Input bounds"): far beyond any swarm the paper, the
+# scenarios or the benchmarks run, and tight enough that the run's arithmetic (squared
+# distances in net_change, the cKDTree, eq. 11's v²/a, tick indices) stays finite.
+#: a positive length: area sides, l^R, l^s, radii (m)
+LENGTH = Bound(1e-6, 1e6, "m")
+#: a coordinate: robot and obstacle positions (m, navigation frame)
+COORD = Bound(-1e6, 1e6, "m")
+#: a gap that may be 0: min_spacing (m)
+SPACING = Bound(0.0, 1e6, "m")
+#: a speed limit v_max (m/s)
+SPEED = Bound(1e-6, 1e3, "m/s")
+#: a velocity component: robot and obstacle velocities, v_init (m/s)
+VELOCITY = Bound(-1e3, 1e3, "m/s")
+#: an acceleration limit a_max (m/s²)
+ACCEL = Bound(1e-6, 1e3, "m/s²")
+#: a duration or period of simulated time (s)
+TIME = Bound(1e-6, 1e9, "s")
+#: the most control ticks a run may have (duration / ΔT_c)
+MAX_TICKS = 10_000_000
+#: the most robots × ticks: the recorder keeps ~60 bytes per robot per tick (6 GB here)
+MAX_ROBOT_TICKS = 100_000_000
+
+#: a robot's limits: WorldConfig's defaults, a [[robots]] table's overrides, RobotSpec
+_ROBOT_LIMITS = {
+    "radius": LENGTH,
+    "v_max": SPEED,
+    "a_max": ACCEL,
+    "comm_range": LENGTH,
+    "sense_range": LENGTH,
+}
 
 
 def _check(cond: bool, name: str, msg: str) -> None:
@@ -39,22 +87,94 @@ def _check(cond: bool, name: str, msg: str) -> None:
         raise ConfigError(f"{name}: {msg}")
 
 
-def _finite(name: str, x: float, *, positive: bool = False, nonneg: bool = False) -> float:
+def _finite(
+    name: str,
+    x: float,
+    *,
+    positive: bool = False,
+    nonneg: bool = False,
+    bound: Bound | None = None,
+) -> float:
+    """``x`` as a float; ConfigError naming ``name`` unless it is a finite number (not a
+    bool), > 0 / >= 0 if asked, and inside ``bound``."""
     if isinstance(x, bool) or not isinstance(x, int | float):
-        raise ConfigError(f"{name}: expected a number, got {type(x).__name__}")
+        raise ConfigError(f"{name}: expected a number, got {_kind(x)} {x!r}")
     x = float(x)
     _check(math.isfinite(x), name, f"must be finite, got {x}")
     if positive:
         _check(x > 0, name, f"must be > 0, got {x}")
     if nonneg:
         _check(x >= 0, name, f"must be >= 0, got {x}")
+    if bound is not None:
+        _check(
+            bound.lo <= x <= bound.hi,
+            name,
+            f"must be in [{bound.lo:g}, {bound.hi:g}] {bound.unit} "
+            f"(input bounds, docs/parameters.md), got {x:g}",
+        )
     return x
 
 
-def _vec2(name: str, v: Any) -> tuple[float, float]:
+def _integer(name: str, x: Any, lo: int, hi: int) -> int:
+    _check(
+        isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi,
+        name,
+        f"must be an integer in [{lo}, {hi}], got {x!r}",
+    )
+    return int(x)
+
+
+def _vec2(
+    name: str, v: Any, bound: Bound | None = None, what: str = "[x, y]"
+) -> tuple[float, float]:
     if not isinstance(v, list | tuple) or len(v) != 2:
-        raise ConfigError(f"{name}: expected [x, y], got {v!r}")
-    return (_finite(f"{name}[0]", v[0]), _finite(f"{name}[1]", v[1]))
+        raise ConfigError(f"{name}: expected {what}, got {v!r}")
+    return (_finite(f"{name}[0]", v[0], bound=bound), _finite(f"{name}[1]", v[1], bound=bound))
+
+
+def _kind(value: Any) -> str:
+    """The TOML/JSON kind of ``value``, for a message: "a table", "an array", ..."""
+    if isinstance(value, Mapping):
+        return "a table"
+    if isinstance(value, list | tuple):
+        return "an array"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int):
+        return "an integer"
+    if isinstance(value, float):
+        return "a float"
+    return f"a {type(value).__name__}"
+
+
+def _table(doc: Mapping[str, Any], key: str, label: str | None = None) -> dict[str, Any]:
+    """``doc[key]`` (a table; none: empty); ConfigError "[key]: expected a table"."""
+    value = doc.get(key, {})
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{label or f'[{key}]'}: expected a table, got {_kind(value)}")
+    return dict(value)
+
+
+def _tables(doc: Mapping[str, Any], key: str) -> list[dict[str, Any]]:
+    """``doc[key]`` (an array of tables; none: empty); ConfigError "[[key]]: expected ..."."""
+    value = doc.get(key, [])
+    if not isinstance(value, list | tuple) or not all(isinstance(t, Mapping) for t in value):
+        shape = _kind(value)
+        if isinstance(value, list | tuple):
+            shape += " of " + ", ".join(sorted({_kind(t) for t in value}))
+        raise ConfigError(
+            f"[[{key}]]: expected an array of tables (one [[{key}]] section each), got {shape}"
+        )
+    return [dict(t) for t in value]
+
+
+def scenario_name(name: str) -> str:
+    """``name`` made fit for the default run id "<name>-<date>-<time>-<pid>": every
+    character outside [A-Za-z0-9_.-] becomes "-", at most NAME_MAX characters
+    ("my scenario!" -> "my-scenario-")."""
+    return _NAME_UNSAFE.sub("-", name)[:NAME_MAX] or "scenario"
 
 
 @dataclass(frozen=True)
@@ -99,18 +219,24 @@ class WorldConfig:
             "world.seed",
             f"must be an integer >= 0, got {self.seed!r}",
         )
-        for name in ("duration", "beacon_period", "control_period", "comm_range"):
-            _finite(f"world.{name}", getattr(self, name), positive=True)
-        for name in ("sense_range", "radius", "v_max", "a_max"):
-            _finite(f"world.{name}", getattr(self, name), positive=True)
-        _finite("world.min_spacing", self.min_spacing, nonneg=True)
+        for name in ("duration", "beacon_period", "control_period"):
+            _finite(f"world.{name}", getattr(self, name), positive=True, bound=TIME)
+        for name, bound in _ROBOT_LIMITS.items():
+            _finite(f"world.{name}", getattr(self, name), positive=True, bound=bound)
+        _finite("world.min_spacing", self.min_spacing, nonneg=True, bound=SPACING)
         _check(
             isinstance(self.area, tuple) and len(self.area) == 2,
             "world.area",
             f"expected [W, H] in m, got {self.area!r}",
         )
         for k, side in enumerate(self.area):
-            _finite(f"world.area[{k}]", side, positive=True)
+            _finite(f"world.area[{k}]", side, positive=True, bound=LENGTH)
+        _check(
+            isinstance(self.v_init, tuple),
+            "world.v_init",
+            f"expected [lo, hi] in m/s, got {self.v_init!r}",
+        )
+        _vec2("world.v_init", self.v_init, VELOCITY, what="[lo, hi] in m/s")
         _check(self.v_init[0] <= self.v_init[1], "world.v_init", "expected [lo, hi] with lo <= hi")
         _check(
             self.beacon_period >= self.control_period,
@@ -127,6 +253,20 @@ class WorldConfig:
             self.duration >= self.control_period,
             "world.duration",
             "must be at least one control period",
+        )
+        ticks = self.duration / self.control_period
+        _check(
+            ticks <= MAX_TICKS,
+            "world.duration",
+            f"{self.duration:g} s at ΔT_c = {self.control_period:g} s is {ticks:.3g} ticks; "
+            f'at most {MAX_TICKS:.0e} (MAX_TICKS, docs/parameters.md "Input bounds")',
+        )
+        _check(
+            self.robots * ticks <= MAX_ROBOT_TICKS,
+            "world.duration",
+            f"{self.robots} robots x ticks {ticks:.3g} = {self.robots * ticks:.3g} robot-ticks; "
+            f"at most {MAX_ROBOT_TICKS:.0e} (MAX_ROBOT_TICKS: the recorder keeps every "
+            f'robot\'s state every tick, docs/parameters.md "Input bounds")',
         )
 
     @property
@@ -160,8 +300,9 @@ class AgentConfig:
             f"must be one of {LMST_VARIANTS}, got {self.lmst_variant!r}",
         )
         _finite("agent.ttl_periods", self.ttl_periods, positive=True)
-        _check(1 <= self.l_max <= 32, "agent.l_max", f"must be in [1, 32], got {self.l_max}")
-        _check(1 <= self.s_max <= 64, "agent.s_max", f"must be in [1, 64], got {self.s_max}")
+        # Slot counts of the convex program: its parameter shapes (agents/controller.py).
+        _integer("agent.l_max", self.l_max, 1, 32)
+        _integer("agent.s_max", self.s_max, 1, 64)
 
 
 @dataclass(frozen=True)
@@ -217,9 +358,15 @@ class RobotSpec:
 
     def __post_init__(self) -> None:
         name = f"robots[{self.id}]"
-        _check(self.id >= 0, f"{name}.id", "must be >= 0")
-        for f in ("radius", "v_max", "a_max", "comm_range", "sense_range"):
-            _finite(f"{name}.{f}", getattr(self, f), positive=True)
+        _check(
+            isinstance(self.id, int) and not isinstance(self.id, bool) and self.id >= 0,
+            f"{name}.id",
+            "must be an integer >= 0",
+        )
+        _vec2(f"{name}.pos", self.pos, COORD)
+        _vec2(f"{name}.vel", self.vel, VELOCITY)
+        for f, bound in _ROBOT_LIMITS.items():
+            _finite(f"{name}.{f}", getattr(self, f), positive=True, bound=bound)
         speed = math.hypot(*self.vel)
         _check(
             speed <= self.v_max * (1 + 1e-12),
@@ -238,7 +385,10 @@ class ObstacleSpec:
     radius: float
 
     def __post_init__(self) -> None:
-        _finite(f"obstacles[{self.id}].radius", self.radius, positive=True)
+        name = f"obstacles[{self.id}]"
+        _vec2(f"{name}.pos", self.pos, COORD)
+        _vec2(f"{name}.vel", self.vel, VELOCITY)
+        _finite(f"{name}.radius", self.radius, positive=True, bound=LENGTH)
 
 
 @dataclass(frozen=True)
@@ -260,7 +410,12 @@ class SwarmConfig:
     name: str = "paper"
 
     def __post_init__(self) -> None:
-        _check(bool(_RUN_ID.match(self.run_id)), "run_id", "must match [A-Za-z0-9_-]{1,64}")
+        _check(
+            isinstance(self.run_id, str) and bool(_RUN_ID.match(self.run_id)),
+            "run_id",
+            "must match [A-Za-z0-9_-]{1,64}",
+        )
+        _check(isinstance(self.name, str), "name", f"expected a string, got {self.name!r}")
         _check(self.clock in CLOCKS, "clock", f"must be one of {CLOCKS}, got {self.clock!r}")
         _check(
             self.backend in BACKENDS, "backend", f"must be one of {BACKENDS}, got {self.backend!r}"
@@ -292,60 +447,88 @@ class SwarmConfig:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
 
-def _build(cls: type, table: dict[str, Any], section: str) -> Any:
+def _build(cls: type, table: Mapping[str, Any], label: str) -> Any:
+    """``cls(**table)``, arrays as tuples; ConfigError "<label>: unknown/missing key(s)"."""
     known = {f.name for f in fields(cls)}
     unknown = set(table) - known
     if unknown:
-        raise ConfigError(f"[{section}]: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
-    kw: dict[str, Any] = {}
-    for k, v in table.items():
-        kw[k] = tuple(v) if isinstance(v, list) else v
+        raise ConfigError(f"{label}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    required = {
+        f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING
+    }
+    missing = required - set(table)
+    if missing:
+        raise ConfigError(f"{label}: missing key(s) {sorted(missing)}")
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
     try:
         return cls(**kw)
     except TypeError as exc:
-        raise ConfigError(f"[{section}]: {exc}") from exc
+        raise ConfigError(f"{label}: {exc}") from exc
 
 
 def _robot_from_table(i: int, t: dict[str, Any], world: WorldConfig) -> RobotSpec:
-    known = {"pos", "vel", "radius", "v_max", "a_max", "comm_range", "sense_range", "id"}
+    name = f"[[robots]][{i}]"
+    known = {"pos", "vel", *_ROBOT_LIMITS, "id"}
     unknown = set(t) - known
     if unknown:
-        raise ConfigError(f"[[robots]][{i}]: unknown key(s) {sorted(unknown)}")
+        raise ConfigError(f"{name}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
     if "id" in t and t["id"] != i:
-        raise ConfigError(f"[[robots]][{i}].id: robots must be listed in id order 0..N-1")
+        raise ConfigError(f"{name}.id: robots must be listed in id order 0..N-1")
     if "pos" not in t:
-        raise ConfigError(f"[[robots]][{i}].pos: required")
+        raise ConfigError(f"{name}.pos: required")
+    limits = {
+        f: _finite(f"{name}.{f}", t.get(f, getattr(world, f)), positive=True, bound=bound)
+        for f, bound in _ROBOT_LIMITS.items()
+    }
     return RobotSpec(
         id=i,
-        pos=_vec2(f"[[robots]][{i}].pos", t["pos"]),
-        vel=_vec2(f"[[robots]][{i}].vel", t.get("vel", [0.0, 0.0])),
-        radius=float(t.get("radius", world.radius)),
-        v_max=float(t.get("v_max", world.v_max)),
-        a_max=float(t.get("a_max", world.a_max)),
-        comm_range=float(t.get("comm_range", world.comm_range)),
-        sense_range=float(t.get("sense_range", world.sense_range)),
+        pos=_vec2(f"{name}.pos", t["pos"], COORD),
+        vel=_vec2(f"{name}.vel", t.get("vel", [0.0, 0.0]), VELOCITY),
+        **limits,
+    )
+
+
+def _obstacle_from_table(i: int, t: dict[str, Any]) -> ObstacleSpec:
+    name = f"[[obstacles]][{i}]"
+    known = {"pos", "vel", "radius"}
+    unknown = set(t) - known
+    if unknown:
+        raise ConfigError(f"{name}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    if "pos" not in t:
+        raise ConfigError(f"{name}.pos: required")
+    return ObstacleSpec(
+        id=i,
+        pos=_vec2(f"{name}.pos", t["pos"], COORD),
+        vel=_vec2(f"{name}.vel", t.get("vel", [0.0, 0.0]), VELOCITY),
+        radius=_finite(f"{name}.radius", t.get("radius", 0.5), positive=True, bound=LENGTH),
     )
 
 
 def load_scenario(path: Path | str | None) -> SwarmConfig:
     """Read a scenario TOML (default: the shipped paper scenario) into a config."""
     if path is None:
-        text = resources.files("deploy.scenarios").joinpath("paper.toml").read_text()
+        file: Any = resources.files("deploy.scenarios").joinpath("paper.toml")
         source = "paper.toml"
     else:
         p = Path(path)
+        file, source = p, str(p)
         if not p.is_file():
             # A bare name picks a shipped scenario: --scenario head_on
-            shipped = resources.files("deploy.scenarios").joinpath(p.name)
+            file = resources.files("deploy.scenarios").joinpath(p.name)
             if not p.suffix:
-                shipped = resources.files("deploy.scenarios").joinpath(p.name + ".toml")
-            if not shipped.is_file():
+                file = resources.files("deploy.scenarios").joinpath(p.name + ".toml")
+            if not file.is_file():
                 raise ConfigError(f"scenario: no such file {path} (and no shipped scenario)")
-            text = shipped.read_text()
-            source = shipped.name
-        else:
-            text = p.read_text()
-            source = str(p)
+            source = file.name
+    try:
+        text = file.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"scenario {source}: not UTF-8 text ({exc.reason} at byte {exc.start}); "
+            "a scenario is a TOML file"
+        ) from exc
+    except OSError as exc:
+        raise ConfigError(f"scenario {source}: cannot read it: {exc.strerror or exc}") from exc
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -353,30 +536,31 @@ def load_scenario(path: Path | str | None) -> SwarmConfig:
     return config_from_dict(doc, name=Path(source).stem)
 
 
-def config_from_dict(doc: dict[str, Any], name: str = "scenario") -> SwarmConfig:
+def config_from_dict(doc: Mapping[str, Any], name: str = "scenario") -> SwarmConfig:
+    """The config of a scenario document (parsed TOML); ConfigError names the field.
+
+    The name (``name = ...``, else ``name``) is kept as :func:`scenario_name` makes it,
+    since the default run id is built from it.
+    """
+    if not isinstance(doc, Mapping):
+        raise ConfigError(f"scenario: expected a table, got {_kind(doc)}")
     known = {"world", "agent", "faults", "channel", "robots", "obstacles", "events", "name"}
     unknown = set(doc) - known
     if unknown:
         raise ConfigError(f"scenario: unknown table(s) {sorted(unknown)}; known: {sorted(known)}")
-    world_t = dict(doc.get("world", {}))
-    robots_t = doc.get("robots", [])
+    world_t = _table(doc, "world")
+    robots_t = _tables(doc, "robots")
     if robots_t and "robots" not in world_t:
         world_t["robots"] = len(robots_t)
-    world = _build(WorldConfig, world_t, "world")
-    agent = _build(AgentConfig, doc.get("agent", {}), "agent")
-    faults = _build(FaultsConfig, doc.get("faults", {}), "faults")
+    world = _build(WorldConfig, world_t, "[world]")
+    agent = _build(AgentConfig, _table(doc, "agent"), "[agent]")
+    faults = _build(FaultsConfig, _table(doc, "faults"), "[faults]")
     robots = tuple(_robot_from_table(i, t, world) for i, t in enumerate(robots_t))
-    obstacles = tuple(
-        ObstacleSpec(
-            id=i,
-            pos=_vec2(f"[[obstacles]][{i}].pos", t.get("pos")),
-            vel=_vec2(f"[[obstacles]][{i}].vel", t.get("vel", [0.0, 0.0])),
-            radius=_finite(f"[[obstacles]][{i}].radius", t.get("radius", 0.5), positive=True),
-        )
-        for i, t in enumerate(doc.get("obstacles", []))
-    )
-    channel = dict(doc.get("channel", {"loss": "none"}))
-    events = tuple(dict(e) for e in doc.get("events", []))
+    obstacles = tuple(_obstacle_from_table(i, t) for i, t in enumerate(_tables(doc, "obstacles")))
+    channel = _table(doc, "channel") if "channel" in doc else {"loss": "none"}
+    events = tuple(_tables(doc, "events"))
+    title = doc.get("name", name)
+    _check(isinstance(title, str), "name", f"expected a string, got {_kind(title)} {title!r}")
     return SwarmConfig(
         world=world,
         agent=agent,
@@ -385,7 +569,7 @@ def config_from_dict(doc: dict[str, Any], name: str = "scenario") -> SwarmConfig
         robots=robots,
         obstacles=obstacles,
         events=events,
-        name=str(doc.get("name", name)),
+        name=scenario_name(title),
     )
 
 
@@ -400,8 +584,8 @@ def parse_area(value: Any) -> tuple[float, float]:
     if not isinstance(value, list | tuple) or len(value) != 2:
         raise ConfigError(f"area: expected W,H in m, got {value!r}")
     return (
-        _finite("area[0]", value[0], positive=True),
-        _finite("area[1]", value[1], positive=True),
+        _finite("area[0]", value[0], positive=True, bound=LENGTH),
+        _finite("area[1]", value[1], positive=True, bound=LENGTH),
     )
 
 
@@ -459,6 +643,14 @@ def with_overrides(cfg: SwarmConfig, **over: Any) -> SwarmConfig:
                 f"--robots {world_over['robots']}: the scenario lists {len(robots)} explicit robots"
             )
         world = replace(world, **world_over)
+        if world.robots < cfg.world.robots and cfg.events:
+            _check_events(cfg.events, cfg.world.robots)  # the scenario's own mistakes first
+            _check_events(
+                cfg.events,
+                world.robots,
+                why=f"--robots {world.robots}: made the swarm smaller than the scenario's "
+                "events assume: ",
+            )
         if robots:
             # Limits given on the command line apply to explicit robots too.
             lim = {
@@ -601,64 +793,121 @@ def auto_packing(n_robots: int, cores: int | None = None, clock: str = "sim") ->
     return max(1, math.ceil(n_robots / processes))
 
 
+def _check_events(events: Any, n_robots: int, why: str = "") -> None:
+    """ConfigError "[[events]][i] (kind): ..." unless ``events`` are valid for ``n_robots``."""
+    from world.events import parse_events
+
+    try:
+        parse_events(list(events), n_robots=n_robots)
+    except ValueError as exc:
+        # parse_events says "events[i] (kind): ..." or "events: ...": the scenario's [[events]]
+        raise ConfigError(f"{why}[[events]]{str(exc).removeprefix('events')}") from exc
+
+
+def check_channel_and_events(cfg: SwarmConfig) -> None:
+    """ConfigError unless ``cfg``'s channel is a valid ChannelConfig and its events are
+    valid and name only robots 0..N-1 (N = ``cfg.world.robots``): what :func:`resolve`
+    and :func:`config_from_json` both check."""
+    from world.channel import ChannelConfig
+
+    try:
+        ChannelConfig.from_dict(cfg.channel)
+    except ValueError as exc:
+        raise ConfigError(f"[channel]: {exc}") from exc
+    _check_events(cfg.events, cfg.world.robots)
+
+
+def warn_late_events(cfg: SwarmConfig) -> list[int]:
+    """Log a warning naming the events of ``cfg`` (valid) that start after the end of the
+    run, which never happen; return their indices. The run goes on."""
+    from world.events import event_from_dict
+
+    late = []
+    for i, table in enumerate(cfg.events):
+        event = event_from_dict(table)
+        if event.time > cfg.world.duration:
+            late.append(i)
+            _LOG.warning(
+                "scenario %s: [[events]][%d] (%s) at t = %g s is after the end of the run "
+                "(duration %g s), so it never happens",
+                cfg.name,
+                i,
+                event.type,
+                event.time,
+                cfg.world.duration,
+            )
+    return late
+
+
 def resolve(cfg: SwarmConfig) -> SwarmConfig:
     """Fill in random robots (if none are explicit) and check the whole scenario.
 
-    ``agents_per_process = "auto"`` becomes a number (:func:`auto_packing`).
+    ``agents_per_process = "auto"`` becomes a number (:func:`auto_packing`). The
+    channel and the events are checked (:func:`check_channel_and_events`) before the
+    robots are placed.
 
-    Explicit robots may start outside the safety region, and any robot may sense too
-    short for eq. 11: the run goes on, and a warning names the pairs or robots
-    (:func:`deploy.placement.warn_unsafe_starts`, :func:`~deploy.placement.warn_short_sensing`).
+    Explicit robots may start outside the safety region or far outside the area, any
+    robot may sense too short for eq. 11, and an event may come after the end of the
+    run: the run goes on, and a warning names the pairs, robots or events
+    (:func:`deploy.placement.warn_unsafe_starts`, :func:`~deploy.placement.warn_short_sensing`,
+    :func:`~deploy.placement.warn_outside_area`, :func:`warn_late_events`).
     """
-    from deploy.placement import warn_short_sensing, warn_unsafe_starts
+    from deploy.placement import warn_outside_area, warn_short_sensing, warn_unsafe_starts
 
+    check_channel_and_events(cfg)
     robots = cfg.robots or sample_robots(cfg.world, cfg.obstacles)
     k = cfg.agents_per_process
     packing = auto_packing(len(robots), clock=cfg.clock) if k == "auto" else k
     out = replace(cfg, robots=robots, agents_per_process=packing)
-    # Validate the channel and events now, with the error naming the table.
-    from world.channel import ChannelConfig
-    from world.events import parse_events
-
-    try:
-        ChannelConfig.from_dict(out.channel)
-    except ValueError as exc:
-        raise ConfigError(f"[channel]: {exc}") from exc
-    try:
-        parse_events(list(out.events))
-    except ValueError as exc:
-        raise ConfigError(f"[[events]]: {exc}") from exc
+    warn_late_events(out)
     warn_unsafe_starts(out)
     warn_short_sensing(out)
+    warn_outside_area(out)
     return out
 
 
+#: the keys of a resolved config's JSON document (SwarmConfig.to_json)
+_JSON_KEYS = {f.name for f in fields(SwarmConfig)}
+#: keys an older config.json may lack (they take their defaults)
+_JSON_OPTIONAL = {"faults"}
+
+
 def config_from_json(text: str) -> SwarmConfig:
-    """Inverse of :meth:`SwarmConfig.to_json` (the resolved config of a run)."""
-    d = json.loads(text)
-    world = WorldConfig(
-        **{k: tuple(v) if isinstance(v, list) else v for k, v in d["world"].items()}
-    )
-    agent = AgentConfig(**d["agent"])
-    faults = FaultsConfig(**d.get("faults", {}))
-    robots = tuple(
-        RobotSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in r.items()})
-        for r in d["robots"]
-    )
-    obstacles = tuple(
-        ObstacleSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in o.items()})
-        for o in d["obstacles"]
-    )
+    """Inverse of :meth:`SwarmConfig.to_json` (the resolved config of a run).
+
+    ConfigError for a document that is not JSON, not an object, or lacks or adds keys,
+    and for any value :func:`resolve` would refuse (the channel and events included,
+    :func:`check_channel_and_events`). No warnings: the run that wrote it gave them.
+    """
+    try:
+        d = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise ConfigError(f"config: not JSON: {exc}") from exc
+    if not isinstance(d, dict):
+        raise ConfigError(f"config: expected a JSON object, got {_kind(d)}")
+    missing = _JSON_KEYS - _JSON_OPTIONAL - set(d)
+    if missing:
+        raise ConfigError(f"config: missing key(s) {sorted(missing)}")
+    unknown = set(d) - _JSON_KEYS
+    if unknown:
+        raise ConfigError(f"config: unknown key(s) {sorted(unknown)}")
     top = {
         k: d[k] for k in ("run_id", "clock", "backend", "agents_per_process", "deadline_s", "name")
     }
-    return SwarmConfig(
-        world=world,
-        agent=agent,
-        faults=faults,
-        channel=d["channel"],
-        robots=robots,
-        obstacles=obstacles,
-        events=tuple(d["events"]),
+    cfg = SwarmConfig(
+        world=_build(WorldConfig, _table(d, "world"), "[world]"),
+        agent=_build(AgentConfig, _table(d, "agent"), "[agent]"),
+        faults=_build(FaultsConfig, _table(d, "faults"), "[faults]"),
+        channel=_table(d, "channel"),
+        robots=tuple(
+            _build(RobotSpec, r, f"[[robots]][{i}]") for i, r in enumerate(_tables(d, "robots"))
+        ),
+        obstacles=tuple(
+            _build(ObstacleSpec, o, f"[[obstacles]][{i}]")
+            for i, o in enumerate(_tables(d, "obstacles"))
+        ),
+        events=tuple(_tables(d, "events")),
         **top,
     )
+    check_channel_and_events(cfg)
+    return cfg

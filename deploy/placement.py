@@ -19,7 +19,9 @@ scenario. The implementation checks candidates in batches (cKDTree for the pair
 queries, everything vectorised) and resolves conflicts inside a batch greedily in
 candidate order, which gives exactly the sequential result whatever the batch size
 (tested). After ``50 N + 1000`` candidates without N robots it gives up with a
-:class:`deploy.config.ConfigError` that says how many it placed and suggests an area.
+:class:`deploy.config.ConfigError` that says how many it placed and suggests an area,
+one in which the same seed did place N robots (tried before it is suggested; when
+that one fails too, no area is suggested).
 
 :func:`warn_unsafe_starts` does the check for any resolved config (explicit robots
 included): an explicit scenario may start unsafe; it runs, with a warning that names
@@ -40,7 +42,6 @@ from scipy.spatial import cKDTree
 
 from deploy.config import ConfigError, SwarmConfig
 from world.initial import (
-    describe,
     listed,
     pairs_inside,
     sensing_needed,
@@ -52,9 +53,11 @@ from world.physics import clip_norm
 __all__ = [
     "Placement",
     "max_candidates",
+    "outside_area",
     "place_robots",
     "short_sensing",
     "unsafe_starts",
+    "warn_outside_area",
     "warn_short_sensing",
     "warn_unsafe_starts",
 ]
@@ -103,6 +106,54 @@ def place_robots(
     many candidates are checked at once, never the result. Raises ConfigError when
     ``max_candidates(n)`` candidates do not give N robots.
     """
+    kw = dict(
+        seed=seed,
+        radius=radius,
+        v_max=v_max,
+        a_max=a_max,
+        v_init=v_init,
+        min_spacing=min_spacing,
+        obstacle_pos=obstacle_pos,
+        obstacle_vel=obstacle_vel,
+        obstacle_radius=obstacle_radius,
+        batch=batch,
+    )
+    placed, count = _place(n, area, **kw)
+    if placed is not None:
+        return placed
+    w, h = float(area[0]), float(area[1])
+    # Grow the area by the share of robots that did not fit, and at least to what N
+    # bodies min_spacing (or 2 s) apart need when dropped at random (~1.2·sqrt(N)·d per
+    # side at the random packing limit); suggest it only if this seed fills it.
+    pitch = max(min_spacing, 2.0 * radius)
+    scale = max(1.25 * math.sqrt(n / max(count, 1)), 1.5 * math.sqrt(n) * pitch / min(w, h))
+    bigger = (float(math.ceil(w * scale)), float(math.ceil(h * scale)))
+    fits = _place(n, bigger, **kw)[0] is not None
+    suggestion = f"e.g. --area {bigger[0]:g},{bigger[1]:g}, " if fits else ""
+    raise ConfigError(
+        f"world.area: placed only {count} of {n} robots in {w:g} m × {h:g} m after "
+        f"{max_candidates(n)} random candidates (every pair must start inside the safety "
+        f"region X^S of eqs. 10–14, centres at least {min_spacing:g} m apart, clear of the "
+        f"obstacles); use a larger area, {suggestion}or fewer robots"
+    )
+
+
+def _place(
+    n: int,
+    area: tuple[float, float],
+    *,
+    seed: int,
+    radius: float,
+    v_max: float,
+    a_max: float,
+    v_init: tuple[float, float],
+    min_spacing: float,
+    obstacle_pos: ArrayLike | None,
+    obstacle_vel: ArrayLike | None,
+    obstacle_radius: ArrayLike | None,
+    batch: int | None,
+) -> tuple[Placement | None, int]:
+    """The placement of :func:`place_robots` (None if it gave up) and how many it placed."""
     w, h = float(area[0]), float(area[1])
     op = _rows(obstacle_pos, 2)
     ov = _rows(obstacle_vel, 2) if obstacle_vel is not None else np.zeros_like(op)
@@ -126,15 +177,8 @@ def place_robots(
             pos[count], vel[count] = cand_p[k], cand_v[k]
             count += 1
     if count < n:
-        scale = 1.25 * math.sqrt(n / max(count, 1))
-        raise ConfigError(
-            f"world.area: placed only {count} of {n} robots in {w:g} m × {h:g} m after "
-            f"{drawn} random candidates (every pair must start inside the safety region X^S "
-            f"of eqs. 10–14, centres at least {min_spacing:g} m apart, clear of the obstacles); "
-            f"use a larger area, e.g. --area {math.ceil(w * scale)},{math.ceil(h * scale)}, "
-            f"or fewer robots"
-        )
-    return Placement(pos=pos, vel=vel, candidates=drawn)
+        return None, count
+    return Placement(pos=pos, vel=vel, candidates=drawn), count
 
 
 def _rows(value: ArrayLike | None, width: int) -> FloatArray:
@@ -268,9 +312,42 @@ def warn_unsafe_starts(cfg: SwarmConfig) -> list[tuple[str, int, int]]:
             "the paper's guarantee does not cover them: %s",
             cfg.name,
             len(pairs),
-            describe(pairs),
+            listed([f"robot {i}–{kind} {j}" for kind, i, j in pairs]),
         )
     return pairs
+
+
+def outside_area(cfg: SwarmConfig) -> list[int]:
+    """The robots of ``cfg`` that start far outside its area [0, W] × [0, H]: more than
+    the area's own size beyond an edge (x < −W or x > 2W, y likewise).
+
+    Only explicit robots can (placed ones are inside); nearer ones are a scenario's
+    choice (ring's circle around the origin), far ones most likely a typo."""
+    if not cfg.robots:
+        return []
+    (pos,) = _arrays(cfg.robots, "pos")
+    size = np.asarray(cfg.world.area, dtype=float)
+    far = ((pos < -size) | (pos > 2.0 * size)).any(axis=1)
+    return np.flatnonzero(far).tolist()
+
+
+def warn_outside_area(cfg: SwarmConfig) -> list[int]:
+    """Log a warning naming the robots that start far outside the area (:func:`outside_area`)."""
+    far = outside_area(cfg)
+    if far:
+        w, h = cfg.world.area
+        _LOG.warning(
+            "scenario %s: %d robot(s) start far outside the area (%g m × %g m, more than "
+            "its own size beyond an edge): %s",
+            cfg.name,
+            len(far),
+            w,
+            h,
+            listed(
+                [f"robot {i} at ({cfg.robots[i].pos[0]:g}, {cfg.robots[i].pos[1]:g})" for i in far]
+            ),
+        )
+    return far
 
 
 def short_sensing(cfg: SwarmConfig) -> list[tuple[int, float, float]]:

@@ -214,7 +214,7 @@ def test_an_explicit_unsafe_start_runs_with_a_warning(
     assert len(cfg.robots) == 3
     assert warn_unsafe_starts(cfg) == [("robot", 0, 1), ("obstacle", 2, 0)]
     text = caplog.text
-    assert "2 pair(s)" in text and "robot 0–1" in text and "obstacle 2–0" in text
+    assert "2 pair(s)" in text and "robot 0–robot 1" in text and "robot 2–obstacle 0" in text
 
 
 # -- the sensing range eq. 11 asks for (SPEC §8) ------------------------------------------
