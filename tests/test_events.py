@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 import tomllib
 
 import numpy as np
@@ -194,3 +195,26 @@ def test_infinite_end_and_round_trip() -> None:
         "t_end": 4.0,
         "groups": [[0, 1], [2]],
     }
+
+
+@pytest.mark.parametrize(
+    ("table", "robot"),
+    [
+        ({"type": "kill", "t": 1.0, "robot": 5}, 5),
+        ({"type": "blackout", "t_start": 0, "t_end": 1, "robots": [1, 50, 60]}, 50),
+        ({"type": "partition", "t_start": 0, "t_end": 1, "groups": [[0, 1], [100, 200]]}, 100),
+    ],
+)
+def test_every_robot_id_an_event_names_is_checked_against_n_robots(
+    table: dict[str, object], robot: int
+) -> None:
+    kind = table["type"]
+    msg = f"events[1] ({kind}): names robot {robot}, but the run has 5 robots (0-4)"
+    with pytest.raises(ValueError, match=re.escape(msg)):
+        parse_events([{"type": "kill", "t": 0.5, "robot": 4}, table], n_robots=5)
+    parse_events([table])  # without n_robots: any id
+
+
+def test_an_event_type_that_is_not_a_string_is_an_unknown_type() -> None:
+    with pytest.raises(ValueError, match=r"events\[0\] .*unknown event type \[1\]"):
+        parse_events([{"type": [1], "t": 1.0}])
