@@ -645,12 +645,7 @@ def with_overrides(cfg: SwarmConfig, **over: Any) -> SwarmConfig:
         world = replace(world, **world_over)
         if world.robots < cfg.world.robots and cfg.events:
             _check_events(cfg.events, cfg.world.robots)  # the scenario's own mistakes first
-            _check_events(
-                cfg.events,
-                world.robots,
-                why=f"--robots {world.robots}: made the swarm smaller than the scenario's "
-                "events assume: ",
-            )
+            cfg = replace(cfg, events=events_within(cfg.events, world.robots, cfg.name))
         if robots:
             # Limits given on the command line apply to explicit robots too.
             lim = {
@@ -802,6 +797,43 @@ def _check_events(events: Any, n_robots: int, why: str = "") -> None:
     except ValueError as exc:
         # parse_events says "events[i] (kind): ..." or "events: ...": the scenario's [[events]]
         raise ConfigError(f"{why}[[events]]{str(exc).removeprefix('events')}") from exc
+
+
+def events_within(events: Any, n_robots: int, scenario: str) -> tuple[dict[str, Any], ...]:
+    """A scenario's (valid) event tables for a swarm made smaller by ``--robots``: the
+    robots 0..n_robots-1 only. A kill or restart of a robot that is not there is left
+    out, as is a blackout of listed robots none of which is there; a blackout's or a
+    partition's robots beyond the swarm are dropped from its lists (a partition left
+    with one group cuts nothing: left out). Each change is logged as a warning."""
+    kept: list[dict[str, Any]] = []
+    for i, table in enumerate(events):
+        event = dict(table)
+        kind = event.get("type")
+        what = f"scenario {scenario}: [[events]][{i}] ({kind})"
+        if kind in ("kill", "restart"):
+            if event["robot"] >= n_robots:
+                _LOG.warning("%s of robot %d: left out (%d robots)", what, event["robot"], n_robots)
+                continue
+        elif kind == "blackout" and event.get("robots"):
+            ids = [r for r in event["robots"] if r < n_robots]
+            if len(ids) < len(event["robots"]):
+                if not ids and event.get("region") is None:
+                    _LOG.warning("%s: none of its robots is in the swarm, left out", what)
+                    continue
+                _LOG.warning("%s: robots >= %d dropped from it", what, n_robots)
+                event["robots"] = ids
+        elif kind == "partition":
+            groups = [[r for r in g if r < n_robots] for g in event["groups"]]
+            groups = [g for g in groups if g]
+            if sum(len(g) for g in groups) < sum(len(g) for g in event["groups"]):
+                listed = sum(len(g) for g in groups)
+                if not groups or (len(groups) == 1 and listed == n_robots):
+                    _LOG.warning("%s: cuts nothing among %d robots, left out", what, n_robots)
+                    continue
+                _LOG.warning("%s: robots >= %d dropped from its groups", what, n_robots)
+                event["groups"] = groups
+        kept.append(event)
+    return tuple(kept)
 
 
 def check_channel_and_events(cfg: SwarmConfig) -> None:

@@ -75,12 +75,40 @@ def test_an_event_naming_a_missing_robot_is_refused_when_the_scenario_loads(
         _resolved(text)
 
 
-def test_a_smaller_swarm_than_the_events_assume_says_robots_made_it_smaller() -> None:
-    lossy = load_scenario("lossy")
-    with pytest.raises(ConfigError, match=r"--robots 5: .*smaller than the scenario's events"):
-        with_overrides(lossy, robots=5)
-    # Large enough for the events: fine, and so is the scenario's own size.
-    assert with_overrides(lossy, robots=30).world.robots == 30
+def test_a_swarm_made_smaller_keeps_the_events_of_its_robots(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """--robots below what a scenario's events name: those robots leave the events (and
+    an event left with nothing to act on goes), with a warning; the run is valid."""
+    text = SMALL.replace("robots = 4", "robots = 12") + "".join(
+        f"[[events]]\n{table}\n"
+        for table in (
+            'type = "kill"\nt = 0.2\nrobot = 10',
+            'type = "restart"\nt = 0.4\nrobot = 10',
+            'type = "kill"\nt = 0.3\nrobot = 1',
+            'type = "blackout"\nt_start = 0.1\nt_end = 0.5\nrobots = [2, 11]',
+            'type = "blackout"\nt_start = 0.1\nt_end = 0.5\nrobots = [9, 11]',
+            'type = "partition"\nt_start = 0\nt_end = 1\ngroups = [[0, 1], [2, 3, 8]]',
+            'type = "partition"\nt_start = 0\nt_end = 1\ngroups = [[0, 1, 2, 3], [6, 7]]',
+            'type = "partition"\nt_start = 0\nt_end = 1\ngroups = [[0, 1], [6, 7]]',
+        )
+    )
+    cfg = config_from_dict(tomllib.loads(text))
+    assert cfg.world.robots == 12
+    with caplog.at_level(logging.WARNING):
+        small = resolve(with_overrides(cfg, robots=4))
+    assert [dict(e) for e in small.events] == [
+        {"type": "kill", "t": 0.3, "robot": 1},
+        {"type": "blackout", "t_start": 0.1, "t_end": 0.5, "robots": [2]},
+        {"type": "partition", "t_start": 0, "t_end": 1, "groups": [[0, 1], [2, 3]]},
+        {"type": "partition", "t_start": 0, "t_end": 1, "groups": [[0, 1]]},  # 2, 3 apart
+    ]
+    assert "[[events]][0] (kill) of robot 10: left out" in caplog.text
+    assert "[[events]][6] (partition): cuts nothing among 4 robots" in caplog.text
+    # The shipped lossy scenario at a third of its size runs its events on what is left.
+    lossy = resolve(with_overrides(load_scenario("lossy"), robots=10))
+    assert [e["type"] for e in lossy.events] == ["blackout", "channel_change"]
+    assert with_overrides(load_scenario("lossy"), robots=30).events == load_scenario("lossy").events
 
 
 def test_an_event_after_the_end_of_the_run_is_a_warning(caplog: pytest.LogCaptureFixture) -> None:
