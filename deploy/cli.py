@@ -215,14 +215,10 @@ def _timeout(value: float, flag: str) -> float:
 
 def _writable_dir(path: Path, flag: str) -> Path:
     """``path`` as a directory that exists (made if need be), else a UsageError."""
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"{flag} {path}: exists and is not a directory")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"{flag} {path}: cannot make it ({exc.strerror or exc})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise UsageError(f"{flag} {path}: not writable")
+    from deploy.rundir import dir_problem
+
+    if (problem := dir_problem(path, flag)) is not None:
+        raise UsageError(problem)
     return path
 
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from agents.robot import CONTROLLERS
 from agents.topology import VARIANTS as LMST_VARIANTS
+from protocol.keys import MAX_ROBOTS
 
 CLOCKS = ("sim", "realtime")
 FAILURE_POLICIES = ("continue", "restart", "fail")
@@ -213,7 +214,9 @@ class WorldConfig:
             "world.robots",
             f"must be an integer >= 1, got {self.robots!r}",
         )
-        _check(self.robots <= 5000, "world.robots", f"at most 5000, got {self.robots}")
+        _check(
+            self.robots <= MAX_ROBOTS, "world.robots", f"at most {MAX_ROBOTS}, got {self.robots}"
+        )
         _check(
             isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0,
             "world.seed",

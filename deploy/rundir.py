@@ -29,6 +29,22 @@ if TYPE_CHECKING:
 log = logging.getLogger("swarm.run")
 
 
+def dir_problem(path: Path, flag: str) -> str | None:
+    """Make ``path`` a directory that exists (made if need be) and is writable; what is
+    wrong with it otherwise, for the flag ``flag`` that named it (None: nothing)."""
+    import os
+
+    if path.exists() and not path.is_dir():
+        return f"{flag} {path}: exists and is not a directory"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"{flag} {path}: cannot make it ({exc.strerror or exc})"
+    if not os.access(path, os.W_OK | os.X_OK):
+        return f"{flag} {path}: not writable"
+    return None
+
+
 #: the endpoints a run's clients connect to, one per line: the embedded router's port
 #: is chosen at random, and `swarm inject` finds it here
 CONNECT_FILE = "connect.txt"

@@ -367,14 +367,11 @@ def run_study(args: argparse.Namespace) -> int:
 
 def _study_dir(out: Path) -> None:
     """Make the study directory ``out``; a StudyError if it cannot be one."""
+    from deploy.rundir import dir_problem
     from deploy.sweep import StudyError
 
-    if out.exists() and not out.is_dir():
-        raise StudyError(f"--out {out}: exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise StudyError(f"--out {out}: cannot make it ({exc.strerror or exc})") from None
+    if (problem := dir_problem(out, "--out")) is not None:
+        raise StudyError(problem)
 
 
 def plan_sizes(plan: Plan) -> dict[str, int]:
