@@ -175,7 +175,10 @@ async def test_a_flood_leaves_the_subscriber_bounded_and_delivering(
     newest: list[State] = []
     delivered = asyncio.Event()
 
+    largest = [0]  # the largest payload a handler was given
+
     def on_state(_key: str, payload: bytes) -> None:  # an agent's cheap handler
+        largest[0] = max(largest[0], len(payload))
         state = decode_or_count(payload, State, bad, log)
         if state is not None:
             newest[:] = [state]
@@ -183,6 +186,7 @@ async def test_a_flood_leaves_the_subscriber_bounded_and_delivering(
                 delivered.set()
 
     def on_rx(_key: str, payload: bytes) -> None:
+        largest[0] = max(largest[0], len(payload))
         decode_or_count(payload, RxBatch, bad, log)
 
     tr = await Transport.open([endpoint])
@@ -218,7 +222,12 @@ async def test_a_flood_leaves_the_subscriber_bounded_and_delivering(
         f"decode drops {bad.as_dict()}"
     )
     assert growth_mb < 100
-    assert drops["oversize"] == int(n_oversize)  # every one, unread, queue or not
+    # Every oversize payload that reached this session was dropped unread (queue or
+    # not), none was handed on. Not all need arrive: on a loaded machine zenoh's
+    # router may give up on a subscriber's blocked link (seen once in a full run:
+    # 571 of 1000), and what it drops never reaches this process to be counted.
+    assert 0 < drops["oversize"] <= int(n_oversize)
+    assert largest[0] <= DEFAULT_MAX_PAYLOAD_BYTES
     assert drops["queue_full"] > 0  # the held loop let the inbox fill up
     assert queued_peak <= DEFAULT_INBOX_SAMPLES
     assert DEFAULT_MAX_PAYLOAD_BYTES < 80 * 1024
