@@ -236,7 +236,7 @@ def test_swarm_report_cli(run: Run, tmp_path: Path, capsys: pytest.CaptureFixtur
     args = parser.parse_args(["report", str(bad), "--no-figures"])
     assert args.func(args) == 1
     args = parser.parse_args(["report", str(tmp_path / "missing")])
-    assert args.func(args) == 1
+    assert args.func(args) == 2  # a user error: no such run directory
     assert "swarm report" in capsys.readouterr().err
 
 
