@@ -316,7 +316,7 @@ def _setup_logging(verbose: bool, role: str, quiet: bool = False) -> None:
 # --- roles ---------------------------------------------------------------------------
 def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
     """`swarm run`; ``zygote``: one started already (main starts it first thing)."""
-    from deploy.rundir import run_swarm, set_aside
+    from deploy.rundir import run_swarm
 
     cfg = config_from_args(args)  # a ConfigError is main's to report
     roles.set_title(f"swarm run {cfg.run_id}")
@@ -339,12 +339,7 @@ def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
     _tls_ca(args.tls_ca)
     if _live_port_taken(args.live, "run"):
         return 2
-    try:
-        aside = set_aside(out)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    if aside is not None:
-        print(f"swarm run: {out} held an earlier run: moved it to {aside}", file=sys.stderr)
+    _move_earlier_run(out, "run", keep=(args.swarm_key or "", args.tls_ca or ""))
     _writable_dir(out, "--out")
     from deploy.ui import RunProgress
     from protocol.transport import TransportError
@@ -382,6 +377,22 @@ def _tls_ca(path: str | None) -> None:
             raise UsageError(f"--tls-ca: {exc}") from None
 
 
+def _move_earlier_run(out: Path, command: str, keep: tuple[str, ...] = ()) -> None:
+    """An earlier run in ``out`` moved aside (deploy.rundir.set_aside), and said so;
+    not when one of the files ``keep`` (the role's config, keys) lies inside it."""
+    from deploy.rundir import set_aside
+
+    inside = [f for f in keep if f and Path(f).resolve().is_relative_to(out.resolve())]
+    if inside:
+        return
+    try:
+        aside = set_aside(out)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if aside is not None:
+        print(f"swarm {command}: {out} held an earlier run: moved it to {aside}", file=sys.stderr)
+
+
 def cmd_world(args: argparse.Namespace) -> int:
     """`swarm world`: this process is the world of a run (deploy.roles)."""
     cfg = config_from_args(args)
@@ -395,6 +406,8 @@ def cmd_world(args: argparse.Namespace) -> int:
     _checked_role(spec)
     if _live_port_taken(args.live, "world"):
         return 2
+    keep = (args.config or "", spec.key_path, spec.credentials_path, spec.tls_ca)
+    _move_earlier_run(out, "world", keep)
     _writable_dir(out, "--out")
     if not args.config or not recorded.exists():
         _write_config(cfg, recorded)

@@ -304,3 +304,31 @@ def test_an_earlier_run_is_moved_aside_not_overwritten(
         set_aside(Path("."))
     assert main([*argv[:-2], "--out", "."]) == 2  # user errors are main's to report
     assert "swarm run: . holds an earlier run" in capsys.readouterr().err
+
+
+def test_swarm_world_moves_an_earlier_run_aside_but_not_its_own_files(
+    tmp_path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:  # type: ignore[no-untyped-def]
+    """`swarm world --out DIR` (the multi-host role) keeps an earlier run in DIR whole,
+    as `swarm run` does, unless a file the world is given lives in DIR (its key)."""
+    from deploy import roles
+    from deploy.cli import main
+
+    started: list[str] = []
+    monkeypatch.setattr(roles, "run_role", lambda spec: started.append(spec.out_dir) or 0)
+    monkeypatch.chdir(tmp_path)
+    assert main(["keygen", "swarm.key"]) == 0
+    argv = ["world", "--connect", "tcp/127.0.0.1:7447", "--robots", "3", "--run-id", "w"]
+    earlier = tmp_path / "runs/w"
+    earlier.mkdir(parents=True)
+    (earlier / "metrics.json").write_text("{}")
+    assert main([*argv, "--swarm-key", "swarm.key"]) == 0
+    moved = "swarm world: runs/w held an earlier run: moved it to runs/w.1"
+    assert moved in capsys.readouterr().err
+    assert (tmp_path / "runs/w.1/metrics.json").read_text() == "{}"
+    assert (earlier / "config.json").is_file() and started == ["runs/w"]
+    # The key inside the run directory: nothing moves (the world still needs it).
+    (earlier / "metrics.json").write_text("{}")
+    assert main(["keygen", "runs/w/swarm.key"]) == 0
+    assert main([*argv, "--swarm-key", "runs/w/swarm.key"]) == 0
+    assert (earlier / "metrics.json").is_file() and not (tmp_path / "runs/w.2").exists()
