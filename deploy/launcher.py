@@ -167,17 +167,18 @@ class _WorldMessages:
 
 class _ExitPublisher:
     """Publishes the supervisor's agent exits (``ctl/agent_exit``) to the world, holding
-    them until the world is present: an agent can die before the world has subscribed
-    (for example while it starts), and the world must hear of it to stop waiting for
-    that robot. The world declares its token after its subscriptions, so a held exit
-    published on the token's arrival reaches it."""
+    them while the world is not present: an agent can die before the world has
+    subscribed (while it starts), or while the router is down (the publication would go
+    into the dead link), and the world must hear of it either way, or it waits for that
+    robot. Held exits go out when the world's token is back; the world declares it
+    after its subscriptions, so they reach it."""
 
     def __init__(self, tr: Any, run_id: str) -> None:
         from protocol import keys
 
         self._tr = tr
         self._key = keys.ctl(run_id, "agent_exit")
-        self._held: list[AgentExit] | None = []  # None once the world is here
+        self._held: list[AgentExit] | None = []  # None while the world is present
         tr.watch_alive(keys.alive(run_id, "world", 0), self._on_world)
 
     def __call__(self, msg: AgentExit) -> None:
@@ -187,7 +188,10 @@ class _ExitPublisher:
             self._held.append(msg)
 
     def _on_world(self, _key: str, alive: bool) -> None:
-        if alive and self._held is not None:
+        if not alive:  # gone, or behind a lost router: hold from now on
+            if self._held is None:
+                self._held = []
+        elif self._held is not None:
             held, self._held = self._held, None
             for msg in held:
                 self._publish(msg)

@@ -320,6 +320,43 @@ def test_router_restart_is_survived_and_shown(tmp_path: Path, clock: str) -> Non
         assert m["beacons_lost_in_transport"] > 0
 
 
+@pytest.mark.parametrize("clock", ["realtime", "sim"])
+def test_an_agent_that_dies_while_the_router_is_down_fails_its_robot(
+    tmp_path: Path, clock: str
+) -> None:
+    """The supervisor's word of an agent's death, given while the router is down, is
+    held until the world is back: the robot fails (continue), the run completes."""
+    port = free_loopback_port()
+    run_id = f"outage-death-{clock}"
+    with external_router(port) as start_router:
+        router = start_router()
+        run = Run(
+            [
+                *("--scenario", str(scenario(tmp_path, 25.0 if clock == "realtime" else 300.0))),
+                *("--clock", clock, "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}"),
+            ],
+            tmp_path / "run",
+        )
+        run.wait_progress(0.3)
+        victim = pid_of(f"swarm agent {run_id} 2")
+        router.kill()
+        router.communicate(timeout=30)
+        world_log = run.out / "logs" / "world.log"
+        wait_for(lambda: logged(world_log, "transport outage"), 30.0, "the world to see the outage")
+        os.kill(victim, signal.SIGKILL)
+        run.wait_line(lambda line: "agent-2 exited" in line, 30.0)
+        start_router()
+        code, stdout, stderr = run.finish()
+    assert code == 0, stderr[-3000:]
+    m = run.metrics
+    assert m["complete"] is True and m["transport_outages"] >= 1
+    (failure,) = m["agent_failures"]
+    assert failure["robot"] == 2 and "SIGKILL" in failure["reason"], failure
+    assert m["degraded"] is True and "DEGRADED" in stdout
+    traj = run.trajectory()
+    assert not traj["alive"][-1, 2] and traj["alive"][-1, [0, 1, 3, 4, 5]].all()
+
+
 def test_sim_run_through_an_outage_equals_inproc(tmp_path: Path) -> None:
     """The held lockstep re-sends the tick and agents answer it again: the outage
     changes nothing in the simulated world (same trajectory as the in-process run)."""
