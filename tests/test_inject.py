@@ -427,6 +427,11 @@ def test_apply_injection_adds_or_leaves_unchanged() -> None:
         apply_injection(sched, {"type": "kill", "robot": 3}, 8.0, 5)
     with pytest.raises(ValueError, match="n_robots"):
         apply_injection(sched, {"type": "kill", "robot": 7}, 8.0, 5)
+    # A robot whose agent failed: no kill (a later restart would revive a robot that no
+    # process runs), no restart.
+    for kind in ("kill", "restart"):
+        with pytest.raises(ValueError, match="robot 4: its agent failed"):
+            apply_injection(sched, {"type": kind, "robot": 4}, 8.0, 5, failed={4})
     assert sched.events == before
     current = ChannelConfig(delay=DelayModel(0.1, 0.0))
     change = apply_injection(

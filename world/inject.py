@@ -26,7 +26,7 @@ Pure: no zenoh, no asyncio, no clock; the caller passes the time.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from typing import Any, Final
 
 from protocol.keys import compact_ids as format_ids
@@ -185,6 +185,7 @@ def apply_injection(
     n_robots: int,
     *,
     channel: ChannelConfig | None = None,
+    failed: Collection[int] = (),
 ) -> Event:
     """Validate injection `doc` and add its event, starting at `t_now`, to `schedule`.
 
@@ -194,8 +195,15 @@ def apply_injection(
     acknowledgement, :func:`describe`, and the event log). ValueError, with nothing
     changed, if the document is wrong or the event conflicts with the schedule (a kill
     of a dead robot, a restart of a live one, including kills and restarts scheduled later).
+    A kill or a restart of a robot in ``failed`` (its agent failed: no process runs it)
+    is refused too: a kill would only let a later restart revive a robot with no agent.
     """
     event = injection_to_event(doc, t_now, n_robots, channel=channel)
+    if isinstance(event, Kill | Restart) and event.robot in failed:
+        raise ValueError(
+            f"robot {event.robot}: its agent failed, no process runs it "
+            "(--on-agent-failure restart brings failed agents back)"
+        )
     schedule.add(event)
     return event
 

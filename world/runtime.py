@@ -291,7 +291,12 @@ class WorldRuntime:
             if self._over or k_next > core.setup.ticks:
                 raise ValueError(f"the run is over (it ends at tick {core.setup.ticks})")
             event = apply_injection(
-                core.events, msg.event, t_next, core.setup.n, channel=core.channel.config
+                core.events,
+                msg.event,
+                t_next,
+                core.setup.n,
+                channel=core.channel.config,
+                failed=self._failed,
             )
         except ValueError as exc:
             log.warning("injection rejected: %s", exc)
