@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import os
@@ -10,6 +11,7 @@ import signal
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -346,7 +348,10 @@ def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
 
     # A rich bar on a terminal, `progress: 30% (tick …)` lines elsewhere (deploy/ui.py).
     try:
-        with RunProgress(not args.quiet, duration_s=cfg.world.duration) as progress:
+        with (
+            claim_run_dir(out, "run"),
+            RunProgress(not args.quiet, duration_s=cfg.world.duration) as progress,
+        ):
             return run_swarm(
                 cfg,
                 out,
@@ -377,11 +382,54 @@ def _tls_ca(path: str | None) -> None:
             raise UsageError(f"--tls-ca: {exc}") from None
 
 
+#: held (flock) in a run directory by the command writing it, while it runs
+RUN_LOCK = ".swarm-run.lock"
+
+
+@contextlib.contextmanager
+def claim_run_dir(out: Path, command: str) -> Iterator[None]:
+    """Hold ``out``/.swarm-run.lock while the run is written (an flock: released when
+    this process exits, however it ends): a second command into a directory whose run
+    is still going is refused (UsageError) instead of moving it aside, or mixing two
+    runs in it, under the first one's feet."""
+    import fcntl
+
+    with (out / RUN_LOCK).open("a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise UsageError(
+                f"{out} holds a run in progress (another `swarm {command}` is writing it): "
+                "give another --run-id or --out"
+            ) from None
+        yield
+
+
+def _in_progress(out: Path) -> bool:
+    """Is a command writing ``out`` now (its lock held)?"""
+    import fcntl
+
+    try:
+        with (out / RUN_LOCK).open("r") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:  # no lock (no run there), or no directory: _writable_dir says
+        return False
+    return False
+
+
 def _move_earlier_run(out: Path, command: str, keep: tuple[str, ...] = ()) -> None:
     """An earlier run in ``out`` moved aside (deploy.rundir.set_aside), and said so;
-    not when one of the files ``keep`` (the role's config, keys) lies inside it."""
+    not when one of the files ``keep`` (the role's config, keys) lies inside it. A run
+    still in progress there is a UsageError."""
     from deploy.rundir import set_aside
 
+    if _in_progress(out):
+        raise UsageError(
+            f"{out} holds a run in progress (another `swarm {command}` is writing it): "
+            "give another --run-id or --out"
+        )
     inside = [f for f in keep if f and Path(f).resolve().is_relative_to(out.resolve())]
     if inside:
         return
@@ -411,7 +459,8 @@ def cmd_world(args: argparse.Namespace) -> int:
     _writable_dir(out, "--out")
     if not args.config or not recorded.exists():
         _write_config(cfg, recorded)
-    return roles.run_role(spec)
+    with claim_run_dir(out, "world"):
+        return roles.run_role(spec)
 
 
 def _access_fields(args: argparse.Namespace) -> dict[str, str]:

@@ -332,3 +332,22 @@ def test_swarm_world_moves_an_earlier_run_aside_but_not_its_own_files(
     assert main(["keygen", "runs/w/swarm.key"]) == 0
     assert main([*argv, "--swarm-key", "runs/w/swarm.key"]) == 0
     assert (earlier / "metrics.json").is_file() and not (tmp_path / "runs/w.2").exists()
+
+
+def test_a_run_in_progress_is_not_moved_aside(
+    tmp_path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:  # type: ignore[no-untyped-def]
+    """A second `swarm run` with the run id of one still going is refused (status 2);
+    it moved the running run's directory aside under its feet. Once that run is over,
+    its directory is an earlier run like any other."""
+    from deploy.cli import claim_run_dir, main
+
+    monkeypatch.chdir(tmp_path)
+    argv = ["run", "--backend", "inproc", "--robots", "3", "--duration", "1"]
+    argv += ["--no-figures", "--quiet", "--run-id", "busy"]
+    assert main(argv) == 0
+    with claim_run_dir(tmp_path / "runs/busy", "run"):  # as a live run holds it
+        assert main(argv) == 2
+    assert "runs/busy holds a run in progress" in capsys.readouterr().err
+    assert not (tmp_path / "runs/busy.1").exists()
+    assert main(argv) == 0  # that run ended and (tmp_path / "runs/busy.1/metrics.json").is_file()
