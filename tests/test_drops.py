@@ -236,3 +236,19 @@ def test_a_kill_event_silences_the_robots_agent() -> None:
         runner._beacon_due()
         runner._control_due()
     assert wire.sent == [keys.cmd(cfg.run_id, 1)]
+
+
+def test_a_robot_failed_for_missing_the_deadline_counts_that_miss() -> None:
+    """The miss that fails a robot (the third in a row) is a miss of that tick, though
+    the robot is dead when the tick is applied; a kill is no miss."""
+    core = WorldCore(setup_from_config(_cfg()))
+    core.observe()
+    core.submit_command(Command(id=0, k=0, u=(0.1, 0.0)))
+    core.fail_robot(1, missed_deadline=True)  # missed tick 0's deadline, failed for it
+    core.fail_robot(2)  # killed: owed nothing
+    core.advance()
+    assert core.record.last is not None and core.record.last.deadline_misses == 1
+    core.observe()
+    core.submit_command(Command(id=0, k=1, u=(0.1, 0.0)))
+    core.advance()
+    assert core.record.last.deadline_misses == 0

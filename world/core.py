@@ -78,6 +78,8 @@ class WorldCore:
         self.obs_vel = np.array(setup.obstacle_vel, dtype=float).reshape(-1, 2)
         self.u = np.zeros((n, 2))  # held command per robot (m/s²)
         self.alive = np.ones(n, dtype=bool)
+        #: robots failed this tick for missing its deadline (a miss, though now dead)
+        self._missed_by_failed = 0
         self.channel = Channel(setup.channel, n, np.random.default_rng([setup.seed, 0xC4A7]))
         self.events = setup.events
         self.log = event_log
@@ -289,6 +291,8 @@ class WorldCore:
             misses = len(self.missing())
         else:
             misses = int(np.count_nonzero(self.alive & (self.k - self._last_cmd_k > stale_after)))
+        misses += self._missed_by_failed
+        self._missed_by_failed = 0
 
         sent = self._transmit(t)
         # Commands: a missing answer holds the last command (counted as a deadline miss).
@@ -368,9 +372,12 @@ class WorldCore:
         return float(np.sum(self._tx_radius[live] ** 2) / np.sum(lmax**2))
 
     # --- robots that stop and start -----------------------------------------------------
-    def fail_robot(self, i: int) -> None:
+    def fail_robot(self, i: int, missed_deadline: bool = False) -> None:
         """Robot i is dead from this tick (a kill event, or its agent died): its radio is
-        silent, u = 0 and its body coasts, still sensed by the others."""
+        silent, u = 0 and its body coasts, still sensed by the others. ``missed_deadline``:
+        it fails for missing this tick's deadline, which counts as a miss of this tick."""
+        if missed_deadline:
+            self._missed_by_failed += 1
         self.alive[i] = False
         self._logical[i] = set()
         self._tx_radius[i] = 0.0

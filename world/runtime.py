@@ -332,7 +332,7 @@ class WorldRuntime:
             self._answered.set()
 
     # --- faults ------------------------------------------------------------------------
-    def _agent_failed(self, rid: int, reason: str) -> AgentFailure:
+    def _agent_failed(self, rid: int, reason: str, missed_deadline: bool = False) -> AgentFailure:
         core = self.core
         failure = self.faults.agent_failed(rid, core.t, core.k, reason)
         log.warning("robot %d failed at tick %d (t = %.2f s): %s", rid, core.k, core.t, reason)
@@ -340,7 +340,7 @@ class WorldRuntime:
             self.events.log(core.t, "agent_failed", robot=rid, tick=core.k, reason=reason)
         if self.policy.on_agent_failure == "fail" and self._fatal is None:
             self._fatal = RunAborted(f"the agent of robot {rid} failed: {reason}")
-        core.fail_robot(rid)
+        core.fail_robot(rid, missed_deadline)
         self._failed.add(rid)
         self._missed.pop(rid, None)
         self._owed.discard(rid)
@@ -691,7 +691,7 @@ class WorldRuntime:
         for rid in late:
             n = self._missed[rid] = self._missed.get(rid, 0) + 1
             if n >= self.policy.missed_deadlines:
-                self._agent_failed(rid, f"missed {n} consecutive deadlines")
+                self._agent_failed(rid, f"missed {n} consecutive deadlines", missed_deadline=True)
 
     # --- realtime clock ------------------------------------------------------------------
     async def _run_realtime(self, every: int) -> None:
