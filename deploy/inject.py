@@ -220,6 +220,13 @@ def _from_run_dir(args: argparse.Namespace) -> None:
         args.credentials = str(cred)
 
 
+def _ended_hint(args: argparse.Namespace) -> str:
+    """Why the run may not answer: it has ended, if its directory holds its metrics."""
+    run_dir = Path(args.run_dir) if args.run_dir is not None else Path("runs") / args.run_id
+    metrics = run_dir / "metrics.json"
+    return f" (the run has ended: {metrics} is written)" if metrics.is_file() else ""
+
+
 def event_document(args: argparse.Namespace) -> dict[str, Any]:
     """The injection document of parsed EVENT arguments; ValueError names the argument."""
     form = args.event
@@ -403,7 +410,7 @@ def cmd_inject(args: argparse.Namespace) -> int:
         with client_access(access):
             ack = inject(args.run_id, document, connect, args.timeout, keyring)
     except (InjectError, ValueError) as exc:
-        print(f"swarm inject: {exc}", file=sys.stderr)
+        print(f"swarm inject: {exc}{_ended_hint(args)}", file=sys.stderr)
         return 1
     print(f"applied at tick {ack.k} (t = {ack.t:g} s): {ack.message}")
     return 0

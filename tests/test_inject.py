@@ -653,6 +653,28 @@ def test_the_run_directory_gives_the_endpoints_and_keys(
     assert "connect.txt: cannot be read" in capsys.readouterr().err
 
 
+def test_a_run_that_has_ended_is_named_as_such(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An inject into a finished run (its router gone with it) says the run has ended,
+    not only that it could not connect."""
+    from deploy.rundir import write_connect
+    from protocol.transport import free_loopback_port
+
+    monkeypatch.chdir(tmp_path)
+    run_dir = tmp_path / "runs" / "done1"
+    run_dir.mkdir(parents=True)
+    write_connect(run_dir, [f"tcp/127.0.0.1:{free_loopback_port()}"])  # nobody there
+    argv = ["inject", "--run-id", "done1", "--insecure", "--timeout", "1", "kill", "3"]
+    args = _cli().parse_args(argv)
+    assert args.func(args) == 1
+    assert "has ended" not in capsys.readouterr().err  # still going, for all it knows
+    (run_dir / "metrics.json").write_text("{}")
+    args = _cli().parse_args(argv)
+    assert args.func(args) == 1
+    assert "(the run has ended: runs/done1/metrics.json is written)" in capsys.readouterr().err
+
+
 def test_cmd_inject_needs_the_swarm_key_or_insecure(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
