@@ -7,7 +7,10 @@ reported as truncated instead of failing. :func:`rebuild` feeds the recorded tic
 records to a fresh :class:`world.tick.RunRecord` built from the recorded
 configuration — the same sequence the world fed its own, hence the same metrics and
 trajectory bit for bit — and writes the run directory's outputs. :func:`salvage` is
-what the launcher calls when the world died or the run was interrupted.
+what the launcher calls when the world died or the run was interrupted. A recording
+without the world's summary has no fault keys: :func:`fault_metrics` replays them from
+the run's events.jsonl, and :func:`unrecorded_metrics` is what a run that recorded
+nothing at all leaves.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ import os
 import struct
 import sys
 import zlib
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -30,9 +34,13 @@ from mcap.stream_reader import StreamReader
 
 from deploy.config import config_from_json
 from world.core import WorldSetup, setup_from_config
+from world.faults import FaultRecord
 from world.metric_table import LAUNCHER_KEYS
 from world.recording import RECORDING_NAME, TOPICS
 from world.tick import RunRecord, TickRecord, tick_from_plain
+
+if TYPE_CHECKING:
+    from deploy.config import SwarmConfig
 
 log = logging.getLogger("swarm.report")
 
@@ -41,9 +49,11 @@ __all__ = [
     "RecordingError",
     "add_report_parser",
     "cmd_report",
+    "fault_metrics",
     "read_recording",
     "rebuild",
     "salvage",
+    "unrecorded_metrics",
 ]
 
 
@@ -202,7 +212,10 @@ def rebuild(
     is of the same complete run. A
     recording without the summary or the final sample gives ``complete: false`` with
     ``incomplete_reason`` (the caller's, else where the recording ends); wall_s is then
-    the writer's clock at the last tick and bad_messages null. A whole recording keeps
+    the writer's clock at the last tick and bad_messages null. A recording without the
+    summary gets the fault keys :func:`fault_metrics` replays from run_dir/events.jsonl
+    (the recording's events without that file); beacons_lost_in_transport and
+    bad_messages_by_reason, which no event records, stay out. A whole recording keeps
     the world's own ``complete``/``incomplete_reason`` (true if it has none). Returns the
     metrics.
     Raises :class:`RecordingError` if there is nothing to rebuild from.
@@ -220,7 +233,12 @@ def rebuild(
         rr.add(rec)
     if contents.final is not None:
         rr.finish(contents.final)
-    metrics = {**_metrics(rr, contents, incomplete_reason), **density_metrics(cfg)}
+    faults: dict[str, Any] = {}
+    if contents.summary is None:  # the world's own fault keys are lost: replay them
+        events = read_events(run_dir / "events.jsonl")
+        recorded = contents.events if events is None else events
+        faults = fault_metrics(recorded, rr.setup.n, t_end=contents.last_t)
+    metrics = {**_metrics(rr, contents, incomplete_reason, faults), **density_metrics(cfg)}
     metrics = dict(sorted({**_launcher_timings(out, metrics), **metrics}.items()))
     out.mkdir(parents=True, exist_ok=True)
     write_world_outputs(_Rebuilt(rr), metrics, out)
@@ -254,8 +272,12 @@ def _launcher_timings(out: Path, metrics: dict[str, Any]) -> dict[str, Any]:
     return {k: old[k] for k in LAUNCHER_KEYS if k in old}
 
 
-def _metrics(rr: RunRecord, contents: Contents, incomplete_reason: str | None) -> dict[str, Any]:
-    recorded = dict(contents.summary or {})
+def _metrics(
+    rr: RunRecord, contents: Contents, incomplete_reason: str | None, faults: dict[str, Any]
+) -> dict[str, Any]:
+    """``faults`` (replayed from the events) stand in for the world's summary when the
+    recording has none; a recorded summary's own fault keys are the world's word."""
+    recorded = dict(contents.summary) if contents.summary is not None else dict(faults)
     wall = recorded.get("wall_s", contents.wall_s if contents.summary is None else None)
     computed = rr.summary({"wall_s": wall, "bad_messages": recorded.get("bad_messages")})
     metrics = {**recorded, **computed}
@@ -286,6 +308,140 @@ def salvage(run_dir: Path, reason: str, figures: bool = True) -> dict[str, Any] 
     except (ValueError, OSError, KeyError, TypeError) as exc:  # RecordingError is a ValueError
         log.warning("%s: nothing salvaged (%s: %s)", path, type(exc).__name__, exc)
         return None
+
+
+def unrecorded_metrics(
+    cfg: SwarmConfig, reason: str, events: list[dict[str, Any]] | None
+) -> dict[str, Any]:
+    """The metrics.json of a run that recorded no tick (it failed or was interrupted
+    while starting): ``complete: false`` with ``incomplete_reason``, the configuration's
+    robots, area_m2 and density_per_m2, ``ticks`` 0 and ``duration_s`` 0.0 (simulated
+    time, of which there was none — not the duration planned, config.json has that),
+    and the fault keys :func:`fault_metrics` replays from ``events`` (events.jsonl's
+    objects; none without the file: the world never started)."""
+    from deploy.rundir import density_metrics
+
+    n = len(cfg.robots)
+    faults = {} if events is None else fault_metrics(events, n)
+    base = {"complete": False, "incomplete_reason": reason, "robots": n}
+    out = {**faults, **base, "ticks": 0, "duration_s": 0.0, **density_metrics(cfg)}
+    return dict(sorted(out.items()))
+
+
+#: FaultRecord.metrics keys that no event records (the world's count of gaps in the
+#: beacons' sequence numbers): a run replayed from its events leaves them out.
+UNRECORDED_FAULT_KEYS = ("beacons_lost_in_transport",)
+
+
+def fault_metrics(
+    events: Iterable[Mapping[str, Any]], n_robots: int, t_end: float | None = None
+) -> dict[str, Any]:
+    """The fault keys of metrics.json, replayed from a run's events (events.jsonl's
+    objects, in order) into a :class:`world.faults.FaultRecord`, as the world fed its
+    own; its :meth:`~world.faults.FaultRecord.metrics` gives them (degraded included),
+    less :data:`UNRECORDED_FAULT_KEYS`.
+
+    agent_failed lines are failures; an agent_exit line just before the agent_failed
+    of the same robot that it caused (reason "agent process …") gives that failure its
+    status, as the world does; any other agent_exit attaches its status to the robot's
+    latest failure. agent_restarted lines are restarts. A transport_restored line ends
+    the outage its transport_outage line began after its ``outage_s`` (wall seconds,
+    as the world measured it). An outage still open at the end counts up to the later
+    of ``t_end`` (the recording's last tick, s) and the last event's t, in simulated
+    seconds from its start: under the sim clock, whose time stands still in an outage,
+    a lower bound. A line that does not fit (no robot, one out of range, a bad field)
+    is skipped with a warning: a replay never raises.
+    """
+    record = FaultRecord(n_robots)
+    outage_since = 0.0
+    pending: tuple[int, int] | None = None  # the agent_exit just before: (robot, status)
+    t_last = 0.0 if t_end is None else float(t_end)
+    for no, event in enumerate(events, start=1):
+        kind = event.get("kind")
+        try:
+            t, robot, status, tick, reason, lasted = _fault_fields(event, n_robots)
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("event %d (%s) left out of the fault metrics: %s", no, kind, exc)
+            continue
+        t_last = max(t_last, t)
+        caused = (
+            kind == "agent_failed"
+            and pending is not None
+            and pending[0] == robot
+            and reason.startswith("agent process ")
+        )
+        if pending is not None and not caused:
+            record.agent_exited(*pending)
+        cause_status = pending[1] if caused and pending is not None else None
+        pending = None
+        if kind == "agent_exit":
+            pending = (robot, status)
+        elif kind == "agent_failed":
+            record.agent_failed(robot, t, tick, reason).status = cause_status
+        elif kind == "agent_restarted":
+            record.agent_restarted(robot)
+        elif kind == "transport_outage" and record.outage_started(t):
+            outage_since = t
+        elif kind == "transport_restored":
+            record.outage_ended(t if lasted is None else outage_since + lasted)
+    if pending is not None:
+        record.agent_exited(*pending)
+    metrics = record.metrics(t_last)
+    for key in UNRECORDED_FAULT_KEYS:
+        metrics.pop(key)
+    return metrics
+
+
+def _fault_fields(
+    event: Mapping[str, Any], n_robots: int
+) -> tuple[float, int, int, int, str, float | None]:
+    """(t, robot, status, tick, reason, outage_s) of a fault event, as its kind has
+    them (-1, "" or None for those it has not); ValueError, KeyError or TypeError for
+    a field that is missing or wrong."""
+    kind = event.get("kind")
+    t = float(event["t"])
+    robot = status = tick = -1
+    reason, lasted = "", None
+    if kind in _ROBOT_EVENTS:
+        robot = int(event["robot"])
+        if not 0 <= robot < n_robots:
+            raise ValueError(f"robot {robot} is not one of the {n_robots}")
+    if kind == "agent_exit":
+        status = int(event["status"])
+    elif kind == "agent_failed":
+        tick, reason = int(event["tick"]), str(event["reason"])
+    elif kind == "transport_restored" and event.get("outage_s") is not None:
+        lasted = float(event["outage_s"])
+    return t, robot, status, tick, reason, lasted
+
+
+_ROBOT_EVENTS = frozenset({"agent_failed", "agent_exit", "agent_restarted"})
+
+
+def read_events(path: Path) -> list[dict[str, Any]] | None:
+    """The objects of an events.jsonl; None without the file or if it cannot be read
+    (warned). A line that is not a JSON object with a time is skipped (a last line a
+    crash cut short, or damage); never raises."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        log.warning("%s: cannot be read (%s)", path, exc)
+        return None
+    out: list[dict[str, Any]] = []
+    for no, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError:
+            obj = None
+        if isinstance(obj, dict) and isinstance(obj.get("t"), int | float):
+            out.append(obj)
+        else:
+            log.warning("%s: line %d is not an event, left out", path, no)
+    return out
 
 
 # --------------------------------------------------------------------------- CLI
