@@ -240,10 +240,17 @@ async def _until_done(
 
 
 async def _collect(
-    sup: Supervisor, d: Done, out_dir: Path, t_start: float, dropped: dict[str, int]
+    sup: Supervisor,
+    d: Done,
+    out_dir: Path,
+    t_start: float,
+    dropped: dict[str, int],
+    router_up: bool = True,
 ) -> dict:
     """After `done`: let everyone exit, check how they did, read the world's metrics
-    and add the messages the launcher itself dropped (``dropped``, by reason)."""
+    and add the messages the launcher itself dropped (``dropped``, by reason).
+    ``router_up`` False: the launcher has no router link, so the agents cannot hear
+    the world's shutdown; the supervisor ends them (no failure: the run is complete)."""
     log_dir = sup.log_dir
     if not d.ok:
         # A child that died (the zygote, say) is the cause; the world's reason would
@@ -251,7 +258,7 @@ async def _collect(
         raise sup.cause() or RunFailed(
             f"world: {d.reason} (see {log_dir / 'world.log'})", role="world", name="world"
         )
-    stuck = await sup.wait_exits(EXIT_TIMEOUT_S)
+    stuck = await sup.wait_exits(EXIT_TIMEOUT_S, router_up=router_up)
     if stuck:
         log.warning("killing children that did not exit after shutdown: %s", stuck)
     failed = sup.failed_at_shutdown()
@@ -330,6 +337,20 @@ def _authenticated(
     return SecureTransport(raw, ring, counting(bad, log))
 
 
+def _world_end_reason(events: Path) -> str | None:
+    """The reason a failed world gave in its last event (``end``, ``ok: false``), if any
+    (deploy/roles.py logs it before the world exits)."""
+    try:
+        lines = events.read_text(encoding="utf-8").splitlines()
+        last = json.loads(lines[-1]) if lines else None
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if isinstance(last, dict) and last.get("kind") == "end" and last.get("ok") is False:
+        reason = last.get("reason")
+        return reason if isinstance(reason, str) and reason else None
+    return None
+
+
 def _supervisor(
     cfg: SwarmConfig, out_dir: Path, starter: Starter, tr: Any, world: _WorldMessages
 ) -> Supervisor:
@@ -342,6 +363,7 @@ def _supervisor(
         out_dir / "logs",
         publish_exit=_ExitPublisher(tr, cfg.run_id),
         complete=(out_dir / "metrics.json").exists,
+        world_reason=lambda: _world_end_reason(out_dir / "events.jsonl"),
     )
     world.on_shutdown = sup.shutdown_seen
     if starter.zygote is not None:
@@ -412,7 +434,7 @@ async def launch(
         for reason, n in raw.drops.items():  # dropped unread by the transport
             if n:
                 bad.add(reason, n)
-        return await _collect(sup, d, out_dir, t_start, bad.as_dict())
+        return await _collect(sup, d, out_dir, t_start, bad.as_dict(), router_up=raw.connected)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)

@@ -297,7 +297,7 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
     from world.faults import FaultPolicy
     from world.recorder import EventLog
     from world.recording import attach_recording
-    from world.runtime import WorldRuntime
+    from world.runtime import RunAborted, WorldRuntime
 
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -329,13 +329,20 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
         try:
             await rt.run(list(spec.connect), ready_timeout=spec.ready_timeout, on_finished=finished)
         except BaseException as exc:
-            events.log(rt.core.t, "end", ok=False, reason=f"{type(exc).__name__}: {exc}")
+            reason = f"{type(exc).__name__}: {exc}"
+            events.log(rt.core.t, "end", ok=False, reason=reason, wall_s=rt.wall_s)
             raise
         finally:
             recording.close()  # idempotent: a failed run keeps what it recorded
             events.close()
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    except RunAborted as exc:
+        # A named end of the run (a failed agent under `fail`, a lost transport): one
+        # line, no traceback; the launcher reads the reason from the `end` event.
+        log.error("run aborted: RunAborted: %s", exc)
+        return 1
     return 0
 
 

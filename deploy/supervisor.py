@@ -7,7 +7,9 @@ by the zygote, or as subprocesses), watches every exit and decides what it means
 - the **world** or the **zygote** ending before the run is over fails the run, naming
   it (:class:`RunFailed` with ``.role``) — except a world that exits 0 after writing
   its outputs: its exit status is the record of a complete run, even when its last
-  ``done`` message was lost;
+  ``done`` message was lost. A world that failed says why in one line (its ``end``
+  event, ``world_reason()``), and that is the failure, also when its ``done`` was lost
+  with the router;
 - an **agent** process ending (any status, a signal, or 0 while the run goes on) is
   published as ``ctl/agent_exit`` (:class:`protocol.messages.AgentExit`, the world
   records it) and logged; then ``cfg.faults.on_agent_failure`` decides: ``fail``
@@ -17,7 +19,9 @@ by the zygote, or as subprocesses), watches every exit and decides what it means
   then continues.
 
 Once the world has said ``shutdown`` agents leaving is expected; once the run is done
-(:meth:`Supervisor.finish`) every exit is. :meth:`Supervisor.terminate` ends whatever
+(:meth:`Supervisor.finish`) every exit is. Agents that cannot hear the shutdown
+because the router is gone are ended by the supervisor (:meth:`Supervisor.wait_exits`
+with ``router_up=False``), and that is no failure. :meth:`Supervisor.terminate` ends whatever
 is left: SIGTERM to each process group, SIGKILL after a grace — no orphans.
 """
 
@@ -106,6 +110,7 @@ class Supervisor:
 
     ``starter`` starts a spec; ``publish_exit`` sends an :class:`AgentExit` to the
     world (None: nowhere); ``complete()`` says whether the world's outputs are written;
+    ``world_reason()`` the one-line reason a failed world gave (None: it gave none);
     ``call_later`` is the loop's timer (injected by tests).
     """
 
@@ -116,6 +121,7 @@ class Supervisor:
         log_dir: Path,
         publish_exit: Callable[[AgentExit], None] | None = None,
         complete: Callable[[], bool] = lambda: False,
+        world_reason: Callable[[], str | None] = lambda: None,
         call_later: Callable[..., Any] | None = None,
         done_grace_s: float = DONE_GRACE_S,
     ) -> None:
@@ -128,6 +134,8 @@ class Supervisor:
         #: restarted agent processes, and those of them ended at the end of the run
         self.restarted: list[Child] = []
         self.late: list[Child] = []
+        #: agents ended at the end of the run because the router was gone
+        self.unreachable: list[Child] = []
         self.budget = RestartBudget(faults.max_restarts, faults.restart_backoff_s)
         self.failure: RunFailed | None = None
         #: set on a failure, or when the world ended the run by its exit status alone
@@ -136,6 +144,7 @@ class Supervisor:
         self.over = False  # the run is done: every exit is expected
         self._publish_exit = publish_exit
         self._complete = complete
+        self._world_reason = world_reason
         self._call_later = call_later or asyncio.get_running_loop().call_later
         self._grace = done_grace_s
         self._timers: list[Any] = []
@@ -174,13 +183,22 @@ class Supervisor:
         self._timers.clear()
         self.starter.close()
 
-    async def wait_exits(self, timeout: float) -> list[Child]:
+    async def wait_exits(self, timeout: float, router_up: bool = True) -> list[Child]:
         """Let the children exit by themselves; those still running after ``timeout`` s.
 
         A restarted agent that started as the run ended may have missed the world's
         shutdown (it would wait for a world that is gone): after the grace it is
-        ended, and that is no failure.
+        ended, and that is no failure. With ``router_up`` False no agent can hear the
+        shutdown (it would wait out its outage timeout): every agent still running is
+        ended now, and that is no failure either.
         """
+        if not router_up:
+            for child in self.children:
+                if child.role == "agent" and child.returncode is None:
+                    msg = "%s cannot hear the shutdown (the router is gone): ending it"
+                    log.warning(msg, child.name)
+                    self.unreachable.append(child)
+                    signal_child(child, signal.SIGTERM)
         await _wait_for_exits(self.restarted, self._grace)
         for child in self.restarted:
             if child.returncode is None:
@@ -192,7 +210,7 @@ class Supervisor:
 
     def failed_at_shutdown(self) -> list[tuple[str, int]]:
         """Children that failed, other than the agents the policy let go."""
-        expected = self.lost + self.late
+        expected = self.lost + self.late + self.unreachable
         return [
             (c.name, rc)
             for c in self.children
@@ -204,7 +222,7 @@ class Supervisor:
         zygote first: its children die with it)."""
         dead = [c for c in self.children if c.returncode not in (0, None) and c not in self.lost]
         dead.sort(key=lambda c: c.role != "zygote")
-        return exited_early(dead[0]) if dead else None
+        return self._failure_of(dead[0]) if dead else None
 
     async def terminate(self) -> None:
         """End every child that still runs (SIGTERM, then SIGKILL); no orphans."""
@@ -313,8 +331,19 @@ class Supervisor:
 
     def _fail(self, child: Child) -> None:
         if self.failure is None and not self.over:
-            self.failure = exited_early(child)
+            self.failure = self._failure_of(child)
             self.ended.set()
+
+    def _failure_of(self, child: Child) -> RunFailed:
+        """Why ``child`` ending fails the run: a failed world's own one-line reason when
+        it gave one (its ``done`` can be lost with the router), else its log's tail."""
+        if child.role == "world" and child.returncode != 0:
+            reason = self._world_reason()
+            if reason:
+                return RunFailed(
+                    f"world: {reason} (see {child.log_path})", role="world", name=child.name
+                )
+        return exited_early(child)
 
 
 async def _wait_for_exits(children: list[Child], timeout: float) -> None:

@@ -599,3 +599,58 @@ def test_every_kind_of_injection_acts_and_a_bad_one_changes_nothing(tmp_path: Pa
     assert rng[k >= k_chan].sum() > 0 and dlv[k >= k_chan].sum() == 0
     kinds = [e["kind"] for e in run.events()]
     assert kinds.count("inject") == 5
+
+
+def _outage_for_good(
+    tmp_path: Path, clock: str, duration: float, extra: str = ""
+) -> tuple[Run, float]:
+    """A run on an external router that is SIGKILLed at 30 % and never comes back; the
+    run and the time.monotonic() of the kill."""
+    port = free_loopback_port()
+    path = scenario(tmp_path, duration)
+    path.write_text(path.read_text() + extra)
+    with external_router(port) as start_router:
+        router = start_router()
+        run = Run(
+            [
+                *("--scenario", str(path), "--clock", clock),
+                *("--run-id", f"outage-for-good-{clock}"),
+                *("--connect", f"tcp/127.0.0.1:{port}"),
+            ],
+            tmp_path / "run",
+        )
+        run.wait_progress(0.3)
+        router.kill()  # SIGKILL, and no restart
+        router.communicate(timeout=30)
+        killed_at = time.monotonic()
+    return run, killed_at
+
+
+def test_a_router_lost_for_good_under_realtime_still_completes_the_run(tmp_path: Path) -> None:
+    """The world completes and writes its outputs; the agents, who cannot hear its
+    shutdown, are ended by the launcher instead of waiting out their 30 s."""
+    run, killed_at = _outage_for_good(tmp_path, "realtime", 12.0)
+    code, stdout, stderr = run.finish()
+    elapsed = time.monotonic() - killed_at
+    assert code == 0, stderr[-3000:]
+    m = run.metrics
+    assert m["complete"] is True and m["degraded"] is True
+    assert m["transport_outages"] >= 1
+    assert "DEGRADED" in stdout and "transport outages" in stdout
+    assert "cannot hear the shutdown (the router is gone)" in stderr
+    assert "children failed at shutdown" not in stderr
+    assert elapsed < 20.0, f"the run ended {elapsed:.1f} s after the router's loss"
+    assert processes_mentioning("swarm agent outage-for-good-realtime") == []
+
+
+def test_a_router_lost_for_good_under_sim_fails_the_run_in_one_line(tmp_path: Path) -> None:
+    run, _ = _outage_for_good(tmp_path, "sim", 400.0, "[faults]\noutage_timeout_s = 5\n")
+    code, _stdout, stderr = run.finish()
+    assert code == 1, stderr[-3000:]
+    assert "Traceback" not in stderr and 'File "' not in stderr, stderr[-3000:]
+    assert "FAILED: world: RunAborted: transport outage: the router not back after 5 s" in stderr
+    m = run.metrics
+    assert m["complete"] is False
+    assert "transport outage: the router not back after 5 s" in m["incomplete_reason"]
+    assert "Traceback" not in m["incomplete_reason"]
+    assert 'File "' not in m["incomplete_reason"]

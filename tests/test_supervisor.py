@@ -420,3 +420,56 @@ async def test_a_restart_too_late_for_the_shutdown_is_ended_without_failing(
     assert stuck == [late] and run.sup.late == [late]
     late.exit(-15)  # what the supervisor's SIGTERM does to it
     assert run.sup.failed_at_shutdown() == []
+
+
+@pytest.mark.asyncio
+async def test_a_failed_world_that_gave_its_reason_fails_the_run_with_it(tmp_path: Path) -> None:
+    """Its `done` lost with the router, the world's own one-line reason (its `end`
+    event) is the failure, not its log's tail (a traceback)."""
+    run = Run(tmp_path, "continue")
+    reason = "RunAborted: transport outage: the router not back after 30 s"
+    run.sup._world_reason = lambda: reason
+    await run.start()
+    await run.exit("world", 1)
+    failure = run.sup.failure
+    assert failure is not None and (failure.role, failure.name) == ("world", "world")
+    assert str(failure).startswith(f"world: {reason} (see ")
+    assert "last lines" not in str(failure) and "\n" not in str(failure)
+    assert run.sup.cause() is not None and str(run.sup.cause()) == str(failure)
+
+
+@pytest.mark.asyncio
+async def test_agents_behind_a_lost_router_are_ended_at_the_end_without_failing(
+    tmp_path: Path,
+) -> None:
+    run = Run(tmp_path, "continue")
+    await run.start(n=3)
+    await run.exit("agent-2", 0)  # this one heard the shutdown before the router went
+    run.outputs_written = True
+    await run.exit("world", 0)  # its `done` lost with the router
+    run.sup.finish()
+    waiting = asyncio.ensure_future(run.sup.wait_exits(timeout=5.0, router_up=False))
+    await _settle()
+    ended = [run.child("agent-0"), run.child("agent-1")]
+    assert run.sup.unreachable == ended
+    for child in ended:
+        child.exit(-15)  # what the supervisor's SIGTERM does to them
+    assert await asyncio.wait_for(waiting, 5.0) == []
+    assert run.sup.failed_at_shutdown() == []
+
+
+@pytest.mark.asyncio
+async def test_an_agent_failing_at_shutdown_with_the_router_up_is_a_failure(
+    tmp_path: Path,
+) -> None:
+    run = Run(tmp_path, "continue")
+    await run.start(n=2)
+    run.sup.shutdown_seen()
+    await run.exit("agent-0", 0)
+    await run.exit("agent-1", 1)
+    run.outputs_written = True
+    await run.exit("world", 0)
+    run.sup.finish()
+    assert await asyncio.wait_for(run.sup.wait_exits(timeout=0.01, router_up=True), 5.0) == []
+    assert run.sup.unreachable == []
+    assert run.sup.failed_at_shutdown() == [("agent-1", 1)]

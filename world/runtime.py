@@ -456,6 +456,7 @@ class WorldRuntime:
             tr = SecureTransport(raw, self.keyring, counting(self.bad, log))
         self._tr = tr
         ok, reason = False, "aborted"
+        t0: float | None = None
         try:
             self._subscribe(tr)
             await self._wait_ready(ready_timeout)
@@ -478,6 +479,8 @@ class WorldRuntime:
             return metrics
         except BaseException as exc:
             reason = f"{type(exc).__name__}: {exc}"
+            if t0 is not None:  # an aborted run's wall time too, up to the abort
+                self.wall_s = time.perf_counter() - t0
             raise
         finally:
             try:
