@@ -136,6 +136,8 @@ class _WorldMessages:
         tr.subscribe(keys.ctl(run_id, "progress"), self._progress)
         tr.subscribe(keys.ctl(run_id, "shutdown"), self._shutdown)
         tr.subscribe(keys.ctl(run_id, "done"), self._done)
+        self.on_agent_lost: Callable[[int, str], None] = lambda _robot, _reason: None
+        tr.subscribe(keys.ctl(run_id, "agent_lost"), self._agent_lost)
 
     def _progress(self, _key: str, payload: bytes) -> None:
         from protocol.messages import Progress, decode_or_count
@@ -156,6 +158,13 @@ class _WorldMessages:
 
         if decode_or_count(payload, Shutdown, self._bad, log) is not None:
             self.on_shutdown()
+
+    def _agent_lost(self, _key: str, payload: bytes) -> None:
+        from protocol.messages import AgentLost, decode_or_count
+
+        msg = decode_or_count(payload, AgentLost, self._bad, log)
+        if msg is not None:
+            self.on_agent_lost(msg.id, msg.reason)
 
     def _done(self, _key: str, payload: bytes) -> None:
         from protocol.messages import Done, decode_or_count
@@ -366,6 +375,7 @@ def _supervisor(
         world_reason=lambda: _world_end_reason(out_dir / "events.jsonl"),
     )
     world.on_shutdown = sup.shutdown_seen
+    world.on_agent_lost = sup.agent_lost
     if starter.zygote is not None:
         sup.adopt(starter.zygote)
     return sup

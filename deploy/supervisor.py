@@ -148,6 +148,8 @@ class Supervisor:
         self._call_later = call_later or asyncio.get_running_loop().call_later
         self._grace = done_grace_s
         self._timers: list[Any] = []
+        #: robots the world failed while their agent process ran on (ctl/agent_lost)
+        self._lost_by_world: set[int] = set()
         self._watchers: set[asyncio.Future[int]] = set()
         self._starting: set[asyncio.Future[Child]] = set()
 
@@ -271,7 +273,26 @@ class Supervisor:
         if not self.over:
             self._fail(world)
 
+    def agent_lost(self, robot: int, reason: str) -> None:
+        """The world failed ``robot`` while its agent process may still run (it stopped
+        answering, or its token went: ctl/agent_lost). Once every robot of that process
+        is failed so, the process is ended (SIGKILL, a stopped one too), and its exit
+        goes through the failure policy like any other: a fresh agent under
+        ``restart``, and a hung process never comes back as the robot's agent."""
+        if self.agents_leaving:
+            return
+        self._lost_by_world.add(robot)
+        for child in self.children:
+            ids = child.spec.ids if child.spec is not None else ()
+            running = child.role == "agent" and child.returncode is None
+            if running and robot in ids and set(ids) <= self._lost_by_world:
+                msg = "%s: the world failed robot(s) %s (%s): ending the process"
+                log.warning(msg, child.name, compact_ids(ids), reason)
+                signal_child(child, signal.SIGKILL)
+
     def _agent_exited(self, agent: Child) -> None:
+        if agent.spec is not None:
+            self._lost_by_world.difference_update(agent.spec.ids)
         if self.agents_leaving:
             return
         if agent.returncode == 0:

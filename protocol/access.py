@@ -235,6 +235,7 @@ _WORLD_GRANTS: Final = Grants(
         "ctl/progress",
         "ctl/done",
         "ctl/inject/ack",
+        "ctl/agent_lost",
     ),
     subscribe=("tx/*", "cmd/*", "ctl/report/*", "ctl/agent_exit", "ctl/inject"),
     tokens=("ctl/alive/world/0",),
@@ -242,7 +243,7 @@ _WORLD_GRANTS: Final = Grants(
 )
 _LAUNCHER_GRANTS: Final = Grants(
     publish=("ctl/agent_exit",),
-    subscribe=("ctl/progress", "ctl/shutdown", "ctl/done"),
+    subscribe=("ctl/progress", "ctl/shutdown", "ctl/done", "ctl/agent_lost"),
     tokens=("ctl/alive/launcher/0",),
     watch=("ctl/alive/**",),
 )

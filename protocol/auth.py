@@ -80,7 +80,7 @@ _PER_ROBOT = re.compile(
     r"(tx|cmd|rx|state|ctl/restart|ctl/shutdown|ctl/report)/(0|[1-9][0-9]{0,9})"
 )
 _WORLD_KEYS: Final = frozenset(
-    {"clock", "ctl/shutdown", "ctl/progress", "ctl/done", "ctl/inject/ack"}
+    {"clock", "ctl/shutdown", "ctl/progress", "ctl/done", "ctl/inject/ack", "ctl/agent_lost"}
 )
 _FROM_ROBOT: Final = frozenset({"tx", "cmd", "ctl/report"})
 

@@ -62,6 +62,7 @@ __all__ = [
     "MESSAGES",
     "SCHEMA_VERSION",
     "AgentExit",
+    "AgentLost",
     "AgentReport",
     "BadMessageCounter",
     "Beacon",
@@ -1584,6 +1585,18 @@ class AgentExit(Message):
     ids: tuple[int, ...] = int_list_field(max_len=MAX_BEACONS)
     status: int = int_field(low=-MAX_INT)
     restarting: bool = bool_field()
+
+
+@message(key="ctl/agent_lost")
+class AgentLost(Message):
+    """Control (ctl/agent_lost): the world failed robot ``id`` while its agent process
+    may still run (it stopped answering, or its liveliness token went); ``reason`` is
+    the world's. The launcher, which owns the process, ends it, so that its failure
+    policy applies (a fresh agent under ``restart``) and a hung process cannot come
+    back as the failed robot's agent."""
+
+    id: int = int_field()
+    reason: str = str_field(MAX_TEXT_CHARS)
 
 
 @message(key="ctl/inject")

@@ -268,6 +268,45 @@ def test_an_agent_that_dies_before_the_start_does_not_hold_the_run(
         assert np.abs(traj["u"][:, 3]).max() > 0.0
 
 
+@pytest.mark.parametrize("policy", ["continue", "restart"])
+def test_a_hung_agent_is_ended_and_its_policy_applies(tmp_path: Path, policy: str) -> None:
+    """SIGSTOP, not SIGKILL: the process lives on but answers nothing. The world fails
+    its robot after 3 missed deadlines and tells the launcher, which ends the process;
+    under ``restart`` a fresh agent takes the robot back, under ``continue`` the hung
+    process is gone and cannot come back as its agent."""
+    run_id = f"faults-hung-{policy}"
+    run = Run(
+        [
+            *("--scenario", str(scenario(tmp_path, 60.0)), "--run-id", run_id),
+            *("--on-agent-failure", policy, "--deadline", "0.5"),
+        ],
+        tmp_path / "run",
+    )
+    run.wait_progress(0.2)
+    victim = pid_of(f"swarm agent {run_id} 2")
+    os.kill(victim, signal.SIGSTOP)
+    try:
+        run.wait_line(lambda line: "the world failed robot(s) 2" in line, 60.0)
+        code, stdout, stderr = run.finish()
+    finally:
+        with suppress(ProcessLookupError):
+            os.kill(victim, signal.SIGCONT)
+    assert code == 0, stderr[-3000:]
+    m = run.metrics
+    assert m["degraded"] is True and "DEGRADED" in stdout
+    (failure,) = m["agent_failures"]
+    assert failure["robot"] == 2 and "missed 3 consecutive deadlines" in failure["reason"]
+    assert failure["status"] == -signal.SIGKILL, failure  # the supervisor ended it
+    traj = run.trajectory()
+    if policy == "restart":
+        assert m["agent_restarts"] == 1
+        assert traj["alive"][-1, 2]  # the fresh agent has the robot
+    else:
+        assert m["agent_restarts"] == 0
+        assert not traj["alive"][-1, 2]
+        assert processes_mentioning(f"swarm agent {run_id} 2") == []
+
+
 # --- the router goes away and comes back ------------------------------------------------
 
 

@@ -28,6 +28,7 @@ from protocol.messages import (
     MESSAGES,
     SCHEMA_VERSION,
     AgentExit,
+    AgentLost,
     AgentReport,
     BadMessageCounter,
     Beacon,
@@ -51,8 +52,8 @@ from protocol.messages import (
 )
 
 ALL_TYPES: list[type[Message]] = [
-    Beacon, RxBatch, Sensed, State, Command, Clock, Shutdown, Progress, Done, AgentExit, Inject,
-    InjectAck, AgentReport,
+    Beacon, RxBatch, Sensed, State, Command, Clock, Shutdown, Progress, Done, AgentExit,
+    AgentLost, Inject, InjectAck, AgentReport,
 ]  # fmt: skip
 
 BEACON = Beacon(
@@ -103,6 +104,7 @@ SAMPLES: list[Message] = [
     Done(ok=False, reason="deadline misses", out_dir="/tmp/run-1"),
     AgentExit(ids=(3, 1, 2), status=-9, restarting=True),
     AgentExit(ids=(), status=0, restarting=False),
+    AgentLost(id=4, reason="missed 3 consecutive deadlines"),
     Inject("req-1", {"type": "channel", "channel": {"loss": "bernoulli", "p": 0.1}, "ids": [1]}),
     InjectAck("req-1", True, "channel: bernoulli p=0.1", 42, 4.2),
     InjectAck("req-2", False, "unknown robot 99", -1, 0.0),

@@ -473,3 +473,36 @@ async def test_an_agent_failing_at_shutdown_with_the_router_up_is_a_failure(
     assert await asyncio.wait_for(run.sup.wait_exits(timeout=0.01, router_up=True), 5.0) == []
     assert run.sup.unreachable == []
     assert run.sup.failed_at_shutdown() == [("agent-1", 1)]
+
+
+@pytest.mark.asyncio
+async def test_a_process_the_world_lost_is_ended_once_all_its_robots_are(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """ctl/agent_lost: the world failed robots whose process runs on (hung). A packed
+    process is ended (SIGKILL) only when every robot of it is lost so; after its exit
+    its robots are forgotten (a fresh process starts clean); none after the shutdown."""
+    import signal
+
+    import deploy.supervisor as supervisor
+
+    signalled: list[tuple[str, int]] = []
+    monkeypatch.setattr(supervisor, "signal_child", lambda c, sig: signalled.append((c.name, sig)))
+    run = Run(tmp_path, "restart")
+    await run.sup.start(_world())
+    await run.sup.start(_agents(0, 1))
+    await run.sup.start(_agents(2))
+    run.sup.agent_lost(0, "missed 3 consecutive deadlines")
+    assert signalled == []  # robot 1 of that process still answers
+    run.sup.agent_lost(1, "missed 3 consecutive deadlines")
+    run.sup.agent_lost(2, "liveliness token lost")
+    assert signalled == [("agents-0-1", signal.SIGKILL), ("agent-2", signal.SIGKILL)]
+    await run.exit("agents-0-1", -9)  # the SIGKILL lands: the restart policy applies
+    assert run.published[-1].ids == (0, 1) and run.published[-1].restarting
+    await run.advance(0.5)  # the fresh process of robots 0-1
+    signalled.clear()
+    run.sup.agent_lost(0, "missed 3 consecutive deadlines")
+    assert signalled == []  # robot 1's earlier loss was the old process's
+    run.sup.shutdown_seen()
+    run.sup.agent_lost(1, "liveliness token lost")
+    assert signalled == []

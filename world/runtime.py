@@ -37,7 +37,9 @@ from collections.abc import Callable
 from protocol import keys
 from protocol.auth import Keyring, SecureTransport, counting
 from protocol.messages import (
+    MAX_TEXT_CHARS,
     AgentExit,
+    AgentLost,
     AgentReport,
     BadMessageCounter,
     Beacon,
@@ -51,7 +53,7 @@ from protocol.messages import (
     decode_or_count,
     encode,
 )
-from protocol.transport import Transport
+from protocol.transport import Transport, TransportError
 from world.core import WorldCore, WorldSetup
 from world.faults import AgentFailure, FaultPolicy, FaultRecord, exit_reason
 from world.latency import LatencyHistogram
@@ -221,7 +223,7 @@ class WorldRuntime:
             return
         if self._over or not self.core.alive[rid] or rid in self._failed:
             return  # failed meanwhile (the supervisor's word came first), or the run is over
-        self._agent_failed(rid, "liveliness token lost")
+        self._agent_lost(rid, "liveliness token lost")
 
     def _on_agent_exit(self, _key: str, payload: bytes) -> None:
         msg = decode_or_count(payload, AgentExit, self.bad, log)
@@ -332,6 +334,18 @@ class WorldRuntime:
             self._answered.set()
 
     # --- faults ------------------------------------------------------------------------
+    def _agent_lost(self, rid: int, reason: str, missed_deadline: bool = False) -> None:
+        """Robot ``rid`` failed while its agent process may still run (hung, cut off):
+        the launcher is told (ctl/agent_lost) and ends the process, so that its failure
+        policy applies and a hung process cannot come back as the robot's agent."""
+        self._agent_failed(rid, reason, missed_deadline)
+        if self._tr is not None and self._tr.connected:
+            msg = AgentLost(id=rid, reason=reason[:MAX_TEXT_CHARS])
+            try:
+                self._tr.publish(keys.ctl(self.run_id, "agent_lost"), encode(msg))
+            except TransportError as exc:
+                log.warning("robot %d: agent_lost not sent: %s", rid, exc)
+
     def _agent_failed(self, rid: int, reason: str, missed_deadline: bool = False) -> AgentFailure:
         core = self.core
         failure = self.faults.agent_failed(rid, core.t, core.k, reason)
@@ -694,7 +708,7 @@ class WorldRuntime:
         for rid in late:
             n = self._missed[rid] = self._missed.get(rid, 0) + 1
             if n >= self.policy.missed_deadlines:
-                self._agent_failed(rid, f"missed {n} consecutive deadlines", missed_deadline=True)
+                self._agent_lost(rid, f"missed {n} consecutive deadlines", missed_deadline=True)
 
     # --- realtime clock ------------------------------------------------------------------
     async def _run_realtime(self, every: int) -> None:
@@ -728,4 +742,4 @@ class WorldRuntime:
             return
         self._back_by = None
         for rid in self._away():
-            self._agent_failed(rid, "did not come back after the transport outage")
+            self._agent_lost(rid, "did not come back after the transport outage")
