@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import struct
 import sys
@@ -238,6 +239,9 @@ def rebuild(
         events = read_events(run_dir / "events.jsonl")
         recorded = contents.events if events is None else events
         faults = fault_metrics(recorded, rr.setup.n, t_end=contents.last_t)
+        end = next((e for e in reversed(recorded) if e.get("kind") == "end"), None)
+        if end is not None and (wall := _wall(end)) is not None:
+            faults["wall_s"] = wall  # to the world's end, past the last recorded tick
     metrics = {**_metrics(rr, contents, incomplete_reason, faults), **density_metrics(cfg)}
     metrics = dict(sorted({**_launcher_timings(out, metrics), **metrics}.items()))
     out.mkdir(parents=True, exist_ok=True)
@@ -346,14 +350,18 @@ def fault_metrics(
     status, as the world does; any other agent_exit attaches its status to the robot's
     latest failure. agent_restarted lines are restarts. A transport_restored line ends
     the outage its transport_outage line began after its ``outage_s`` (wall seconds,
-    as the world measured it). An outage still open at the end counts up to the later
-    of ``t_end`` (the recording's last tick, s) and the last event's t, in simulated
+    as the world measured it). An outage still open at the end counts up to the `end`
+    line, in wall seconds (both lines carry ``wall_s``, since the first tick); without
+    those (an older log, or no `end`: the world was killed), up to the later of
+    ``t_end`` (the recording's last tick, s) and the last event's t, in simulated
     seconds from its start: under the sim clock, whose time stands still in an outage,
     a lower bound. A line that does not fit (no robot, one out of range, a bad field)
     is skipped with a warning: a replay never raises.
     """
     record = FaultRecord(n_robots)
     outage_since = 0.0
+    outage_wall: float | None = None  # the open outage's start, wall s (if logged)
+    end_wall: float | None = None  # the `end` line's wall_s
     pending: tuple[int, int] | None = None  # the agent_exit just before: (robot, status)
     t_last = 0.0 if t_end is None else float(t_end)
     for no, event in enumerate(events, start=1):
@@ -381,11 +389,17 @@ def fault_metrics(
         elif kind == "agent_restarted":
             record.agent_restarted(robot)
         elif kind == "transport_outage" and record.outage_started(t):
-            outage_since = t
+            outage_since, outage_wall = t, _wall(event)
         elif kind == "transport_restored":
             record.outage_ended(t if lasted is None else outage_since + lasted)
+            outage_wall = None
+        elif kind == "end":
+            end_wall = _wall(event)
     if pending is not None:
         record.agent_exited(*pending)
+    if record.in_outage and outage_wall is not None and end_wall is not None:
+        # Open at the end: its length in wall seconds (the record's clock is t here).
+        record.outage_ended(outage_since + max(0.0, end_wall - outage_wall))
     metrics = record.metrics(t_last)
     for key in UNRECORDED_FAULT_KEYS:
         metrics.pop(key)
@@ -416,6 +430,12 @@ def _fault_fields(
 
 
 _ROBOT_EVENTS = frozenset({"agent_failed", "agent_exit", "agent_restarted"})
+
+
+def _wall(event: Mapping[str, Any]) -> float | None:
+    """An event's ``wall_s`` (s since the first tick), None if it has none."""
+    wall = event.get("wall_s")
+    return float(wall) if isinstance(wall, int | float) and math.isfinite(wall) else None
 
 
 def read_events(path: Path) -> list[dict[str, Any]] | None:

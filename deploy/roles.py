@@ -321,7 +321,7 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
     recording = attach_recording(rt.core, out, cfg.to_json(), live_port=spec.live_port)
 
     def finished(metrics: dict) -> None:
-        events.log(rt.core.t, "end", ok=True)
+        events.log(rt.core.t, "end", ok=True, wall_s=rt.wall_s)
         recording.close(metrics)
         write_world_outputs(rt.core, metrics, out)
 

@@ -151,6 +151,24 @@ def test_a_salvaged_run_has_its_outages(recorded: Path, tmp_path: Path) -> None:
     assert m is not None and m["transport_outage_s"] == pytest.approx(1.25 + 0.7)
 
 
+def test_an_outage_open_at_the_end_is_timed_in_wall_seconds_when_logged() -> None:
+    """The world logs wall_s (since the first tick) on a transport_outage and on its
+    end: an outage still open at the end lasts from one to the other, as the world
+    itself would have counted it (under the sim clock t stands still meanwhile)."""
+    from deploy.report import fault_metrics
+
+    events = [
+        {"t": 2.0, "kind": "transport_outage", "tick": 20, "wall_s": 4.0},
+        {"t": 2.0, "kind": "end", "ok": False, "reason": "RunAborted: …", "wall_s": 34.5},
+    ]
+    m = fault_metrics(events, 4, t_end=2.0)
+    assert (m["transport_outages"], m["degraded"]) == (1, True)
+    assert m["transport_outage_s"] == pytest.approx(30.5)
+    # Without the wall times: simulated seconds, as before (0 here: t stood still).
+    bare = [{k: v for k, v in e.items() if k != "wall_s"} for e in events]
+    assert fault_metrics(bare, 4, t_end=2.0)["transport_outage_s"] == 0.0
+
+
 def test_fault_replay_skips_what_does_not_fit() -> None:
     from deploy.report import fault_metrics
 

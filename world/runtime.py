@@ -130,6 +130,7 @@ class WorldRuntime:
         self.rt_phase_s = {"observe_publish": 0.0, "advance": 0.0, "receive_idle": 0.0}
         self.rt_overruns = 0  # periods whose work left no time to wait: the loop is behind
         self.wall_s = 0.0
+        self._t0: float | None = None  # perf_counter at the first tick
         self._started = False  # every agent was ready once: losses are failures now
         self._over = False  # the last tick is done: agents leaving now is expected
 
@@ -266,7 +267,10 @@ class WorldRuntime:
             if self.faults.outage_started(now):
                 log.warning("transport outage: the world lost its router at t = %.2f s", core.t)
                 if self.events is not None:
-                    self.events.log(core.t, "transport_outage", tick=core.k)
+                    # wall_s: since the first tick, as the `end` event's (a replay of
+                    # the log times an outage still open at the end in wall seconds)
+                    since = 0.0 if self._t0 is None else now - self._t0
+                    self.events.log(core.t, "transport_outage", tick=core.k, wall_s=since)
                 for handle in self._confirming.values():
                     handle.cancel()  # those tokens went with the link
                 self._confirming.clear()
@@ -474,7 +478,7 @@ class WorldRuntime:
         try:
             self._subscribe(tr)
             await self._wait_ready(ready_timeout)
-            t0 = time.perf_counter()
+            t0 = self._t0 = time.perf_counter()
             if self.clock == "sim":
                 await self._run_sim(progress_every)
             else:
