@@ -39,7 +39,7 @@ WAIT_S = 60.0
 REPO = Path(__file__).resolve().parents[1]
 
 _FLOODER = """
-import random, sys, time
+import random, select, sys, time
 import msgpack
 from protocol import keys
 from protocol.messages import Beacon, RxBatch, Sensed, State, encode
@@ -81,12 +81,21 @@ for i in range(flood):
     sent[kind] += 1
 elapsed = time.perf_counter() - start
 print("flooded", sent["oversize"], sent["valid"], sent["bad"], f"{elapsed:.3f}", flush=True)
-pub.publish(state_key, encode(State(robot, 10**9, 1e6, (7.0, 7.0), (0.0, 0.0))))
-print("legit", flush=True)
-assert sys.stdin.readline().strip() == "again"
-pub.publish(state_key, encode(State(robot, 10**9 + 1, 1e6 + 0.1, (8.0, 8.0), (0.0, 0.0))))
-print("legit", flush=True)
-sys.stdin.readline()
+
+
+def until(word, state):
+    # The legitimate state again every 0.2 s until the test has it (it says `word`), as
+    # the world sends a fresh state every tick: on a loaded host zenoh's router may drop
+    # what reaches a subscriber that is still busy with the flood.
+    print("legit", flush=True)
+    while True:
+        pub.publish(state_key, encode(state))
+        if select.select([sys.stdin], [], [], 0.2)[0]:
+            return sys.stdin.readline().strip() == word
+
+
+assert until("again", State(robot, 10**9, 1e6, (7.0, 7.0), (0.0, 0.0)))
+until("bye", State(robot, 10**9 + 1, 1e6 + 0.1, (8.0, 8.0), (0.0, 0.0)))
 pub.close()
 router.close()
 """
@@ -174,6 +183,7 @@ async def test_a_flood_leaves_the_subscriber_bounded_and_delivering(
     log = logging.getLogger("test.flood")
     newest: list[State] = []
     delivered = asyncio.Event()
+    want = [10**9]  # the tick of the legitimate state awaited (sent again until it comes)
 
     largest = [0]  # the largest payload a handler was given
 
@@ -182,7 +192,7 @@ async def test_a_flood_leaves_the_subscriber_bounded_and_delivering(
         state = decode_or_count(payload, State, bad, log)
         if state is not None:
             newest[:] = [state]
-            if state.k >= 10**9:
+            if state.k == want[0]:
                 delivered.set()
 
     def on_rx(_key: str, payload: bytes) -> None:
@@ -205,6 +215,7 @@ async def test_a_flood_leaves_the_subscriber_bounded_and_delivering(
         peak = sampler.stop()
         assert newest[0].pos == (7.0, 7.0)
         # ... and it keeps delivering.
+        want[0] = 10**9 + 1
         delivered.clear()
         proc.stdin.write("again\n")
         proc.stdin.flush()
