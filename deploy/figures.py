@@ -36,6 +36,7 @@ import numpy as np
 # _cases and make_study_figures are re-exported here.
 from deploy.study_report import _cases, make_study_figures, new_figure, save_figure  # noqa: F401
 from world import analysis, metric_table
+from world.recorder import read_event_log
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -387,32 +388,6 @@ class EventInterval:
     @property
     def instant(self) -> bool:
         return self.end <= self.start
-
-
-def read_event_log(path: Path) -> list[dict[str, Any]]:
-    """The lines of an events.jsonl ([] without the file). A last line cut short by a
-    crash is left out; any other line that is not a JSON object is a ValueError naming it."""
-    if not path.is_file():
-        return []
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read ({exc})") from exc
-    lines = text.split("\n")
-    out: list[dict[str, Any]] = []
-    for no, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError as exc:
-            if no == len(lines):  # no newline after it: the write was cut short
-                break
-            raise ValueError(f"{path}: line {no} is not JSON ({exc})") from exc
-        if not isinstance(obj, dict) or not isinstance(obj.get("t"), int | float):
-            raise ValueError(f"{path}: line {no}: expected an object with a time 't'")
-        out.append(obj)
-    return out
 
 
 def event_intervals(

@@ -349,11 +349,9 @@ def _authenticated(
 def _world_end_reason(events: Path) -> str | None:
     """The reason a failed world gave in its last event (``end``, ``ok: false``), if any
     (deploy/roles.py logs it before the world exits)."""
-    try:
-        lines = events.read_text(encoding="utf-8").splitlines()
-        last = json.loads(lines[-1]) if lines else None
-    except (OSError, UnicodeDecodeError, ValueError):
-        return None
+    from deploy.report import read_events
+
+    last = (read_events(events) or [None])[-1]
     if isinstance(last, dict) and last.get("kind") == "end" and last.get("ok") is False:
         reason = last.get("reason")
         return reason if isinstance(reason, str) and reason else None

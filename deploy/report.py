@@ -37,6 +37,7 @@ from deploy.config import config_from_json
 from world.core import WorldSetup, setup_from_config
 from world.faults import FaultRecord
 from world.metric_table import LAUNCHER_KEYS
+from world.recorder import read_event_log
 from world.recording import RECORDING_NAME, TOPICS
 from world.tick import RunRecord, TickRecord, tick_from_plain
 
@@ -439,29 +440,18 @@ def _wall(event: Mapping[str, Any]) -> float | None:
 
 
 def read_events(path: Path) -> list[dict[str, Any]] | None:
-    """The objects of an events.jsonl; None without the file or if it cannot be read
-    (warned). A line that is not a JSON object with a time is skipped (a last line a
-    crash cut short, or damage); never raises."""
+    """The objects of an events.jsonl (:func:`world.recorder.read_event_log`); None
+    without the file or if it cannot be read (warned). A line that is not an event is
+    skipped with a warning (a last line a crash cut short, or damage); never raises."""
+    if not path.is_file():
+        return None
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
+        return read_event_log(
+            path, on_bad=lambda no, why: log.warning("%s: line %d %s, left out", path, no, why)
+        )
+    except ValueError as exc:
+        log.warning("%s", exc)
         return None
-    except (OSError, UnicodeDecodeError) as exc:
-        log.warning("%s: cannot be read (%s)", path, exc)
-        return None
-    out: list[dict[str, Any]] = []
-    for no, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError:
-            obj = None
-        if isinstance(obj, dict) and isinstance(obj.get("t"), int | float):
-            out.append(obj)
-        else:
-            log.warning("%s: line %d is not an event, left out", path, no)
-    return out
 
 
 # --------------------------------------------------------------------------- CLI

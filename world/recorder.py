@@ -374,3 +374,38 @@ def plain_data(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
     return repr(value)
+
+
+def read_event_log(
+    path: Path, on_bad: Callable[[int, str], None] | None = None
+) -> list[dict[str, Any]]:
+    """The lines of an events.jsonl ([] without the file). A last line cut short by a
+    crash is left out; any other line that is not a JSON object with a time 't' is a
+    ValueError naming it, or, given ``on_bad``, reported as ``on_bad(line_no, why)`` and
+    left out. A file that cannot be read is a ValueError."""
+    if not path.is_file():
+        return []
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read ({exc})") from exc
+    lines = text.split("\n")
+    out: list[dict[str, Any]] = []
+    for no, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if no == len(lines):  # no newline after it: the write was cut short
+                break
+            why = f" is not JSON ({exc})"
+        else:
+            if isinstance(obj, dict) and isinstance(obj.get("t"), int | float):
+                out.append(obj)
+                continue
+            why = ": expected an object with a time 't'"
+        if on_bad is None:
+            raise ValueError(f"{path}: line {no}{why}")
+        on_bad(no, why.lstrip(": "))
+    return out
