@@ -450,12 +450,16 @@ class SwarmConfig:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
 
-def _build(cls: type, table: Mapping[str, Any], label: str) -> Any:
-    """``cls(**table)``, arrays as tuples; ConfigError "<label>: unknown/missing key(s)"."""
-    known = {f.name for f in fields(cls)}
+def _only_known(table: Mapping[str, Any], known: set[str], label: str) -> None:
+    """ConfigError "<label>: unknown key(s) ..." unless every key of ``table`` is known."""
     unknown = set(table) - known
     if unknown:
         raise ConfigError(f"{label}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+
+
+def _build(cls: type, table: Mapping[str, Any], label: str) -> Any:
+    """``cls(**table)``, arrays as tuples; ConfigError "<label>: unknown/missing key(s)"."""
+    _only_known(table, {f.name for f in fields(cls)}, label)
     required = {
         f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING
     }
@@ -471,10 +475,7 @@ def _build(cls: type, table: Mapping[str, Any], label: str) -> Any:
 
 def _robot_from_table(i: int, t: dict[str, Any], world: WorldConfig) -> RobotSpec:
     name = f"[[robots]][{i}]"
-    known = {"pos", "vel", *_ROBOT_LIMITS, "id"}
-    unknown = set(t) - known
-    if unknown:
-        raise ConfigError(f"{name}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    _only_known(t, {"pos", "vel", *_ROBOT_LIMITS, "id"}, name)
     if "id" in t and t["id"] != i:
         raise ConfigError(f"{name}.id: robots must be listed in id order 0..N-1")
     if "pos" not in t:
@@ -493,10 +494,7 @@ def _robot_from_table(i: int, t: dict[str, Any], world: WorldConfig) -> RobotSpe
 
 def _obstacle_from_table(i: int, t: dict[str, Any]) -> ObstacleSpec:
     name = f"[[obstacles]][{i}]"
-    known = {"pos", "vel", "radius"}
-    unknown = set(t) - known
-    if unknown:
-        raise ConfigError(f"{name}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    _only_known(t, {"pos", "vel", "radius"}, name)
     if "pos" not in t:
         raise ConfigError(f"{name}.pos: required")
     return ObstacleSpec(
@@ -791,7 +789,7 @@ def auto_packing(n_robots: int, cores: int | None = None, clock: str = "sim") ->
     return max(1, math.ceil(n_robots / processes))
 
 
-def _check_events(events: Any, n_robots: int, why: str = "") -> None:
+def _check_events(events: Any, n_robots: int) -> None:
     """ConfigError "[[events]][i] (kind): ..." unless ``events`` are valid for ``n_robots``."""
     from world.events import parse_events
 
@@ -799,7 +797,7 @@ def _check_events(events: Any, n_robots: int, why: str = "") -> None:
         parse_events(list(events), n_robots=n_robots)
     except ValueError as exc:
         # parse_events says "events[i] (kind): ..." or "events: ...": the scenario's [[events]]
-        raise ConfigError(f"{why}[[events]]{str(exc).removeprefix('events')}") from exc
+        raise ConfigError(f"[[events]]{str(exc).removeprefix('events')}") from exc
 
 
 def events_within(events: Any, n_robots: int, scenario: str) -> tuple[dict[str, Any], ...]:
@@ -828,8 +826,8 @@ def events_within(events: Any, n_robots: int, scenario: str) -> tuple[dict[str, 
         elif kind == "partition":
             groups = [[r for r in g if r < n_robots] for g in event["groups"]]
             groups = [g for g in groups if g]
-            if sum(len(g) for g in groups) < sum(len(g) for g in event["groups"]):
-                listed = sum(len(g) for g in groups)
+            listed = sum(len(g) for g in groups)
+            if listed < sum(len(g) for g in event["groups"]):
                 if not groups or (len(groups) == 1 and listed == n_robots):
                     _LOG.warning("%s: cuts nothing among %d robots, left out", what, n_robots)
                     continue
