@@ -398,11 +398,15 @@ def claim_run_dir(out: Path, command: str) -> Iterator[None]:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise UsageError(
-                f"{out} holds a run in progress (another `swarm {command}` is writing it): "
-                "give another --run-id or --out"
-            ) from None
+            raise _in_progress_error(out, command) from None
         yield
+
+
+def _in_progress_error(out: Path, command: str) -> UsageError:
+    return UsageError(
+        f"{out} holds a run in progress (another `swarm {command}` is writing it): "
+        "give another --run-id or --out"
+    )
 
 
 def _in_progress(out: Path) -> bool:
@@ -426,10 +430,7 @@ def _move_earlier_run(out: Path, command: str, keep: tuple[str, ...] = ()) -> No
     from deploy.rundir import set_aside
 
     if _in_progress(out):
-        raise UsageError(
-            f"{out} holds a run in progress (another `swarm {command}` is writing it): "
-            "give another --run-id or --out"
-        )
+        raise _in_progress_error(out, command)
     inside = [f for f in keep if f and Path(f).resolve().is_relative_to(out.resolve())]
     if inside:
         return
@@ -659,16 +660,14 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 def _endpoints(connect: str | None) -> list[str]:
     """The endpoints of ``--connect EP[,EP...]``, checked; a UsageError if malformed."""
-    from protocol.transport import client_config
+    from protocol.transport import parse_endpoints
 
-    endpoints = [ep.strip() for ep in (connect or "").split(",") if ep.strip()]
-    if not endpoints:
+    if not connect:
         raise UsageError("--connect ENDPOINT is required (e.g. tcp/127.0.0.1:7447)")
     try:
-        client_config(endpoints)  # the format check every session makes
+        return parse_endpoints(connect)
     except ValueError as exc:
         raise UsageError(f"--connect {connect}: {exc}") from None
-    return endpoints
 
 
 def _parse_ids(spec: str | None, n: int) -> list[int]:

@@ -376,13 +376,10 @@ def cmd_inject(args: argparse.Namespace) -> int:
     try:
         keys.validate_run_id(args.run_id)
         _from_run_dir(args)
-        connect = [ep.strip() for ep in args.connect.split(",") if ep.strip()]
-        if not connect:
-            raise ValueError("--connect: needs at least one endpoint, e.g. tcp/127.0.0.1:7447")
-        from protocol.transport import client_config
+        from protocol.transport import parse_endpoints
 
         try:
-            client_config(connect)  # the endpoints' format, checked before any session
+            connect = parse_endpoints(args.connect)  # checked before any session
         except ValueError as exc:
             raise ValueError(f"--connect {args.connect}: {exc}") from None
         document = event_document(args)

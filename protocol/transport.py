@@ -252,6 +252,16 @@ def router_config(
     return _config(document)
 
 
+def parse_endpoints(text: str) -> list[str]:
+    """The endpoints of a ``--connect EP[,EP...]`` text, checked as a client session
+    checks them; ValueError if there is none or one is malformed."""
+    endpoints = [ep.strip() for ep in (text or "").split(",") if ep.strip()]
+    if not endpoints:
+        raise ValueError("needs at least one endpoint, e.g. tcp/127.0.0.1:7447")
+    client_config(endpoints)
+    return endpoints
+
+
 def client_config(
     connect: Sequence[str],
     timeout_ms: int = int(DEFAULT_CONNECT_TIMEOUT_S * 1000),
