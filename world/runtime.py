@@ -330,7 +330,9 @@ class WorldRuntime:
 
     def _check_ready(self) -> None:
         """Before the start: every robot's agent is present, or failed for good."""
-        if self.agents_alive | self._gone_before_start >= set(range(self.core.setup.n)):
+        # Both hold only ids 0..n-1; counted without building a set of n per arrival.
+        gone = len(self._gone_before_start - self.agents_alive)
+        if len(self.agents_alive) + gone >= self.core.setup.n:
             self._all_alive.set()
 
     def _check_answered(self) -> None:
@@ -474,16 +476,15 @@ class WorldRuntime:
             tr = SecureTransport(raw, self.keyring, counting(self.bad, log))
         self._tr = tr
         ok, reason = False, "aborted"
-        t0: float | None = None
         try:
             self._subscribe(tr)
             await self._wait_ready(ready_timeout)
-            t0 = self._t0 = time.perf_counter()
+            self._t0 = time.perf_counter()
             if self.clock == "sim":
                 await self._run_sim(progress_every)
             else:
                 await self._run_realtime(progress_every)
-            self.wall_s = time.perf_counter() - t0
+            self.wall_s = time.perf_counter() - self._t0
             self._shutdown_agents("done")
             self.core.finish()
             await self._collect_reports(REPORT_TIMEOUT_S)
@@ -497,8 +498,8 @@ class WorldRuntime:
             return metrics
         except BaseException as exc:
             reason = f"{type(exc).__name__}: {exc}"
-            if t0 is not None:  # an aborted run's wall time too, up to the abort
-                self.wall_s = time.perf_counter() - t0
+            if self._t0 is not None:  # an aborted run's wall time too, up to the abort
+                self.wall_s = time.perf_counter() - self._t0
             raise
         finally:
             try:
