@@ -42,6 +42,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
+from protocol.keys import MAX_ROBOTS
+
 __all__ = [
     "AuthError",
     "Keyring",
@@ -77,7 +79,7 @@ _MAC_CHUNK: Final = 2047
 _SHA256_BLOCK: Final = 64
 _KINDS: Final = ("robot", "world", "launcher", "operator")
 _PER_ROBOT = re.compile(
-    r"(tx|cmd|rx|state|ctl/restart|ctl/shutdown|ctl/report)/(0|[1-9][0-9]{0,9})"
+    r"(tx|cmd|rx|state|ctl/restart|ctl/shutdown|ctl/report)/(0|[1-9][0-9]{0,3})"
 )
 _WORLD_KEYS: Final = frozenset(
     {"clock", "ctl/shutdown", "ctl/progress", "ctl/done", "ctl/inject/ack", "ctl/agent_lost"}
@@ -190,6 +192,8 @@ def expected_sender(run_id: str, key_expr: str) -> str | None:
         return None
     m = _PER_ROBOT.fullmatch(rest)
     if m is not None:
+        if int(m.group(2)) >= MAX_ROBOTS:  # no swarm has that robot (nor a key for it)
+            return None
         return f"robot/{m.group(2)}" if m.group(1) in _FROM_ROBOT else "world"
     if rest in _WORLD_KEYS:
         return "world"
@@ -208,7 +212,7 @@ def mac_principal(run_id: str, key_expr: str) -> str | None:
         return None
     m = _PER_ROBOT.fullmatch(rest)
     if m is not None:
-        return f"robot/{m.group(2)}"
+        return f"robot/{m.group(2)}" if int(m.group(2)) < MAX_ROBOTS else None
     return expected_sender(run_id, key_expr)
 
 
@@ -331,7 +335,9 @@ class SecureTransport:
             prefix = self.run_id.encode() + b"\0" + key_expr.encode() + b"\0"
             mac = _Mac(key, prefix) if key is not None else None
             route = (sender, start, mac)
-            if len(self._routes) < MAX_ROUTES:  # a flood of made-up keys stays bounded
+            # Only a key somebody may publish on is remembered (at most 7 per robot and
+            # a few more): a flood of made-up keys neither grows the table nor fills it.
+            if sender is not None and len(self._routes) < MAX_ROUTES:
                 self._routes[key_expr] = route
         return route
 

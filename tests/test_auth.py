@@ -189,6 +189,49 @@ def test_arbitrary_bytes_never_pass_and_never_raise(data: bytes) -> None:
     assert len(drops) == 1 and drops[0] in {"bad_mac", "wrong_sender"}
 
 
+@pytest.mark.parametrize(
+    "rest",
+    [
+        *(
+            f"{kind}/{rid}"
+            for kind in ("tx", "cmd", "ctl/report", "state", "rx")
+            for rid in ("4294967296", "9999999999")
+        ),
+        "ctl/restart/4294967296",
+        "ctl/shutdown/5000",
+        "tx/5000",
+        "tx/99999999999",
+        "tx/01",
+        "tx/-1",
+    ],
+)
+def test_a_robot_no_swarm_has_is_nobodys_key_and_never_raises(rest: str) -> None:
+    # tx/9999999999 matched the per-robot keys, and packing its id into the header's
+    # u32 raised struct.error in the world's subscriber (a traceback per message,
+    # nothing counted). Ids from MAX_ROBOTS on are no robot's: nobody may publish there.
+    assert expected_sender(RUN, k(rest)) is None and mac_principal(RUN, k(rest)) is None
+    drops: list[str] = []
+    rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
+    assert rx.open(k(rest), b"LS1" + bytes(HEADER_BYTES)) is None
+    with pytest.raises(AuthError):
+        rx.seal(k(rest), b"x")
+    assert drops == ["wrong_sender"]
+
+
+def test_made_up_keys_do_not_fill_the_route_table() -> None:
+    # Every key expression the world heard of was remembered (up to MAX_ROUTES): a
+    # flood of made-up keys grew it and, once full, left the run's own keys uncached.
+    drops: list[str] = []
+    rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
+    for n in range(2000):
+        rx.open(k(f"tx/x{n}"), b"junk")
+        rx.open(k(f"ctl/{n}"), b"junk")
+    assert len(drops) == 4000 and len(rx._routes) == 0
+    agent = SecureTransport(Wire(), Keyring.for_robots(RUN, KEY, [7]), drops.append)
+    assert rx.open(k("tx/7"), agent.seal(k("tx/7"), b"b")) == b"b"
+    assert list(rx._routes) == [k("tx/7")]
+
+
 def test_key_files(tmp_path: Path) -> None:
     path = write_key_file(tmp_path / "swarm.key", KEY.hex() + "\n")
     assert stat.S_IMODE(path.stat().st_mode) == 0o600
