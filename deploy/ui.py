@@ -392,7 +392,7 @@ def summary_renderable(metrics: Mapping[str, Any]) -> Table:
         style = value_style(m.name, value)
         if style:
             label.stylize(style)
-        table.add_row(label, Text(m.format(value), style=style))
+        table.add_row(label, Text(m.text(metrics), style=style))
     return table
 
 

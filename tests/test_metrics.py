@@ -720,6 +720,25 @@ def test_metric_table_flags_are_consistent() -> None:
     assert not wall & set(COMPUTED_KEYS)  # geometry and graphs are fixed by the seed
 
 
+def test_a_missing_value_reads_as_what_it_is() -> None:
+    """Null is the metric's own word; a key the run lacks is "not recorded" in a run
+    that did not complete (not "not converged" for a run with no tick, not "—" for the
+    keys a salvage cannot replay), "—" in a complete one."""
+    conv, lost = metric_table.metric("convergence_time_s"), metric_table.metric("bad_messages")
+    complete = {"complete": True, "convergence_time_s": None, "bad_messages": 3}
+    assert conv.text(complete) == "not converged" and lost.text(complete) == "3"
+    assert conv.text({**complete, "convergence_time_s": 4.25}) == "4.2"
+    assert lost.text({**complete, "bad_messages": None}) == metric_table.NOT_RECORDED
+    nothing = {"complete": False, "incomplete_reason": "agent-3 died", "ticks": 0}
+    for m in metric_table.SUMMARY_ROWS:
+        assert m.text(nothing) == metric_table.NOT_RECORDED, m.name
+        assert m.text({"complete": True}) == "—", m.name
+    assert metric_table.metric("ticks").text(nothing) == "0"
+    assert metric_table.metric("min_separation_m").text({"min_separation_m": None}) == "no pair"
+    table = metric_table.markdown_table()
+    assert "Null reads “not converged” in the summary." in table
+
+
 def test_docs_metrics_table_is_generated_from_the_table() -> None:
     from pathlib import Path
 

@@ -25,6 +25,7 @@ __all__ = [
     "EXTRA_KEYS",
     "LAUNCHER_KEYS",
     "METRICS",
+    "NOT_RECORDED",
     "SPEC_KEYS",
     "STUDY_COLUMNS",
     "STUDY_PLOTS",
@@ -37,6 +38,11 @@ __all__ = [
     "markdown_table",
     "metric",
 ]
+
+
+#: The summary's text for a value the run's outputs do not hold (a run rebuilt from what
+#: was recorded: the world died, or the run stopped before its first tick).
+NOT_RECORDED = "not recorded"
 
 
 class Origin(enum.Enum):
@@ -116,6 +122,18 @@ class Metric:
         except (ValueError, TypeError):
             return str(value)
 
+    def text(self, metrics: Mapping[str, Any]) -> str:
+        """The summary's text for this key of a run's ``metrics`` (a metrics.json dict).
+
+        A key the run has is :meth:`format`-ted (its null is ``none_text``: what null
+        means for this metric). A key it lacks is :data:`NOT_RECORDED` in a run that
+        did not complete (rebuilt from what was recorded: the key was lost with the
+        world, or never computed, as in a run that recorded no tick) and "—" in a
+        complete one (a key of the other backend, say)."""
+        if self.name in metrics:
+            return self.format(metrics[self.name])
+        return NOT_RECORDED if metrics.get("complete") is False else "—"
+
 
 _A, _C, _R = Origin.ACCUMULATOR, Origin.COUNTERS, Origin.RECORD
 _W, _L = Origin.WORLD, Origin.LAUNCHER
@@ -187,6 +205,7 @@ METRICS: tuple[Metric, ...] = (
         label="world wall time",
         fmt="{:.2f}",
         nullable=True,
+        none_text=NOT_RECORDED,
         origin=Origin.CORE,
         spec=True,
         wall_clock=True,
@@ -332,6 +351,7 @@ METRICS: tuple[Metric, ...] = (
         label="sensing range eq. 11 needs (largest)",
         fmt="{:.2f}",
         nullable=True,
+        none_text="no pair",
         origin=_A,
         summary=True,
         indent=True,
@@ -367,6 +387,7 @@ METRICS: tuple[Metric, ...] = (
         label="min gap between bodies",
         fmt="{:.3f}",
         nullable=True,
+        none_text="no pair",
         origin=_A,
         spec=True,
         summary=True,
@@ -657,6 +678,7 @@ METRICS: tuple[Metric, ...] = (
         label="observed loss rate",
         fmt="{:.3f}",
         nullable=True,
+        none_text="nothing in range",
         origin=_C,
         spec=True,
         summary=True,
@@ -673,7 +695,8 @@ METRICS: tuple[Metric, ...] = (
         spec=True,
         summary=True,
         description="Gaps in the beacons' sequence numbers as they reached the world "
-        "(zenoh, not the simulated channel).",
+        "(zenoh, not the simulated channel). Absent from a run rebuilt without the "
+        "world's summary: no event records it.",
     ),
     Metric(
         name="commands_lost_in_transport",
@@ -699,6 +722,7 @@ METRICS: tuple[Metric, ...] = (
         label="bad messages dropped",
         fmt="{:d}",
         nullable=True,
+        none_text=NOT_RECORDED,
         origin=Origin.CORE,
         spec=True,
         summary=True,
@@ -714,7 +738,7 @@ METRICS: tuple[Metric, ...] = (
         spec=True,
         description="bad_messages split by reason (decode reasons, bad_mac, replayed, "
         "wrong_sender, from_dead_robot, stale_tick, out_of_range:<field>, oversize, "
-        "queue_full …).",
+        "queue_full …). Absent from a run rebuilt without the world's summary.",
     ),
     # -- controller ------------------------------------------------------------------------
     Metric(
@@ -781,6 +805,7 @@ METRICS: tuple[Metric, ...] = (
         label="clarabel solve p50",
         fmt="{:.3f}",
         nullable=True,
+        none_text="no solve",
         origin=_C,
         spec=True,
         summary=True,
@@ -795,6 +820,7 @@ METRICS: tuple[Metric, ...] = (
         label="clarabel solve p99",
         fmt="{:.3f}",
         nullable=True,
+        none_text="no solve",
         origin=_C,
         spec=True,
         summary=True,
@@ -808,6 +834,7 @@ METRICS: tuple[Metric, ...] = (
         label="controller step p50",
         fmt="{:.3f}",
         nullable=True,
+        none_text="no step",
         origin=_C,
         summary=True,
         wall_clock=True,
@@ -821,6 +848,7 @@ METRICS: tuple[Metric, ...] = (
         label="controller step p99",
         fmt="{:.3f}",
         nullable=True,
+        none_text="no step",
         origin=_C,
         summary=True,
         wall_clock=True,
@@ -1048,13 +1076,16 @@ def markdown_table() -> str:
         flags = [text for attr, text in _FLAGS if getattr(m, attr)]
         if m.presence is not Presence.ALWAYS:
             flags.append(f"{m.presence.value} only")
+        definition = f"**{m.label}.** {m.description}"
+        if m.nullable and m.none_text != "—":
+            definition += f" Null reads “{m.none_text}” in the summary."
         cells = (
             f"`{m.name}`",
             m.unit or "—",
             kind,
             m.origin.value,
             ", ".join(flags) or "—",
-            f"**{m.label}.** {m.description}".replace("|", "\\|"),
+            definition.replace("|", "\\|"),
         )
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
