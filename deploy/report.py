@@ -243,8 +243,13 @@ def rebuild(
         end = next((e for e in reversed(recorded) if e.get("kind") == "end"), None)
         if end is not None and (wall := _wall(end)) is not None:
             faults["wall_s"] = wall  # to the world's end, past the last recorded tick
+    earlier = _earlier_metrics(out)
     metrics = {**_metrics(rr, contents, incomplete_reason, faults), **density_metrics(cfg)}
-    metrics = dict(sorted({**_launcher_timings(out, metrics), **metrics}.items()))
+    if incomplete_reason is None and not metrics["complete"]:
+        metrics["incomplete_reason"] = (
+            _earlier_reason(earlier, metrics["duration_s"]) or metrics["incomplete_reason"]
+        )
+    metrics = dict(sorted({**_launcher_timings(earlier, metrics), **metrics}.items()))
     out.mkdir(parents=True, exist_ok=True)
     write_world_outputs(_Rebuilt(rr), metrics, out)
     if not (out / "config.json").exists():
@@ -262,15 +267,31 @@ def rebuild(
     return metrics
 
 
-def _launcher_timings(out: Path, metrics: dict[str, Any]) -> dict[str, Any]:
-    """What `swarm run` measured of this run and no recording holds (wall_total_s,
-    real_time_factor), from the metrics.json about to be replaced, when that one is of
-    the same complete run (the same duration_s); else nothing."""
+def _earlier_metrics(out: Path) -> dict[str, Any]:
+    """The metrics.json about to be replaced ({} if there is none or it is damaged)."""
     try:
         old = json.loads((out / "metrics.json").read_text())
     except (OSError, ValueError):
         return {}
-    if not isinstance(old, dict) or not metrics["complete"] or not old.get("complete"):
+    return old if isinstance(old, dict) else {}
+
+
+def _earlier_reason(old: Mapping[str, Any], duration_s: float) -> str | None:
+    """The incomplete_reason of the metrics.json about to be replaced, when that one is
+    of this incomplete run (complete false, the same duration_s): the launcher knew why
+    the run ended (the role that died, the interruption), which the recording does not
+    say, so a second `swarm report` keeps it."""
+    reason = old.get("incomplete_reason")
+    if old.get("complete") is False and old.get("duration_s") == duration_s:
+        return reason if isinstance(reason, str) and reason else None
+    return None
+
+
+def _launcher_timings(old: Mapping[str, Any], metrics: dict[str, Any]) -> dict[str, Any]:
+    """What `swarm run` measured of this run and no recording holds (wall_total_s,
+    real_time_factor), from the metrics.json about to be replaced (``old``), when that
+    one is of the same complete run (the same duration_s); else nothing."""
+    if not metrics["complete"] or not old.get("complete"):
         return {}
     if old.get("duration_s") != metrics["duration_s"]:
         return {}

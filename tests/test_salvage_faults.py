@@ -21,9 +21,11 @@ import pytest
 from deploy.config import SwarmConfig, config_from_json
 from deploy.report import read_recording, rebuild, salvage
 from deploy.rundir import summary_table
+from deploy.ui import summary_renderable
 from tests.integration_util import processes_mentioning, run_cli
 from world.core import setup_from_config
 from world.faults import FaultRecord
+from world.metric_table import NOT_RECORDED, SUMMARY_ROWS, metric
 from world.recorder import EventLog
 from world.recording import RECORDING_NAME, Recording
 
@@ -64,6 +66,14 @@ def _row(table: str, label: str) -> str:
     """The value of the summary row ``label``."""
     (line,) = [s for s in table.splitlines() if s.strip().startswith(label + "  ")]
     return line.split()[-1]
+
+
+def _shown(metrics: dict[str, object]) -> dict[str, str]:
+    """The summary's text of each row (the title, unindented) as `swarm run` prints it
+    on a terminal (deploy.ui.summary_renderable)."""
+    table = summary_renderable(metrics)
+    labels, values = (list(col.cells) for col in table.columns)
+    return {str(k).strip(): str(v) for k, v in zip(labels, values, strict=True)}
 
 
 def _log_agent_faults(path: Path) -> None:
@@ -120,7 +130,12 @@ def test_a_salvaged_run_has_its_agent_faults(recorded: Path, tmp_path: Path) -> 
     assert table.splitlines()[0].split()[1:] == ["INCOMPLETE:", "world", "died"]
     assert _row(table, "agent failures") == "2" and _row(table, "agent restarts") == "1"
     assert _row(table, "transport outages") == "0"
-    assert _row(table, "beacons lost in transport") == "—"  # unknown, not 0
+    shown = _shown(m)
+    assert shown["agent failures"] == "2" and shown["bad messages dropped"] == NOT_RECORDED
+    assert shown["beacons lost in transport"] == NOT_RECORDED  # unknown, not 0
+    assert shown["convergence time (s)"] == metric("convergence_time_s").format(
+        m["convergence_time_s"]
+    )  # computed up to the last recorded tick: "not converged" only if it is null
 
     # A whole recording keeps the world's own word, whatever events.jsonl says.
     whole = tmp_path / "whole"
@@ -219,7 +234,14 @@ def test_nothing_recorded_still_leaves_metrics(
     assert "agents_failed" not in m  # no events.jsonl: the world never started
     out = capsys.readouterr()
     assert "nothing recorded" in out.err and "metrics.json" in out.err
-    assert f"INCOMPLETE: {reason}" in out.out and _row(out.out, "agent failures") == "—"
+    assert f"INCOMPLETE: {reason}" in out.out
+    # Nothing was recorded: no row claims a value, nor that the swarm did not converge.
+    shown = _shown(m)
+    for row in SUMMARY_ROWS:
+        if row.name not in m:
+            assert shown[row.title] == NOT_RECORDED, row.name
+    assert shown["agent failures"] == shown["convergence time (s)"] == NOT_RECORDED
+    assert shown["robots"] == "4"
 
     # The world started and saw the agent die before the first tick.
     with EventLog(run / "events.jsonl") as ev:
@@ -245,6 +267,25 @@ def test_nothing_recorded_still_leaves_metrics(
     # Never raises: a run directory that is gone is reported, not fatal.
     _salvage(cfg, tmp_path / "gone", reason, figures=False, quiet=True)
     assert "metrics.json not written" in capsys.readouterr().err
+
+
+def test_a_second_report_keeps_why_a_salvaged_run_ended(recorded: Path, tmp_path: Path) -> None:
+    """The launcher's reason (the role that died) is what the recording cannot say: a
+    later `swarm report` of the salvaged directory keeps it instead of replacing it with
+    where the recording ends; a metrics.json of another run does not lend its reason."""
+    run = _cut(recorded, tmp_path / "cut", ticks=12)
+    reason = "world died: world exited with status -9 before the run finished"
+    first = salvage(run, reason, figures=False)
+    assert first is not None and first["incomplete_reason"] == reason
+    again = rebuild(run, figures=False)
+    assert again == first
+    assert json.loads((run / "metrics.json").read_text())["incomplete_reason"] == reason
+
+    other = json.loads((run / "metrics.json").read_text())
+    (run / "metrics.json").write_text(json.dumps({**other, "duration_s": 9.9}))
+    assert rebuild(run, figures=False)["incomplete_reason"].startswith("recording ends at t = 1.2")
+    (run / "metrics.json").write_text('{"complete": fal')  # damaged: no reason to keep
+    assert rebuild(run, figures=False)["incomplete_reason"].startswith("recording ends at")
 
 
 @pytest.mark.integration
