@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import os
 import re
 import secrets
@@ -86,6 +87,8 @@ _WORLD_KEYS: Final = frozenset(
 )
 _FROM_ROBOT: Final = frozenset({"tx", "cmd", "ctl/report"})
 
+log = logging.getLogger("swarm.auth")
+
 
 class AuthError(ValueError):
     """A key file or key that cannot be used (the message says which and why)."""
@@ -114,14 +117,40 @@ def write_key_file(path: Path, text: str) -> Path:
     return path
 
 
+def _read_key_text(path: Path, what: str) -> str:
+    """The text of the key file ``path``; AuthError if it cannot be read or is not text."""
+    try:
+        return Path(path).read_text()
+    except OSError as exc:
+        raise AuthError(f"{what} {path}: cannot read it ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise AuthError(f"{what} {path}: not a key file (not text)") from None
+
+
+def _warn_if_open(path: Path, what: str) -> None:
+    """A key file that others than its owner may read or write is used, with a warning:
+    it should be mode 0600, as `swarm keygen` and `swarm run` write them."""
+    try:
+        mode = os.stat(path).st_mode & 0o777
+    except OSError:  # read a moment ago; nothing to say about a file that is gone
+        return
+    if mode & 0o077:
+        log.warning(
+            "%s %s is open to others (mode %04o): whoever reads it can speak for the "
+            "swarm; chmod 600 %s",
+            what,
+            path,
+            mode,
+            path,
+        )
+
+
 def read_swarm_key(path: Path) -> bytes:
     """The swarm key in ``path`` (64 hex digits); AuthError if it is not one."""
-    try:
-        text = Path(path).read_text().strip()
-    except OSError as exc:
-        raise AuthError(f"swarm key {path}: cannot read it ({exc.strerror})") from None
+    text = _read_key_text(path, "swarm key").strip()
     if not re.fullmatch(r"[0-9a-fA-F]{64}", text):
         raise AuthError(f"swarm key {path}: expected 64 hex digits (see `swarm keygen`)")
+    _warn_if_open(path, "swarm key")
     return bytes.fromhex(text)
 
 
@@ -157,23 +186,31 @@ class Keyring:
 
 
 def load_keyring(path: Path, run_id: str) -> Keyring:
-    """A swarm-key file (64 hex digits) or a robot-keys file (``robot/<i> <hex>`` lines)."""
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise AuthError(f"key file {path}: cannot read it ({exc.strerror})") from None
+    """A swarm-key file (64 hex digits) or a robot-keys file (``robot/<i> <hex>`` lines,
+    each robot once, ids below MAX_ROBOTS); AuthError naming the file and line if not."""
+    text = _read_key_text(path, "key file")
     if re.fullmatch(r"\s*[0-9a-fA-F]{64}\s*", text):
+        _warn_if_open(path, "key file")
         return Keyring(run_id, bytes.fromhex(text.strip()))
     keys: dict[int, bytes] = {}
     for n, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
-        m = re.fullmatch(r"robot/(0|[1-9][0-9]*) ([0-9a-f]{64})", line.strip())
+        m = re.fullmatch(r"robot/(0|[1-9][0-9]*) ([0-9a-fA-F]{64})", line.strip())
         if m is None:
-            raise AuthError(f"key file {path}:{n}: expected `robot/<id> <64 hex digits>`")
-        keys[int(m.group(1))] = bytes.fromhex(m.group(2))
+            raise AuthError(
+                f"key file {path}:{n}: expected a swarm key (64 hex digits) or "
+                "`robot/<id> <64 hex digits>` lines (see `swarm keygen`)"
+            )
+        rid = int(m.group(1))
+        if rid >= MAX_ROBOTS:
+            raise AuthError(f"key file {path}:{n}: robot {rid}: ids are below {MAX_ROBOTS}")
+        if rid in keys:
+            raise AuthError(f"key file {path}:{n}: robot {rid} is listed twice")
+        keys[rid] = bytes.fromhex(m.group(2))
     if not keys:
         raise AuthError(f"key file {path}: no keys in it")
+    _warn_if_open(path, "key file")
     return Keyring(run_id, None, keys)
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hmac
+import logging
+import re
 import stat
 from pathlib import Path
 
@@ -249,6 +251,76 @@ def test_key_files(tmp_path: Path) -> None:
         read_swarm_key(tmp_path / "bad.key")
     with pytest.raises(AuthError, match="cannot read"):
         read_swarm_key(tmp_path / "missing.key")
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("robot/3 " + "ab" * 32 + "\nrobot/3 " + "cd" * 32 + "\n", "robot 3 is listed twice"),
+        ("robot/5000 " + "ab" * 32 + "\n", "ids are below 5000"),
+        ("robot/99999999999 " + "ab" * 32 + "\n", "ids are below 5000"),
+        ("ab" * 31 + "a\n", "swarm key (64 hex digits) or `robot/<id>"),
+        ("ab" * 33 + "\n", "swarm key (64 hex digits) or `robot/<id>"),
+        ("robot/1 " + "ab" * 31 + "\n", ":1: expected"),
+    ],
+)
+def test_bad_key_files_are_clear_errors(tmp_path: Path, text: str, words: str) -> None:
+    # A robot listed twice kept the last of its keys; robot 5000's key was loaded for
+    # nothing (no swarm has that robot).
+    path = write_key_file(tmp_path / "a.keys", text)
+    with pytest.raises(AuthError, match=re.escape(words)) as err:
+        load_keyring(path, RUN)
+    assert str(path) in str(err.value)
+
+
+def test_a_binary_key_file_is_an_auth_error(tmp_path: Path) -> None:
+    # It raised UnicodeDecodeError, which every caller had to turn into its own message.
+    path = tmp_path / "binary.key"
+    path.write_bytes(b"\x80\xff\x00\x81" * 16)
+    for read in (read_swarm_key, lambda p: load_keyring(p, RUN)):
+        with pytest.raises(AuthError, match="not text") as err:
+            read(path)
+        assert str(path) in str(err.value)
+
+
+def test_upper_case_robot_keys_are_read(tmp_path: Path) -> None:
+    # as a swarm key's hex digits are (only lower case was)
+    robots = Keyring.for_robots(RUN, KEY, [2])
+    text = robots.robot_key_file_text().upper().replace("ROBOT/", "robot/")
+    assert load_keyring(write_key_file(tmp_path / "a.keys", text), RUN) == robots
+
+
+def test_a_key_file_open_to_others_is_used_with_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Nothing said that a swarm key was world-readable (SPEC §10: mode 0600).
+    swarm_key = write_key_file(tmp_path / "swarm.key", KEY.hex() + "\n")
+    robots = write_key_file(
+        tmp_path / "a.keys", Keyring.for_robots(RUN, KEY, [1]).robot_key_file_text()
+    )
+    with caplog.at_level(logging.WARNING, logger="swarm.auth"):
+        assert read_swarm_key(swarm_key) == KEY
+        load_keyring(robots, RUN)
+        assert caplog.records == []
+        for path in (swarm_key, robots):
+            path.chmod(0o644)
+        assert read_swarm_key(swarm_key) == KEY  # still used
+        assert load_keyring(robots, RUN).robot_keys is not None
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 2, messages
+    for path, message in zip((swarm_key, robots), messages, strict=True):
+        assert str(path) in message and "0644" in message and "chmod 600" in message
+
+
+def test_keygen_warns_of_a_swarm_key_open_to_others(tmp_path: Path) -> None:
+    from tests.integration_util import run_cli
+
+    key = write_key_file(tmp_path / "swarm.key", KEY.hex() + "\n")
+    key.chmod(0o640)
+    res = run_cli(["keygen", "--from", str(key), "--ids", "0-2", str(tmp_path / "a.keys")])
+    assert res.returncode == 0, res.stderr
+    assert "mode 0640" in res.stderr and "chmod 600" in res.stderr, res.stderr
+    assert stat.S_IMODE((tmp_path / "a.keys").stat().st_mode) == 0o600
 
 
 @pytest.mark.parametrize("key_bytes", [16, 32, 64, 65, 100])
