@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import os
 import subprocess
@@ -37,6 +38,8 @@ import numpy as np
 from deploy.study_report import _cases, make_study_figures, new_figure, save_figure  # noqa: F401
 from world import analysis, metric_table
 from world.recorder import read_event_log
+
+log = logging.getLogger("swarm.figures")
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -546,7 +549,9 @@ def _fault_intervals(
 
 def _load_events(run_dir: Path, t: np.ndarray, n_robots: int) -> tuple[EventInterval, ...]:
     """The run's event intervals from config.json and events.jsonl (none without them),
-    clipped to the run's time span [t_0, t_end]."""
+    clipped to the run's time span [t_0, t_end]. A line of events.jsonl that is not an
+    event, or a file that cannot be read, is warned about and left out: the shading
+    annotates the figures, it never keeps them from being drawn."""
     config: dict[str, Any] = {}
     path = run_dir / "config.json"
     if path.is_file():
@@ -555,14 +560,25 @@ def _load_events(run_dir: Path, t: np.ndarray, n_robots: int) -> tuple[EventInte
     if not isinstance(events, list):
         raise ValueError(f"{path}: 'events' must be a list of tables")
     dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1.0
-    log = read_event_log(run_dir / "events.jsonl")
+    lines = _lenient_event_log(run_dir / "events.jsonl")
     t0, t1 = float(t[0]), float(t[-1])
     out = []
-    for iv in event_intervals(events, log, t1, n_robots=n_robots, merge_within_s=2.0 * dt):
+    for iv in event_intervals(events, lines, t1, n_robots=n_robots, merge_within_s=2.0 * dt):
         if iv.end < t0:
             continue
         out.append(dataclasses.replace(iv, start=max(iv.start, t0)) if iv.start < t0 else iv)
     return tuple(out)
+
+
+def _lenient_event_log(path: Path) -> list[dict[str, Any]]:
+    """read_event_log, each bad line (or an unreadable file) warned about and left out."""
+    try:
+        return read_event_log(
+            path, on_bad=lambda no, why: log.warning("%s: line %d %s, not shaded", path, no, why)
+        )
+    except ValueError as exc:
+        log.warning("%s; no event shaded", exc)
+        return []
 
 
 # --------------------------------------------------------------------------- analysis

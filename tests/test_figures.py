@@ -8,6 +8,7 @@ import csv
 import dataclasses
 import gc
 import json
+import logging
 import math
 import struct
 import subprocess
@@ -697,6 +698,23 @@ def test_read_event_log(tmp_path: Path) -> None:
     path.write_text('{"kind": "end"}\n')
     with pytest.raises(ValueError, match="line 1: expected an object with a time"):
         figures.read_event_log(path)
+
+
+def test_a_damaged_event_log_is_warned_about_not_fatal(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A line of events.jsonl that is not an event costs its shading, not the figures."""
+    write_synthetic_run(tmp_path, n=3, k=40, dt=0.1)
+    exit_, failed = json.dumps(LOG[4]), json.dumps(LOG[5])  # robot 2 fails at 3.0 s
+    (tmp_path / "events.jsonl").write_text(f'{exit_}\n{{"t": 1.0, "kind": "agent_fai\n{failed}\n')
+    with caplog.at_level(logging.WARNING, logger="swarm.figures"):
+        paths = figures.make_run_figures(tmp_path)
+    assert [p.name for p in paths] == [f"{name}.png" for name in figures._FIGURES]
+    assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
+    assert "line 2 is not JSON" in caplog.text
+    t_end = float(figures._load(tmp_path).t[-1])
+    kept = figures.event_intervals([], LOG[4:6], t_end, n_robots=3, merge_within_s=0.2)
+    assert kept and figures._load(tmp_path).events == tuple(kept)
 
 
 def test_time_plots_shade_and_label_the_events(
