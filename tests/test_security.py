@@ -185,3 +185,77 @@ def test_a_flood_on_an_agents_keys_is_bounded_and_the_run_goes_on(tmp_path: Path
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert m["complete"] is True and m["collisions"] == 0 and m["agents_failed"] == 0
     assert m["bad_messages_by_reason"].get("bad_mac", 0) > 10_000, m["bad_messages_by_reason"]
+
+
+def test_malformed_and_foreign_envelopes_are_each_counted_and_logged_without_a_traceback(
+    tmp_path: Path,
+) -> None:
+    """From a client of the run's router, while it runs: envelopes on robots no swarm has
+    (tx/9999999999 raised struct.error in the world's subscriber: a traceback per message,
+    nothing counted), truncated ones, an empty one, another run's, robot 3's on robot 4's
+    key, oversize ones. Each is counted with its reason in metrics.json, none in a log as
+    a traceback, and the run completes untouched."""
+    import json
+    import subprocess
+    import sys
+
+    from protocol.auth import Keyring, SecureTransport
+    from tests.integration_util import REPO
+
+    swarm_key = new_swarm_key()
+    key_file = write_key_file(tmp_path / "swarm.key", swarm_key.hex())
+    sc = six_robots(tmp_path / "sec.toml", 11, 30.0)
+    run_id = "sec-malformed"
+    k = f"swarm/{run_id}"
+    robot3 = SecureTransport(None, Keyring.for_robots(run_id, swarm_key, [3]), print)
+    other_run = SecureTransport(None, Keyring.for_robots("sec-other", swarm_key, [3]), print)
+    genuine = robot3.seal(f"{k}/cmd/3", b"\x80")
+    forged: list[tuple[str, bytes, str]] = [
+        (f"{k}/tx/9999999999", genuine, "wrong_sender"),
+        (f"{k}/cmd/4294967296", genuine, "wrong_sender"),
+        (f"{k}/ctl/report/5000", genuine, "wrong_sender"),
+        (f"{k}/cmd/3", genuine[:39], "bad_mac"),  # shorter than a header
+        (f"{k}/cmd/3", genuine[:-1], "bad_mac"),  # its payload cut
+        (f"{k}/tx/2", b"", "bad_mac"),
+        (f"{k}/cmd/3", other_run.seal("swarm/sec-other/cmd/3", b"\x80"), "bad_mac"),
+        (f"{k}/tx/4", robot3.seal(f"{k}/tx/3", b"\x80"), "wrong_sender"),
+        (f"{k}/cmd/1", b"x" * (70 * 1024), "oversize"),
+    ]
+    copies = 5
+    with EmbeddedRouter() as router:
+        proc = subprocess.Popen(
+            [
+                *(sys.executable, "-m", "deploy.cli", "run", "--scenario", str(sc)),
+                *("--no-figures", "--connect", router.endpoint, "--run-id", run_id),
+                *("--swarm-key", str(key_file), "--out", str(tmp_path / "run")),
+            ],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        try:
+            assert proc.stderr is not None
+            for line in proc.stderr:
+                if line.startswith("progress:"):
+                    break
+            with SyncTransport.open([router.endpoint]) as tr:
+                for key, payload, _ in forged:
+                    tr.wait_matching(key)  # the world's subscriber is known: the puts go out
+                    for _ in range(copies):
+                        tr.publish(key, payload)
+            _, stderr = proc.communicate(timeout=240)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate(timeout=30)
+    assert proc.returncode == 0, stderr[-3000:]
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    expected = Counter()
+    for _, _, reason in forged:
+        expected[reason] += copies
+    assert m["bad_messages_by_reason"] == dict(expected), m["bad_messages_by_reason"]
+    assert m["complete"] is True and m["deadline_misses"] == 0 and m["collisions"] == 0
+    for log in (tmp_path / "run" / "logs").iterdir():
+        assert "Traceback" not in log.read_text(), log
