@@ -389,6 +389,37 @@ def acl_config(
 # -------------------------------------------------------------------------------- TLS
 
 
+#: what a PEM file of each kind must hold: zenoh (rustls) reads certificates and
+#: unencrypted private keys (PKCS#8, PKCS#1 RSA, SEC1 EC) and ignores anything else
+_PEM_BEGIN: Final = {
+    "ca": re.compile(r"^-----BEGIN CERTIFICATE-----\s*$", re.M),
+    "cert": re.compile(r"^-----BEGIN CERTIFICATE-----\s*$", re.M),
+    "key": re.compile(r"^-----BEGIN (RSA |EC )?PRIVATE KEY-----\s*$", re.M),
+}
+_PEM_MAX_BYTES: Final = 1 << 20
+
+
+def _check_pem(path: Path, name: str) -> None:
+    """``path`` is a PEM file of kind ``name`` (ca, cert, key), else an AccessError that
+    names it: zenoh's own error is only that the link could not be opened."""
+    what = f"TLS {name} {path}"
+    if not path.is_file():
+        raise AccessError(f"{what}: {'not a file' if path.exists() else 'no such file'}")
+    try:
+        with path.open("rb") as fh:
+            data = fh.read(_PEM_MAX_BYTES + 1)
+    except OSError as exc:
+        raise AccessError(f"{what}: cannot read it ({exc.strerror})") from None
+    if len(data) > _PEM_MAX_BYTES:
+        raise AccessError(f"{what}: over {_PEM_MAX_BYTES >> 20} MiB, not a PEM file")
+    text = data.decode("ascii", errors="replace")
+    if _PEM_BEGIN[name].search(text) is None:
+        if name == "key" and "-----BEGIN ENCRYPTED PRIVATE KEY-----" in text:
+            raise AccessError(f"{what}: an encrypted key; zenoh reads only unencrypted ones")
+        wanted = "a private key" if name == "key" else "a certificate"
+        raise AccessError(f"{what}: not a PEM file with {wanted} in it")
+
+
 @dataclass(frozen=True)
 class TlsFiles:
     """PEM files for TLS links: ``ca`` verifies the other end (a client checks its router
@@ -404,8 +435,8 @@ class TlsFiles:
             raise AccessError("TLS: --tls-cert and --tls-key go together")
         for name in ("ca", "cert", "key"):
             path = getattr(self, name)
-            if path and not Path(path).is_file():
-                raise AccessError(f"TLS {name} {path}: no such file")
+            if path:
+                _check_pem(Path(path), name)
 
     def link_section(self, *, listening: bool) -> dict[str, Any]:
         """zenoh's ``transport/link/tls`` section (paths made absolute)."""

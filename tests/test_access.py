@@ -41,7 +41,7 @@ from protocol.access import (
     write_credentials,
     write_users_file,
 )
-from protocol.auth import expected_sender
+from protocol.auth import expected_sender, write_key_file
 from tests.integration_util import REPO, run_id_for, six_robots
 
 RUN = "acc"
@@ -437,6 +437,69 @@ def _self_signed(tmp_path: Path, name: str = "localhost") -> tuple[Path, Path, P
     )
     os.chmod(d / "key.pem", 0o600)
     return d / "ca.pem", d / "cert.pem", d / "key.pem"
+
+
+def _bad_tls_files(tmp_path: Path) -> dict[str, Path]:
+    ca, cert, key = _self_signed(tmp_path)
+    d = tmp_path / "bad"
+    d.mkdir()
+    (d / "binary").write_bytes(bytes(range(256)))
+    write_key_file(d / "swarm.key", "ab" * 32 + "\n")
+    (d / "encrypted.pem").write_text(
+        "-----BEGIN ENCRYPTED PRIVATE KEY-----\nMIIB\n-----END ENCRYPTED PRIVATE KEY-----\n"
+    )
+    (d / "adir").mkdir()
+    return {"ca": ca, "cert": cert, "key": key, **{p.name: p for p in d.iterdir()}}
+
+
+@pytest.mark.parametrize(
+    "ca, cert, key, words",
+    [
+        ("binary", "", "", "TLS ca {}: not a PEM file with a certificate"),
+        ("swarm.key", "", "", "TLS ca {}: not a PEM file with a certificate"),
+        ("key", "", "", "TLS ca {}: not a PEM file with a certificate"),
+        ("adir", "", "", "TLS ca {}: not a file"),
+        ("", "key", "key", "TLS cert {}: not a PEM file with a certificate"),
+        ("", "cert", "cert", "TLS key {}: not a PEM file with a private key"),
+        ("", "cert", "encrypted.pem", "TLS key {}: an encrypted key"),
+        ("", "cert", "binary", "TLS key {}: not a PEM file"),
+    ],
+)
+def test_tls_files_that_are_not_pem_are_refused_by_name(
+    tmp_path: Path, ca: str, cert: str, key: str, words: str
+) -> None:
+    # Only their existence was checked: zenoh then failed with "could not listen on
+    # tls/127.0.0.1" (a router) or "could not connect" after the timeout (a client).
+    files = _bad_tls_files(tmp_path)
+    named = {n: str(files[v]) if v else "" for n, v in (("ca", ca), ("cert", cert), ("key", key))}
+    bad = next(n for n in ("ca", "cert", "key") if named[n] and words.startswith(f"TLS {n}"))
+    with pytest.raises(AccessError) as err:
+        TlsFiles(**named)
+    assert str(err.value).startswith(words.format(named[bad])), err.value
+    TlsFiles(ca=str(files["ca"]), cert=str(files["cert"]), key=str(files["key"]))  # good ones
+
+
+@pytest.mark.integration
+def test_swarm_router_and_roles_refuse_bad_tls_files_in_one_line(tmp_path: Path) -> None:
+    from tests.integration_util import run_cli
+
+    files = _bad_tls_files(tmp_path)
+    cert, swarm_key = str(files["cert"]), str(files["swarm.key"])
+    listen = "tls/127.0.0.1:1"  # never opened: the files are checked first
+    for argv, words in [
+        (["router", "--listen", listen, "--tls-cert", cert, "--tls-key", cert], "TLS key"),
+        (["router", "--listen", listen, "--tls-cert", swarm_key, "--tls-key", cert], "TLS cert"),
+        (
+            ["agent", "--connect", listen, "--swarm-key", swarm_key, "--tls-ca", cert + "x"],
+            "TLS ca",
+        ),
+        (["agent", "--connect", listen, "--swarm-key", swarm_key, "--tls-ca", swarm_key], "TLS ca"),
+    ]:
+        res = run_cli(argv, timeout=60)
+        assert res.returncode == 2, (argv, res.stderr)
+        line = f"swarm {argv[0]}: "
+        assert res.stderr.startswith(line) and words in res.stderr, (argv, res.stderr)
+        assert res.stderr.count("\n") == 1, res.stderr
 
 
 @pytest.mark.integration
