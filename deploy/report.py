@@ -36,7 +36,7 @@ from mcap.stream_reader import StreamReader
 from deploy.config import config_from_json
 from world.core import WorldSetup, setup_from_config
 from world.faults import FaultRecord
-from world.metric_table import LAUNCHER_KEYS
+from world.metric_table import LAUNCHER_KEYS, METRICS, NOT_RECORDED, Presence
 from world.recorder import read_event_log
 from world.recording import RECORDING_NAME, TOPICS
 from world.tick import RunRecord, TickRecord, tick_from_plain
@@ -56,6 +56,7 @@ __all__ = [
     "rebuild",
     "salvage",
     "unrecorded_metrics",
+    "unrecovered_keys",
 ]
 
 
@@ -503,10 +504,26 @@ def cmd_report(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"swarm report: {exc}", file=sys.stderr)
         return 1
-    state = "complete" if metrics["complete"] else f"INCOMPLETE ({metrics['incomplete_reason']})"
+    reason = str(metrics.get("incomplete_reason", "")).splitlines()  # may end in log lines
+    state = "complete" if metrics["complete"] else f"INCOMPLETE ({reason[0] if reason else '?'})"
     print(
         f"swarm report {run_dir}: {state}; {metrics.get('ticks')} ticks, "
         f"{metrics['duration_s']:g} s simulated, {metrics['robots']} robots, "
         f"{metrics['collisions']} collisions"
     )
+    if missing := unrecovered_keys(metrics):
+        print(f"  not recovered: {', '.join(missing)}")
     return 0
+
+
+def unrecovered_keys(metrics: Mapping[str, Any]) -> list[str]:
+    """The keys every complete run has that a rebuilt ``metrics`` lacks (or holds as a
+    null that means "not recorded"): what the recording and the files beside it did not
+    keep, e.g. the world's transport counters of a run without its summary, or the
+    launcher's timings after a damaged metrics.json."""
+    return [
+        m.name
+        for m in METRICS
+        if m.presence is Presence.ALWAYS
+        and (m.name not in metrics or (metrics[m.name] is None and m.none_text == NOT_RECORDED))
+    ]

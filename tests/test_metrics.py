@@ -723,7 +723,8 @@ def test_metric_table_flags_are_consistent() -> None:
 def test_a_missing_value_reads_as_what_it_is() -> None:
     """Null is the metric's own word; a key the run lacks is "not recorded" in a run
     that did not complete (not "not converged" for a run with no tick, not "—" for the
-    keys a salvage cannot replay), "—" in a complete one."""
+    keys a salvage cannot replay) and for a key every complete run has; "—" for a key
+    of the distributed backend that an in-process run lacks."""
     conv, lost = metric_table.metric("convergence_time_s"), metric_table.metric("bad_messages")
     complete = {"complete": True, "convergence_time_s": None, "bad_messages": 3}
     assert conv.text(complete) == "not converged" and lost.text(complete) == "3"
@@ -732,7 +733,8 @@ def test_a_missing_value_reads_as_what_it_is() -> None:
     nothing = {"complete": False, "incomplete_reason": "agent-3 died", "ticks": 0}
     for m in metric_table.SUMMARY_ROWS:
         assert m.text(nothing) == metric_table.NOT_RECORDED, m.name
-        assert m.text({"complete": True}) == "—", m.name
+        always = m.presence is metric_table.Presence.ALWAYS  # else an inproc run lacks it
+        assert m.text({"complete": True}) == (metric_table.NOT_RECORDED if always else "—")
     assert metric_table.metric("ticks").text(nothing) == "0"
     assert metric_table.metric("min_separation_m").text({"min_separation_m": None}) == "no pair"
     table = metric_table.markdown_table()

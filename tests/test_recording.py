@@ -43,6 +43,7 @@ from deploy.rundir import write_world_outputs
 from world.core import WorldCore
 from world.events import parse_events
 from world.initial import unsafe_pairs
+from world.metric_table import METRICS, NOT_RECORDED, Presence, metric
 from world.recorder import EventLog
 from world.recording import (
     RECORDING_NAME,
@@ -243,6 +244,53 @@ def test_swarm_report_cli(run: Run, tmp_path: Path, capsys: pytest.CaptureFixtur
 # --------------------------------------------------------------------------- (b)
 
 
+def test_swarm_report_says_what_it_did_not_recover(
+    run: Run, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A rebuild names the keys every complete run has that it could not get back (a
+    damaged metrics.json took `swarm run`'s timings with it), and prints the first line
+    of a reason that ends in log lines; a whole rebuild names none."""
+    parser = argparse.ArgumentParser()
+    add_report_parser(parser.add_subparsers(dest="command"))
+    (tmp_path / RECORDING_NAME).write_bytes(run.data)
+    timings = {"wall_total_s": 3.5, "real_time_factor": 0.25}
+    m_all = {**run.metrics, **timings, "complete": True}
+    (tmp_path / "metrics.json").write_text(json.dumps(m_all))
+    args = parser.parse_args(["report", str(tmp_path), "--no-figures"])
+    assert args.func(args) == 0
+    # (The fixture's world is a bare WorldCore: it has no fault keys to recover.)
+    got = json.loads((tmp_path / "metrics.json").read_text())
+    bare = [m.name for m in METRICS if m.presence is Presence.ALWAYS and m.name not in got]
+    assert "agents_failed" in bare and "wall_total_s" not in bare
+    assert capsys.readouterr().out.splitlines()[-1] == f"  not recovered: {', '.join(bare)}"
+    (tmp_path / "metrics.json").write_text('{"complete": tr')
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[-1].startswith("  not recovered: wall_total_s, real_time_factor, ")
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert metric("wall_total_s").text(m) == NOT_RECORDED
+
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    data = bytearray(run.data)
+    data[len(data) // 2] ^= 0xFF  # inside a chunk: read up to there, no summary
+    (cut / RECORDING_NAME).write_bytes(bytes(data))
+    reason = "world died: status -9; last lines of world.log:\n12:00 world INFO: ready"
+    (cut / "metrics.json").write_text(
+        json.dumps({"complete": False, "incomplete_reason": reason, "duration_s": -1.0})
+    )  # not this run's: its reason is not kept
+    args = parser.parse_args(["report", str(cut), "--no-figures"])
+    assert args.func(args) == 0
+    head, missing = capsys.readouterr().out.splitlines()
+    assert "INCOMPLETE (recording ends at t = " in head
+    assert missing.startswith("  not recovered: ") and "bad_messages" in missing
+    m = json.loads((cut / "metrics.json").read_text())
+    (cut / "metrics.json").write_text(json.dumps({**m, "incomplete_reason": reason}))
+    assert args.func(args) == 0
+    head = capsys.readouterr().out.splitlines()[0]
+    assert "INCOMPLETE (world died: status -9; last lines of world.log:)" in head, head
+
+
 def test_cut_recordings_read_up_to_the_cut(run: Run, tmp_path: Path) -> None:
     size = len(run.data)
     offsets = [0, 4, 8, 30, size // 8, size // 4, size // 2, 3 * size // 4, size - 200, size - 1]
@@ -266,6 +314,8 @@ def test_cut_recordings_read_up_to_the_cut(run: Run, tmp_path: Path) -> None:
         assert m["complete"] == (c.summary is not None and c.final is not None), off
         if not m["complete"]:
             assert m["incomplete_reason"] == "cut"
+            assert rebuild(d, figures=False)["incomplete_reason"] == "cut"  # kept
+            (d / "metrics.json").unlink()
             m = rebuild(d, figures=False)
             assert m["incomplete_reason"].startswith("recording ends at t = "), m
             assert m["duration_s"] == pytest.approx(len(c.ticks) * 0.1)

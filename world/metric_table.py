@@ -126,13 +126,16 @@ class Metric:
         """The summary's text for this key of a run's ``metrics`` (a metrics.json dict).
 
         A key the run has is :meth:`format`-ted (its null is ``none_text``: what null
-        means for this metric). A key it lacks is :data:`NOT_RECORDED` in a run that
-        did not complete (rebuilt from what was recorded: the key was lost with the
-        world, or never computed, as in a run that recorded no tick) and "—" in a
-        complete one (a key of the other backend, say)."""
+        means for this metric). A key it lacks is :data:`NOT_RECORDED` when the run
+        should have it: every key in a run that did not complete (rebuilt from what was
+        recorded: the key was lost with the world, or never computed, as in a run that
+        recorded no tick), a key of every complete run in one (lost since, say with a
+        damaged metrics.json); else "—" (a key of the distributed backend in an
+        in-process run)."""
         if self.name in metrics:
             return self.format(metrics[self.name])
-        return NOT_RECORDED if metrics.get("complete") is False else "—"
+        lost = metrics.get("complete") is False or self.presence is Presence.ALWAYS
+        return NOT_RECORDED if lost else "—"
 
 
 _A, _C, _R = Origin.ACCUMULATOR, Origin.COUNTERS, Origin.RECORD
