@@ -28,6 +28,7 @@ docs/security.md, "Transport access".
 
 from __future__ import annotations
 
+import logging
 import re
 import secrets
 from collections.abc import Iterable, Mapping, Sequence
@@ -81,6 +82,8 @@ ALL_MESSAGES: Final = (
     "declare_liveliness_subscriber",
 )
 PASSWORD_BYTES: Final = 24
+
+log = logging.getLogger("swarm.access")
 
 
 class AccessError(ValueError):
@@ -346,10 +349,24 @@ def acl_config(
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     routers: list[str] = []
+    owner: dict[int, str] = {}  # robot id -> the agent user that speaks for it
     for user in dict.fromkeys(users):  # keeps order, drops repeats
         principal = principal_of(user)
         if principal is None:
+            log.warning(
+                "user %r has no rights in a swarm (not world, launcher, operator, "
+                "agent-<ids> or router-<name>)",
+                user,
+            )
             continue
+        for i in principal.ids:
+            if owner.setdefault(i, user) != user:
+                # Both could speak for the robot, and their sequence numbers would
+                # make each other's messages replays.
+                raise AccessError(
+                    f"users {owner[i]!r} and {user!r} are both robot {i}'s agent "
+                    "(each robot is in one agent process)"
+                )
         if principal.kind == ROUTER:
             routers.append(user)
             continue

@@ -104,9 +104,30 @@ def test_usernames_name_their_principal(user: str, kind: str, ids: tuple[int, ..
 @pytest.mark.parametrize(
     "user", ["guest", "agent-", "agent-01", "agent-0-2,3", "agent-3-1", "World"]
 )
-def test_other_usernames_have_no_rights(user: str) -> None:
+def test_other_usernames_have_no_rights(user: str, caplog: pytest.LogCaptureFixture) -> None:
     assert principal_of(user) is None
-    assert acl_config([user], RUN)["policies"] == []
+    with caplog.at_level("WARNING", logger="swarm.access"):
+        assert acl_config([user], RUN)["policies"] == []
+    # said, as a misspelt user would otherwise be refused everything without a word
+    assert [r.getMessage() for r in caplog.records] == [
+        f"user {user!r} has no rights in a swarm (not world, launcher, operator, "
+        "agent-<ids> or router-<name>)"
+    ]
+
+
+def test_two_agent_users_for_one_robot_are_refused(tmp_path: Path) -> None:
+    # Both got the rights of robot 2 (a hand-written users file; `swarm users` refuses
+    # it): either could speak for it, and their sequence numbers replay each other's.
+    with pytest.raises(AccessError, match="'agent-0-2' and 'agent-2,5' are both robot 2's"):
+        acl_config(["world", "agent-0-2", "agent-2,5"], RUN)
+    acl_config(["agent-0-2", "agent-0-2", "agent-3-5"], RUN)  # a repeat is one user
+    users = tmp_path / "users"
+    users.write_text("agent-0-2:12345678aa\nagent-2-4:12345678bb\n")
+    from tests.integration_util import run_cli
+
+    res = run_cli(["router", "--listen", "tcp/127.0.0.1:1", "--auth", str(users), "--acl"], 60)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.startswith("swarm router: users 'agent-0-2' and 'agent-2-4'"), res.stderr
 
 
 def _includes(pattern: str, key: str) -> bool:
