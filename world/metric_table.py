@@ -522,6 +522,7 @@ METRICS: tuple[Metric, ...] = (
         label="LMST connected, realised links (fraction of ticks)",
         fmt="{:.3f}",
         nullable=True,
+        none_text="no tick after discovery",
         origin=_A,
         spec=True,
         summary=True,
@@ -530,7 +531,8 @@ METRICS: tuple[Metric, ...] = (
         description="Fraction of ticks after the discovery phase in which the logical "
         "graph is connected, on realised links: {i, j} with j ∈ LN_i as reported, both "
         "live and both within range at that tick, ‖r_ij‖ ≤ min(l^R_i, l^R_j). An entry "
-        "of LN_i whose robot has already left the range is no link.",
+        "of LN_i whose robot has already left the range is no link. Null without a tick after "
+        "the discovery phase.",
     ),
     Metric(
         name="lmst_connected_fraction_reported",
@@ -538,6 +540,7 @@ METRICS: tuple[Metric, ...] = (
         label="as reported by the agents",
         fmt="{:.3f}",
         nullable=True,
+        none_text="no tick after discovery",
         origin=_A,
         spec=True,
         summary=True,
@@ -563,12 +566,14 @@ METRICS: tuple[Metric, ...] = (
         label="mean physical (flooding) degree",
         fmt="{:.2f}",
         nullable=True,
+        none_text="no live robot-tick",
         origin=_A,
         spec=True,
         summary=True,
         study=True,
         plot=True,
-        description="Undirected degree in the physical graph, averaged over live robot-ticks.",
+        description="Undirected degree in the physical graph, averaged over live robot-ticks; null "
+        "without any.",
     ),
     Metric(
         name="mean_logical_degree",
@@ -576,6 +581,7 @@ METRICS: tuple[Metric, ...] = (
         label="mean logical (LMST) degree |LN_i|",
         fmt="{:.2f}",
         nullable=True,
+        none_text="no robot-tick after discovery",
         origin=_A,
         spec=True,
         summary=True,
@@ -583,7 +589,7 @@ METRICS: tuple[Metric, ...] = (
         plot=True,
         description="Out-degree |LN_i| as the agent reports it (the links it keeps, "
         "which Proposition 1 bounds), averaged over live robot-ticks after the "
-        "discovery phase.",
+        "discovery phase; null without any.",
     ),
     Metric(
         name="mean_logical_degree_realised",
@@ -591,6 +597,7 @@ METRICS: tuple[Metric, ...] = (
         label="of which realised (in range)",
         fmt="{:.2f}",
         nullable=True,
+        none_text="no robot-tick after discovery",
         origin=_A,
         summary=True,
         indent=True,
@@ -900,6 +907,7 @@ METRICS: tuple[Metric, ...] = (
         label="of robot-ticks",
         fmt="{:.3%}",
         nullable=True,
+        none_text="no live robot-tick",
         origin=Origin.DERIVED,
         summary=True,
         indent=True,
