@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 import deploy.inproc as inproc
@@ -424,6 +425,18 @@ def test_sigkilled_writer_leaves_a_readable_recording(run: Run, tmp_path: Path) 
     assert c.truncated and c.final is None and c.summary is None
     assert len(c.ticks) == 15
     _assert_prefix(c.ticks, run.messages, timed=False)  # the same run, up to the kill
+    # The recipe of world/recording.py for the mcap package: every channel's messages
+    # of the 15 steps, in log-time order, up to the open chunk's error.
+    path = tmp_path / RECORDING_NAME
+    times: dict[str, list[int]] = {}
+    with open(path, "rb") as f, pytest.raises(McapError):
+        reader = NonSeekingReader(f, record_size_limit=path.stat().st_size)
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            times.setdefault(channel.topic, []).append(message.log_time)
+    everything = [t for ts in times.values() for t in ts]
+    assert set(times) >= {TOPICS["tick"], TOPICS["metrics"], "/swarm/scene", "/swarm/robots"}
+    assert times[TOPICS["tick"]] == [round(k * 0.1 * 1e9) for k in range(15)]
+    assert all(ts == sorted(ts) for ts in times.values()) and max(everything) == 14 * 10**8
     m = rebuild(tmp_path, figures=False)
     assert m["complete"] is False
     assert m["incomplete_reason"] == "recording ends at t = 1.5 s without the world's summary"

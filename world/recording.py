@@ -10,9 +10,17 @@ context of its own (it never mixes with another sink's channels), and it is flus
 every ``flush_period_s`` of wall time by a small background thread, so a world that
 dies or is SIGKILLed leaves a file that `mcap`'s stream reader reads up to the last
 flush. `swarm report` (deploy/report.py) rebuilds metrics.json, trajectory.npz and the
-figures from it alone. With ``live_port`` the recording also starts foxglove-sdk's
-WebSocket server on 127.0.0.1 on the same context: a Foxglove client sees every channel
-below while the run goes on, and the server's clock follows the simulated time.
+figures from it alone. Such a file has no footer and ends inside an open chunk (its
+length the writer's placeholder, 2^64 − 1): mcap's ``make_reader(f).iter_messages()``
+(mcap 1.6) raises reading the summary at the end and yields nothing; read it record by
+record, as deploy.report.read_recording does, with ``mcap.stream_reader.StreamReader(f,
+record_size_limit=<file size>)`` or ``NonSeekingReader(f, record_size_limit=<file
+size>).iter_messages(log_time_order=False)`` (the messages are in log-time order as
+written), stopping at the error the open chunk raises.
+
+With ``live_port`` the recording also starts foxglove-sdk's WebSocket server on
+127.0.0.1 on the same context: a Foxglove client sees every channel below while the run
+goes on, and the server's clock follows the simulated time.
 
 Topics (log_time = simulated time t in ns, round(t·1e9); JSON schemas are titled
 ``lmst_swarm.*``):
