@@ -30,6 +30,7 @@ What it protects against and what it does not: docs/protocol.md, "Security model
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import logging
@@ -37,6 +38,7 @@ import os
 import re
 import secrets
 import struct
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -108,12 +110,22 @@ def derive_key(swarm_key: bytes, principal: str) -> bytes:
 
 
 def write_key_file(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` with mode 0600 (created so, never world-readable)."""
+    """Write ``text`` to ``path`` with mode 0600 (created so, never world-readable).
+
+    Written to a new file beside it (mode 0600 from the start) that then replaces
+    ``path``: never through what ``path`` already is, so a symlink or a hard link
+    planted there, or a file of another owner or mode, does not receive the key."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.chmod(path, 0o600)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
     return path
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hmac
 import logging
+import os
 import re
 import stat
 from pathlib import Path
@@ -251,6 +252,30 @@ def test_key_files(tmp_path: Path) -> None:
         read_swarm_key(tmp_path / "bad.key")
     with pytest.raises(AuthError, match="cannot read"):
         read_swarm_key(tmp_path / "missing.key")
+
+
+def test_a_key_file_is_never_written_through_a_link_or_an_open_file(tmp_path: Path) -> None:
+    # The file was opened with O_TRUNC where it stood: a symlink planted at the path
+    # had its target written, a hard link kept the key in the other name, and an
+    # existing file's mode held until the chmod after the write.
+    target, planted = tmp_path / "elsewhere", tmp_path / "planted"
+    target.write_text("theirs\n")
+    planted.write_text("old\n")
+    planted.chmod(0o666)
+    (tmp_path / "link.key").symlink_to(target)
+    os.link(planted, tmp_path / "hard.key")
+    for name in ("link.key", "hard.key", "new.key"):
+        path = write_key_file(tmp_path / name, KEY.hex() + "\n")
+        assert not path.is_symlink() and read_swarm_key(path) == KEY
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600 and path.stat().st_nlink == 1
+    assert target.read_text() == "theirs\n" and planted.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "elsewhere",
+        "hard.key",
+        "link.key",
+        "new.key",
+        "planted",
+    ]  # no temporary file left
 
 
 @pytest.mark.parametrize(
