@@ -51,6 +51,8 @@ COLUMNS = STUDY_COLUMNS
 STUDY_FILE = "study.toml"
 #: bump when the plots change, so that a resumed study redraws them
 _PLOT_VERSION = "2"
+#: failed cases named at the end of a study (report.md lists them all)
+_FAILED_SHOWN = 5
 
 
 def add_study_parser(
@@ -85,7 +87,9 @@ def add_study_parser(
     g.add_argument("--out", help="study directory (default: runs/study-<time>); again: resume it")
     g.add_argument("--executor", choices=("local", "dask"), help="local (default) | dask")
     g.add_argument("--jobs", type=int, help="local: cases run side by side (default 1)")
-    g.add_argument("--scheduler", help="dask: the scheduler, tcp://HOST:8786")
+    g.add_argument(
+        "--scheduler", help="dask: the scheduler, tcp://HOST:8786 (none: a local cluster here)"
+    )
     g.add_argument("--retries", type=int, help="dask: retries of a case whose task fails (2)")
     g.add_argument(
         "--case-figures", action="store_true", default=None, help="draw each case's run figures"
@@ -179,6 +183,7 @@ def spec_from_args(args: argparse.Namespace, out: Path | None = None) -> StudySp
 def _rows(out: Path, plan: Plan) -> list[dict[str, Any]]:
     """One row per case: its index, swept values, status, run directory and metrics."""
     from deploy.study_exec import MANIFEST, case_dir, read_json, status
+    from deploy.study_report import metric_value
     from deploy.sweep import value_text
     from world.metric_table import STUDY_COLUMNS
 
@@ -193,8 +198,10 @@ def _rows(out: Path, plan: Plan) -> list[dict[str, Any]]:
         row.update({k: value_text(v) for k, v in case.params.items()})
         row["status"] = status(manifest, metrics)
         row["run_dir"] = directory.relative_to(out).as_posix()
+        if manifest is not None and row["status"] != "ok":
+            row["reason"] = str(manifest.get("reason") or "")  # report.md's, not a column
         if row["status"] == "ok" and metrics is not None:
-            row.update({c: metrics.get(c) for c in STUDY_COLUMNS})
+            row.update({c: metric_value(metrics.get(c)) for c in STUDY_COLUMNS})
         rows.append(row)
     return rows
 
@@ -255,7 +262,7 @@ def _report(out: Path, plan: Plan, rows: list[dict], summary: list[dict], plots:
     failures = [
         (
             f"case {r['case']} ({' '.join(f'{k}={r[k]}' for k in plan.names)})",
-            r["status"],
+            r["status"] + (f" ({r['reason']})" if r.get("reason") else ""),
             f"{r['run_dir']}/swarm.log",
         )
         for r in rows
@@ -302,13 +309,48 @@ def _execute(plan: Plan, todo: list, out: Path, quiet: bool, kept: int) -> None:
     with StudyProgress(len(plan.runs), enabled=not quiet, done=kept) as progress:
 
         def done(case: Any, status: str) -> None:
-            detail = "" if status == "ok" else f" [{status}]"
+            detail = "" if status == "ok" else f" [{status}{_reason_of(out, case)}]"
             progress.case_done(status == "ok", f"case {case.index} {case.label}{detail}")
 
         if spec.executor == "dask":
             study_exec.run_dask(todo, out, spec.scheduler, spec.retries, spec.case_figures, done)
         else:
             study_exec.run_local(todo, out, spec.jobs, spec.case_figures, done)
+
+
+#: resolving the cases says how far it is after this long, and then as often (s)
+_PLAN_NOTICE_S = 3.0
+
+
+def _planning_progress(clock: Callable[[], float] | None = None) -> Callable[[int, int], None]:
+    """A plan_study progress callback: a line on stderr every few seconds while the
+    cases are being resolved (placing thousands of robots per case adds up), none for
+    a plan that is quick."""
+    import time
+
+    now = clock or time.monotonic
+    t0 = now()
+    last = [t0]
+
+    def report(done: int, total: int) -> None:
+        t = now()
+        if done < total and t - last[0] >= _PLAN_NOTICE_S:
+            last[0] = t
+            print(
+                f"swarm study: resolving the cases' configs: {done}/{total}, {t - t0:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    return report
+
+
+def _reason_of(out: Path, case: Any) -> str:
+    """``": <why>"`` of a case that failed, from its manifest (empty if none is kept)."""
+    from deploy.study_exec import MANIFEST, case_dir, read_json
+
+    reason = (read_json(case_dir(out, case.id) / MANIFEST) or {}).get("reason")
+    return f": {reason}" if reason else ""
 
 
 def run_study(args: argparse.Namespace) -> int:
@@ -320,7 +362,7 @@ def run_study(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"study-{datetime.now(UTC):%Y%m%d-%H%M%S}"
     try:
         spec = spec_from_args(args, out)
-        plan = plan_study(spec)
+        plan = plan_study(spec, progress=None if args.quiet else _planning_progress())
         _study_dir(out)
         with study_exec.study_lock(out):
             study_exec.clean_partials(out)
@@ -357,10 +399,18 @@ def run_study(args: argparse.Namespace) -> int:
         return 130
     if failed:
         print(
-            f"swarm study: {len(failed)} of {len(rows)} case(s) failed; see "
-            f"{out}/cases/*/swarm.log (run the study again to retry them)",
+            f"swarm study: {len(failed)} of {len(rows)} case(s) failed (run the study "
+            "again to retry them; report.md lists them):",
             file=sys.stderr,
         )
+        for r in failed[:_FAILED_SHOWN]:
+            why = f": {r['reason']}" if r.get("reason") else ""
+            print(
+                f"  case {r['case']} {r['status']}{why} ({out / r['run_dir']}/swarm.log)",
+                file=sys.stderr,
+            )
+        if len(failed) > _FAILED_SHOWN:
+            print(f"  … and {len(failed) - _FAILED_SHOWN} more", file=sys.stderr)
         return 1
     return 0
 

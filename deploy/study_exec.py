@@ -32,6 +32,7 @@ import contextlib
 import fcntl
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -55,7 +56,9 @@ __all__ = [
     "Outcome",
     "case_dir",
     "clean_partials",
+    "failure_reason",
     "is_finished",
+    "local_workers",
     "read_json",
     "run_case_on_worker",
     "run_dask",
@@ -150,8 +153,54 @@ def _partial(out: Path, case: Case) -> Path:
     return path
 
 
+#: a traceback's last line: ``NameError: name 'x' is not defined``, ``a.b.CError: …``
+_EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)\b:?")
+#: the most of a failed run's reason that the manifest and the report keep (characters)
+_REASON_CHARS = 400
+
+
+def _log_reason(log: Path) -> str:
+    """Why a run failed, from its log: the first line the CLI wrote as ``swarm …:``
+    (``swarm run: FAILED: …``, a usage error), else a traceback's last exception line
+    (``NameError: …``), else the last line."""
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    said = [ln for ln in lines if ln.startswith("swarm ") and ": " in ln]
+    said = [ln for ln in said if "partial results written" not in ln] or said
+    if said:
+        return said[0]
+    raised = [ln for ln in lines if _EXCEPTION_LINE.match(ln)]
+    return (raised or lines or [""])[-1]
+
+
+def failure_reason(run_dir: Path, outcome: Outcome, metrics: dict[str, Any] | None) -> str:
+    """Why an attempt that is not ``ok`` failed, in one line (empty when it is ok): the
+    executor's error, else the run's ``incomplete_reason``, else its log's message."""
+    if outcome.returncode == 0 and metrics is not None and metrics.get("complete") is True:
+        return ""
+    reason = outcome.error
+    if not reason and metrics is not None and isinstance(metrics.get("incomplete_reason"), str):
+        reason = metrics["incomplete_reason"]
+    if not reason:
+        reason = _log_reason(run_dir / LOG)
+    if not reason and outcome.returncode is not None and outcome.returncode < 0:
+        reason = f"killed by signal {-outcome.returncode}"
+    if not reason:
+        reason = "no metrics.json" if metrics is None else "the run did not complete"
+    reason = " ".join(reason.split())
+    if len(reason) > _REASON_CHARS:
+        reason = reason[: _REASON_CHARS - 1] + "…"
+    return reason
+
+
 def _commit(out: Path, case: Case, partial: Path, outcome: Outcome) -> str:
     """Write the manifest into the attempt and make it the case's directory; its status."""
+    final = case_dir(out, case.id)
+    metrics = read_json(partial / "metrics.json")
+    # The run's own messages name the attempt's directory, which is about to be renamed.
+    reason = failure_reason(partial, outcome, metrics).replace(str(partial), str(final))
     manifest = {
         "id": case.id,
         "digest": case.digest,
@@ -161,9 +210,9 @@ def _commit(out: Path, case: Case, partial: Path, outcome: Outcome) -> str:
         **asdict(outcome),
         "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    manifest["status"] = status(manifest, read_json(partial / "metrics.json"))
+    manifest["status"] = status(manifest, metrics)
+    manifest["reason"] = reason
     (partial / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    final = case_dir(out, case.id)
     if final.exists():
         old = final.with_name(f"{case.id}.old-{os.getpid()}")
         final.rename(old)
@@ -349,28 +398,86 @@ def _write_files(partial: Path, files: dict[str, bytes]) -> None:
         target.write_bytes(data)
 
 
+def local_workers() -> int:
+    """The workers of a local Dask cluster: one per core this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def _local_cluster(say: Callable[[str], None]) -> Iterator[str]:
+    """A Dask cluster on 127.0.0.1 for this study only (``--executor dask`` without
+    ``--scheduler``): a scheduler and one single-threaded worker process per core, no
+    dashboard; its address. Closed (workers ended) when the block exits, however."""
+    import logging
+
+    from distributed import LocalCluster
+
+    workers = local_workers()
+    # The study's log is the cases' progress: dask's INFO lines (scheduler, nannies,
+    # connections, a dashboard port taken) are not for it. Its worker processes log
+    # on their own.
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+        try:
+            say(
+                f"swarm study: started a local Dask cluster on {cluster.scheduler_address}: "
+                f"{workers} worker process(es) × 1 thread (one per core); closed at the end"
+            )
+            yield cluster.scheduler_address
+        finally:
+            cluster.close(timeout=30)
+    finally:
+        quiet.setLevel(level)
+
+
 def run_dask(
     cases: Sequence[Case],
     out: Path,
-    scheduler: str,
+    scheduler: str | None,
     retries: int,
     figures: bool,
     done: OnDone,
+    say: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True),
 ) -> None:
-    """Send every case to the Dask cluster at ``scheduler`` and write each result into
-    the study directory as it comes back. Ctrl-C sets the study's stop event (the
-    workers interrupt their runs), cancels what has not started and raises
-    KeyboardInterrupt."""
+    """Send every case to the Dask cluster at ``scheduler`` (None: a local cluster of
+    :func:`_local_cluster`, for this call only) and write each result into the study
+    directory as it comes back. Ctrl-C sets the study's stop event (the workers
+    interrupt their runs), cancels what has not started and raises KeyboardInterrupt."""
     try:
-        from distributed import Client, Event, as_completed
+        from distributed import Client
     except ImportError as exc:
         raise StudyError(
             "--executor dask needs dask.distributed: pip install 'lmst-swarm[cluster]'"
         ) from exc
-    try:
-        client = Client(scheduler, timeout="30s")
-    except (OSError, ValueError) as exc:  # ValueError: not an address ("missing port")
-        raise StudyError(f"--scheduler {scheduler}: cannot connect ({exc})") from exc
+    with contextlib.ExitStack() as stack:
+        if scheduler is None:
+            scheduler = stack.enter_context(_local_cluster(say))
+        try:
+            client = Client(scheduler, timeout="30s")
+        except (OSError, ValueError) as exc:  # ValueError: not an address ("missing port")
+            raise StudyError(f"--scheduler {scheduler}: cannot connect ({exc})") from exc
+        stack.callback(client.close)
+        _submit_and_collect(client, cases, out, retries, figures, done)
+
+
+def _submit_and_collect(
+    client: Any, cases: Sequence[Case], out: Path, retries: int, figures: bool, done: OnDone
+) -> None:
+    from distributed import Event, as_completed
+
     token = uuid.uuid4().hex[:8]
     futures: dict[Any, Case] = {}
     stop = Event(f"swarm-study-{token}-stop", client=client)
@@ -393,8 +500,6 @@ def run_dask(
         stop.set()
         client.cancel(list(futures))
         raise
-    finally:
-        client.close()
 
 
 def _store_dask_result(out: Path, case: Case, future: Any) -> str:

@@ -39,6 +39,7 @@ __all__ = [
     "aggregate",
     "describe",
     "make_study_figures",
+    "metric_value",
     "read_table",
     "summary_columns",
     "t_quantile",
@@ -134,12 +135,26 @@ def aggregate(
     return out
 
 
+def metric_value(value: Any) -> int | float | bool | None:
+    """A metrics.json value as a study cell: a finite number (or a bool) as it is,
+    anything else — None, NaN, ±Infinity, a string, a list — None (missing), so that no
+    table says NaN and no odd metrics.json stops the tables."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int | float):
+        return value if math.isfinite(value) else None
+    return None
+
+
 def _number(value: Any) -> float | None:
     if value is None or isinstance(value, bool):
         return None if value is None else float(value)
     if isinstance(value, int | float):
         return float(value) if math.isfinite(value) else None
-    return parse_cell(str(value))
+    try:
+        return parse_cell(str(value))
+    except ValueError:  # not a number: missing, as in metric_value
+        return None
 
 
 def summary_columns(by: Sequence[str], metrics: Sequence[str]) -> list[str]:

@@ -30,7 +30,7 @@ import itertools
 import json
 import math
 import tomllib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
@@ -49,6 +49,7 @@ from world.metric_table import STUDY_COLUMNS, STUDY_PLOTS
 
 __all__ = [
     "EXECUTORS",
+    "MAX_CASES",
     "SHORTCUTS",
     "SWEEPS",
     "Case",
@@ -71,6 +72,9 @@ __all__ = [
 ]
 
 EXECUTORS = ("local", "dask")
+#: the most cases one study plans (each is a whole run; a typo such as --seeds 1000000
+#: would otherwise resolve configs for hours before saying anything)
+MAX_CASES = 100_000
 
 
 class StudyError(ValueError):
@@ -361,8 +365,12 @@ class StudySpec:
     def __post_init__(self) -> None:
         if self.executor not in EXECUTORS:
             raise StudyError(f"executor: must be one of {EXECUTORS}, got {self.executor!r}")
-        if self.executor == "dask" and not self.scheduler:
-            raise StudyError("executor dask: needs a scheduler (--scheduler tcp://HOST:8786)")
+        if self.scheduler is not None and (
+            not isinstance(self.scheduler, str) or not self.scheduler.strip()
+        ):
+            raise StudyError(
+                f"scheduler: expected an address tcp://HOST:PORT, got {self.scheduler!r}"
+            )
         for name in ("jobs", "retries"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -386,6 +394,8 @@ class StudySpec:
             raise StudyError(f"seeds: expected a count or a list of integers, got {seeds!r}")
         elif seeds is not None and seeds < 1:
             raise StudyError(f"seeds: must be >= 1, got {seeds}")
+        elif seeds is not None and seeds > MAX_CASES:
+            raise StudyError(f"seeds: at most {MAX_CASES} (cases in one study), got {seeds}")
 
     @property
     def plot_metrics(self) -> tuple[str, ...]:
@@ -666,9 +676,10 @@ def _seed_sweep(spec: StudySpec, fixed: dict[str, Any], sweep: dict) -> tuple[di
     return fixed, {**sweep, "seed": values}
 
 
-def plan_study(spec: StudySpec) -> Plan:
+def plan_study(spec: StudySpec, progress: Callable[[int, int], None] | None = None) -> Plan:
     """Every case of ``spec``, resolved and digested; a StudyError names the key or
-    the case that is invalid."""
+    the case that is invalid. ``progress(done, total)`` is called after each case
+    (resolving thousands of robots' placements takes a while)."""
     doc, name = scenario_document(spec.scenario)
     fixed, sweep = _seed_sweep(spec, dict(spec.fixed), dict(spec.sweep))
     names = tuple(sweep)
@@ -676,6 +687,10 @@ def plan_study(spec: StudySpec) -> Plan:
     for axis in (spec.x, *(spec.group or ())):
         if axis is not None and axis not in names:
             raise StudyError(f"plot axis {axis!r}: not a swept key ({', '.join(names)})")
+    total = math.prod(len(v) for v in sweep.values())
+    if total > MAX_CASES:
+        sizes = " × ".join(f"{k} {len(v)}" for k, v in sweep.items())
+        raise StudyError(f"{total} cases ({sizes}): at most {MAX_CASES} in one study")
     cases = []
     for index, combo in enumerate(itertools.product(*sweep.values())):
         params = dict(zip(names, combo, strict=True))
@@ -687,6 +702,8 @@ def plan_study(spec: StudySpec) -> Plan:
         digest = config_digest(cfg)
         cfg = replace(cfg, run_id=f"study-{digest[:12]}")
         cases.append(Case(index, params, cfg, digest))
+        if progress is not None:
+            progress(index + 1, total)
     return Plan(spec, name, names, seed_key, fixed, tuple(cases))
 
 

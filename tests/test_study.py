@@ -251,7 +251,7 @@ def test_the_study_file_reads_and_writes_back(tmp_path: Path) -> None:
         ("[sweep]\n'world.nope' = [1]\n", r"world.nope: no such key in \[world\]"),
         ("[set]\nduration = 'long'\n", "duration: expected a number"),
         ("metrics = ['speed']\n", "metrics: 'speed' is not a study column"),
-        ("executor = 'dask'\n", "needs a scheduler"),
+        ("executor = 'dask'\nscheduler = 3\n", "scheduler: expected an address"),
         ("seeds = 0\n", "seeds: must be >= 1"),
         ("scenario = \n", "invalid TOML"),
     ],

@@ -1,0 +1,192 @@
+"""`swarm study` under hostile input and failing cases: a failed case's reason in its
+manifest, report.md and the study's last words; odd metrics.json values; studies too
+big to plan; progress while the cases are resolved."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy import study, study_exec
+from deploy.sweep import MAX_CASES, StudyError, StudySpec, plan_study
+from tests.integration_util import REPO, run_cli, wait_for
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _one_case_plan():
+    return plan_study(StudySpec(scenario="paper", fixed={"duration": 1, "robots": 3}))
+
+
+def test_a_failed_cases_reason_is_kept_with_its_final_directory(tmp_path: Path) -> None:
+    plan = _one_case_plan()
+    case = plan.cases[0]
+    partial = study_exec._partial(tmp_path, case)
+    (partial / study_exec.LOG).write_text(
+        "2026-01-01 run swarm.supervisor WARNING: agent-0 exited\n"
+        f"swarm run: FAILED: world: RunAborted: robot 2 failed (see {partial}/logs/world.log)\n"
+        f"swarm run: partial results written to {partial} (0.3 s simulated, complete: false)\n"
+    )
+    status = study_exec._commit(tmp_path, case, partial, study_exec.Outcome(1, 1.0, "h", "local"))
+    assert status == "exit 1"
+    final = study_exec.case_dir(tmp_path, case.id)
+    manifest = json.loads((final / study_exec.MANIFEST).read_text())
+    assert manifest["reason"] == (
+        f"swarm run: FAILED: world: RunAborted: robot 2 failed (see {final}/logs/world.log)"
+    )
+    rows, _ = study.write_outputs(tmp_path, plan)
+    assert [r["status"] for r in rows] == ["exit 1"]
+    report = (tmp_path / "report.md").read_text()
+    assert "exit 1 (swarm run: FAILED: world: RunAborted: robot 2 failed (see" in report
+    # The metrics' own reason comes first; an ok case has none.
+    assert (
+        study_exec.failure_reason(
+            final,
+            study_exec.Outcome(0, 1.0, "h", "local"),
+            {"complete": False, "incomplete_reason": "x"},
+        )
+        == "x"
+    )
+    assert (
+        study_exec.failure_reason(
+            final, study_exec.Outcome(0, 1.0, "h", "local"), {"complete": True}
+        )
+        == ""
+    )
+    (final / study_exec.LOG).write_text(
+        "Traceback (most recent call last):\n  File x\n"
+        "numba.core.errors.TypingError: Failed in nopython mode\n"
+        "NameError: name '_pairwise' is not defined\nDuring: Pass nopython_type_inference\n"
+    )
+    assert study_exec.failure_reason(final, study_exec.Outcome(1, 1.0, "h", "local"), None) == (
+        "NameError: name '_pairwise' is not defined"
+    )
+    killed = study_exec.Outcome(-9, 1.0, "h", "local")
+    assert study_exec.failure_reason(tmp_path / "nowhere", killed, None) == "killed by signal 9"
+
+
+def test_a_metrics_value_that_is_not_a_number_is_missing_not_a_crash(tmp_path: Path) -> None:
+    plan = _one_case_plan()
+    case = plan.cases[0]
+    partial = study_exec._partial(tmp_path, case)
+    (partial / "metrics.json").write_text(
+        '{"complete": true, "collisions": "lots", "beacons_sent": [1, 2], '
+        '"min_separation_m": NaN, "observed_loss_rate": Infinity, "beacons_lost": 4}'
+    )
+    study_exec._commit(tmp_path, case, partial, study_exec.Outcome(0, 1.0, "h", "local"))
+    study.write_outputs(tmp_path, plan)
+    (row,) = _rows(tmp_path / "cases.csv")
+    assert row["status"] == "ok" and row["beacons_lost"] == "4"
+    for key in ("collisions", "beacons_sent", "min_separation_m", "observed_loss_rate"):
+        assert row[key] == "", key
+    (summary,) = _rows(tmp_path / "summary.csv")
+    assert summary["collisions_n"] == "0" and summary["beacons_lost_n"] == "1"
+    for name in ("cases.csv", "summary.csv", "report.md"):
+        text = (tmp_path / name).read_text()
+        assert "nan" not in text.lower().split(",") and "Infinity" not in text, name
+
+
+def test_a_study_too_big_to_plan_is_refused_at_once() -> None:
+    with pytest.raises(StudyError, match=f"seeds: at most {MAX_CASES}"):
+        StudySpec(seeds=10**20)
+    many = [round(0.001 * i, 3) for i in range(400)]
+    with pytest.raises(StudyError, match=r"160000 cases \(channel.delay_s 400 × loss 400 × seed"):
+        plan_study(StudySpec(sweep={"channel.delay_s": many, "loss": many}))
+
+
+def test_resolving_many_cases_says_how_far_it_is(capsys: pytest.CaptureFixture[str]) -> None:
+    t = [0.0]
+    report = study._planning_progress(clock=lambda: t[0])
+    report(1, 10)  # quick: nothing
+    t[0] = study._PLAN_NOTICE_S + 0.1
+    report(4, 10)
+    report(5, 10)  # too soon after the last line
+    t[0] = 2 * study._PLAN_NOTICE_S + 0.2
+    report(10, 10)  # done: the study's own line follows
+    assert capsys.readouterr().err == "swarm study: resolving the cases' configs: 4/10, 3 s\n"
+
+
+def test_a_failing_case_fails_the_study_with_its_reason(tmp_path: Path) -> None:
+    """A real run that fails (its agents miss their 1 µs deadline, and the failure
+    policy is fail): recorded as failed with the run's reason, exit status 1, named in
+    report.md and on stderr."""
+    out = tmp_path / "out"
+    argv = ["study", "--scenario", "paper", "--robots", "2", "--duration", "2"]
+    argv += ["--deadline", "0.000001", "--on-agent-failure", "fail"]
+    res = run_cli([*argv, "--out", str(out), "--quiet"], 240)
+    assert res.returncode == 1, res.stderr
+    (row,) = _rows(out / "cases.csv")
+    assert row["status"] == "exit 1", row
+    manifest = json.loads((out / row["run_dir"] / study_exec.MANIFEST).read_text())
+    assert "missed 3 consecutive deadlines" in manifest["reason"], manifest
+    assert ".partial-" not in manifest["reason"]
+    assert "1 of 1 case(s) failed" in res.stderr
+    assert f"case 0 exit 1: {manifest['reason']}" in res.stderr
+    assert f"exit 1 ({manifest['reason']})" in (out / "report.md").read_text()
+
+
+def _processes(session: int | None = None) -> list[str]:
+    """The command lines (titles) of the processes here, or of session ``session``
+    only (a study started in its own session: its children, the local Dask cluster's
+    worker processes among them; a case's run has a session of its own)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if session is None or int(fields[3]) == session:  # state ppid pgrp session
+            found.append(cmdline.replace(b"\0", b" ").decode(errors="replace"))
+    return found
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_dask_without_a_scheduler_runs_on_a_local_cluster_and_closes_it(tmp_path: Path) -> None:
+    pytest.importorskip("distributed", reason="dask.distributed is not installed")
+    out = tmp_path / "out"
+    argv = ["study", "--scenario", "crossing", "--backend", "inproc", "--duration", "2"]
+    argv += ["--sweep", "loss=0,0.5", "--executor", "dask", "--out", str(out)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *argv],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        _, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=30)
+    assert proc.returncode == 0, stderr
+    workers = study_exec.local_workers()
+    assert "started a local Dask cluster on tcp://127.0.0.1:" in stderr
+    assert f"{workers} worker process(es) × 1 thread" in stderr
+    assert "distributed." not in stderr  # dask's own INFO lines are not the study's
+    rows = _rows(out / "cases.csv")
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    for r in rows:
+        manifest = json.loads((out / r["run_dir"] / study_exec.MANIFEST).read_text())
+        assert manifest["executor"] == "dask"
+    assert "scheduler" not in (out / "study.toml").read_text()  # resumed the same way
+    # Neither the cluster's processes nor a case's run is left.
+    runs = [f"swarm run study-{r['run_dir'].split('/')[-1]}" for r in rows]
+    wait_for(
+        lambda: not _processes(proc.pid) and not any(r in p for p in _processes() for r in runs),
+        30,
+        "no process of the study left",
+    )
