@@ -72,6 +72,7 @@ _Route = tuple[str | None, bytes | None, "_Mac | None"]
 HEADER_BYTES: Final = _HEADER.size + TAG_BYTES
 SWARM_KEY_BYTES: Final = 32
 MAX_ROUTES: Final = 65_536  # key expressions whose sender and key are remembered
+MAX_EPOCHS: Final = 64  # operator processes (`swarm inject`) whose sequence is remembered
 # hashlib releases the GIL while hashing 2048 bytes or more at once (HASHLIB_GIL_MINSIZE),
 # and so does every one-shot hmac.digest(). Each release hands the GIL to a waiting
 # zenoh thread, and getting it back costs a context switch: at 1000 robots the world's
@@ -331,6 +332,34 @@ def _feed(h: Any, data: bytes) -> None:
         h.update(view[start : start + _MAC_CHUNK])
 
 
+class _Epochs:
+    """Freshness of a principal that several processes may speak for at once: `swarm
+    inject` runs are separate operator processes, and one started first may publish
+    last (with one (epoch, seq) for the operator, the world took its injection for a
+    replay). Each epoch's sequence numbers must rise; the last MAX_EPOCHS epochs are
+    remembered and any epoch up to the newest one forgotten is refused, so a captured
+    message is accepted at most once, as with one (epoch, seq)."""
+
+    __slots__ = ("_floor", "_seqs")
+
+    def __init__(self) -> None:
+        self._seqs: dict[int, int] = {}
+        self._floor = -1  # the newest forgotten epoch: none at or before it is fresh
+
+    def fresh(self, stamp: tuple[int, int]) -> bool:
+        """Whether ``stamp`` (epoch, seq) is newer than anything of its epoch (noted)."""
+        epoch, seq = stamp
+        last = self._seqs.get(epoch)
+        if epoch <= self._floor or (last is not None and seq <= last):
+            return False
+        self._seqs[epoch] = seq
+        if len(self._seqs) > MAX_EPOCHS:
+            oldest = min(self._seqs)
+            del self._seqs[oldest]
+            self._floor = max(self._floor, oldest)
+        return True
+
+
 class SecureTransport:
     """Seals what it publishes and opens what it receives (drops counted by reason).
 
@@ -356,6 +385,7 @@ class SecureTransport:
         self.epoch = time.time_ns() if epoch is None else epoch
         self._seq: dict[str, int] = {}
         self._last: dict[str, tuple[int, int]] = {}
+        self._operators = _Epochs()
         self._keys: dict[str, bytes | None] = {}
         # Per key expression (a run uses a few hundred): its sender, the 8 header bytes
         # its sender's envelopes start with (magic, kind, id; None for a key nobody may
@@ -422,11 +452,16 @@ class SecureTransport:
             self._count("bad_mac")
             return None
         stamp = _COUNTERS.unpack_from(envelope, _START.size)  # (epoch, seq)
-        last = self._last.get(sender)
-        if last is not None and stamp <= last:
+        if sender == "operator":
+            fresh = self._operators.fresh(stamp)
+        else:
+            last = self._last.get(sender)
+            fresh = last is None or stamp > last
+            if fresh:
+                self._last[sender] = stamp
+        if not fresh:
             self._count("replayed")
             return None
-        self._last[sender] = stamp
         return payload
 
     def subscribe(self, key_expr: str, handler: Callable[[str, bytes], None], **kw: Any) -> Any:

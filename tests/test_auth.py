@@ -167,6 +167,48 @@ def test_a_restarted_sender_starts_a_new_epoch_and_is_accepted() -> None:
     assert drops == []
 
 
+def test_two_operators_at_once_are_each_accepted_and_never_replayed() -> None:
+    # Two `swarm inject` processes: the one started first (the older epoch) published
+    # after the other and the world dropped its injection as replayed.
+    drops: list[str] = []
+    w_rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
+    first = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append, epoch=1000)
+    second = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append, epoch=2000)
+    key = k("ctl/inject")
+    b1, a1, a2 = second.seal(key, b"b1"), first.seal(key, b"a1"), first.seal(key, b"a2")
+    assert [w_rx.open(key, e) for e in (b1, a1, a2)] == [b"b1", b"a1", b"a2"]
+    assert [w_rx.open(key, e) for e in (b1, a1, a2)] == [None] * 3
+    assert drops == ["replayed"] * 3
+    # Only the last MAX_EPOCHS operators are remembered: any older one is refused.
+    from protocol.auth import MAX_EPOCHS
+
+    later = [
+        SecureTransport(Wire(), Keyring(RUN, KEY), drops.append, epoch=3000 + n)
+        for n in range(MAX_EPOCHS)
+    ]
+    assert all(w_rx.open(key, op.seal(key, b"x")) == b"x" for op in later)
+    drops.clear()
+    late = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append, epoch=1500)
+    assert w_rx.open(key, first.seal(key, b"a3")) is None  # forgotten: refused
+    assert w_rx.open(key, late.seal(key, b"l1")) is None  # older than one forgotten
+    assert w_rx.open(key, later[0].seal(key, b"y")) == b"y"  # still remembered
+    assert drops == ["replayed"] * 2
+
+
+def test_a_revived_old_agent_is_refused_after_its_restart() -> None:
+    # Robots keep one (epoch, seq): a stopped agent that wakes after its restart (the
+    # SIGCONT case of the launcher's hung agents) cannot speak next to the new one.
+    drops: list[str] = []
+    w_rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
+    agent = Keyring.for_robots(RUN, KEY, [3])
+    old = SecureTransport(Wire(), agent, drops.append, epoch=1000)
+    new = SecureTransport(Wire(), agent, drops.append, epoch=2000)
+    assert w_rx.open(k("cmd/3"), old.seal(k("cmd/3"), b"o")) == b"o"
+    assert w_rx.open(k("cmd/3"), new.seal(k("cmd/3"), b"n")) == b"n"
+    assert w_rx.open(k("cmd/3"), old.seal(k("cmd/3"), b"o2")) is None
+    assert drops == ["replayed"]
+
+
 def test_subscribe_opens_and_publish_seals() -> None:
     wire = Wire()
     drops: list[str] = []
