@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from protocol.auth import write_key_file
+from protocol.auth import _warn_if_open, write_key_file
 from protocol.keys import compact_ids, parse_ids
 
 __all__ = [
@@ -154,6 +154,7 @@ def read_credentials(path: Path) -> Credentials:
         raise AccessError(
             f"credentials file {path}: expected one `user:password` line, found {len(found)}"
         )
+    _warn_if_open(path, "credentials file")
     return found[0]
 
 
@@ -173,6 +174,7 @@ def read_usernames(path: Path) -> list[str]:
         raise AccessError(f"users file {path}: no `user:password` line in it")
     if len(set(users)) != len(users):
         raise AccessError(f"users file {path}: a user is listed twice")
+    _warn_if_open(path, "users file")
     return users
 
 

@@ -149,8 +149,8 @@ def _warn_if_open(path: Path, what: str) -> None:
         return
     if mode & 0o077:
         log.warning(
-            "%s %s is open to others (mode %04o): whoever reads it can speak for the "
-            "swarm; chmod 600 %s",
+            "%s %s is open to others (mode %04o): whoever reads it can speak for its "
+            "owner; chmod 600 %s",
             what,
             path,
             mode,

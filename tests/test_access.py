@@ -62,6 +62,26 @@ def test_credentials_files_round_trip_private_and_hide_the_password(tmp_path: Pa
     assert read_usernames(users) == ["agent-0-14", "world"]
 
 
+def test_credentials_and_users_files_open_to_others_are_warned_of(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # A password file any user could read went unremarked.
+    c = Credentials.generate("world")
+    cred = write_credentials(tmp_path / "w.cred", c)
+    users = write_users_file(tmp_path / "users", [c])
+    with caplog.at_level("WARNING", logger="swarm.auth"):
+        read_credentials(cred)
+        read_usernames(users)
+        assert caplog.records == []
+        cred.chmod(0o644)
+        users.chmod(0o604)
+        assert read_credentials(cred) == c and read_usernames(users) == ["world"]
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 2, messages
+    assert messages[0].startswith(f"credentials file {cred} is open to others (mode 0644)")
+    assert messages[1].startswith(f"users file {users} is open to others (mode 0604)")
+
+
 @pytest.mark.parametrize(
     "text",
     ["", "no colon\n", "world:\n", ":password1\n", "world:short\n", "a:12345678\nb:12345678\n"],
