@@ -50,7 +50,7 @@ COLUMNS = STUDY_COLUMNS
 #: the file a study directory keeps its study in
 STUDY_FILE = "study.toml"
 #: bump when the plots change, so that a resumed study redraws them
-_PLOT_VERSION = "2"
+_PLOT_VERSION = "3"
 #: failed cases named at the end of a study (report.md lists them all)
 _FAILED_SHOWN = 5
 

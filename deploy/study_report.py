@@ -385,11 +385,13 @@ def _study_figure(metric: str, axes: _Axes, cases: _Cases, runs_text: str) -> Fi
         ax.legend(fontsize=8, loc="best", title=axes.legend_title or None, title_fontsize=8)
     which = " (converged runs only)" if convergence else ""
     title = metric_table.metric(metric).title
-    ax.set_title(
-        f"{title} vs {axes.x}\nmean and {CONFIDENCE:.0%} confidence band (t) over "
-        f"{runs_text} per case{which}",
-        fontsize=10,
+    any_ci = any(describe(v).ci_low is not None for by_x in cases.values() for v in by_x.values())
+    band = (
+        f"mean and {CONFIDENCE:.0%} confidence band (t)"
+        if any_ci
+        else "mean (no confidence interval: fewer than 2 values per case)"
     )
+    ax.set_title(f"{title} vs {axes.x}\n{band} over {runs_text} per case{which}", fontsize=10)
     bottom = ax
     if ax_miss is not None:
         bottom = ax_miss
@@ -408,7 +410,9 @@ def _draw_means(
     numeric: bool,
 ) -> None:
     """The mean per x as a line with markers, the 95 % interval as a band (numeric x,
-    two or more points) or as error bars (categorical x, a single point)."""
+    between neighbouring points that both have one) or as error bars (categorical x, a
+    point whose neighbours have none). A mean of fewer than two values has no interval:
+    a hollow marker labelled with its n, and the band has a gap there, not a waist."""
     stats = [describe(by_x[xv]) for xv in xs]
     keep = [i for i, s in enumerate(stats) if s.mean is not None]
     if not keep:
@@ -417,18 +421,38 @@ def _draw_means(
         return
     sx = shifted[keep]
     mean = np.array([stats[i].mean for i in keep], dtype=float)
-    lo = np.array([_or(stats[i].ci_low, stats[i].mean) for i in keep], dtype=float)
-    hi = np.array([_or(stats[i].ci_high, stats[i].mean) for i in keep], dtype=float)
+    nan = float("nan")
+    lo = np.array([_or(stats[i].ci_low, nan) for i in keep], dtype=float)
+    hi = np.array([_or(stats[i].ci_high, nan) for i in keep], dtype=float)
+    has_ci = np.isfinite(lo) & np.isfinite(hi)
     ax.plot(sx, mean, color=colour, marker="o", ms=5, lw=1.5, label=name or None)
+    banded = np.zeros_like(has_ci)
     if numeric and len(keep) > 1:
-        ax.fill_between(sx, lo, hi, color=colour, alpha=0.2, lw=0)
-    else:
-        yerr = np.maximum(0.0, np.vstack([mean - lo, hi - mean]))
-        ax.errorbar(sx, mean, yerr=yerr, color=colour, ls="", capsize=4, lw=1.2)
+        # A band joins neighbours that both have an interval; NaN elsewhere leaves a gap.
+        banded = has_ci & (np.r_[False, has_ci[:-1]] | np.r_[has_ci[1:], False])
+        ax.fill_between(
+            sx, np.where(banded, lo, nan), np.where(banded, hi, nan), color=colour, alpha=0.2, lw=0
+        )
+    bars = has_ci & ~banded
+    if bars.any():
+        yerr = np.maximum(0.0, np.vstack([mean[bars] - lo[bars], hi[bars] - mean[bars]]))
+        ax.errorbar(sx[bars], mean[bars], yerr=yerr, color=colour, ls="", capsize=4, lw=1.2)
+    alone = ~has_ci
+    if alone.any():
+        ax.plot(sx[alone], mean[alone], ls="", marker="o", ms=6, mfc="white", mec=colour, mew=1.5)
+        for x, y, i in zip(sx[alone], mean[alone], np.asarray(keep)[alone], strict=True):
+            ax.annotate(
+                f"n = {stats[i].n}",
+                (x, y),
+                xytext=(4, 4),
+                textcoords="offset points",
+                fontsize=7,
+                color=colour,
+            )
 
 
-def _or(value: float | None, default: float | None) -> float:
-    return float(value if value is not None else default)  # type: ignore[arg-type]
+def _or(value: float | None, default: float) -> float:
+    return float(value if value is not None else default)
 
 
 def _draw_missing(

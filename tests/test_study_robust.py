@@ -190,3 +190,37 @@ def test_dask_without_a_scheduler_runs_on_a_local_cluster_and_closes_it(tmp_path
         30,
         "no process of the study left",
     )
+
+
+def _band_heights(ax) -> dict[float, float]:
+    """x -> the height of the confidence band there (fill_between's polygons)."""
+    ys: dict[float, list[float]] = {}
+    for coll in ax.collections:
+        if type(coll).__name__ not in ("PolyCollection", "FillBetweenPolyCollection"):
+            continue
+        for path in coll.get_paths():
+            for x, y in path.vertices:
+                ys.setdefault(round(float(x), 9), []).append(float(y))
+    return {x: max(v) - min(v) for x, v in ys.items()}
+
+
+def test_a_mean_of_one_value_has_no_band_not_a_zero_width_one() -> None:
+    from deploy import study_report
+
+    # x = 0, 0.1 have intervals (3 seeds), 0.2 one value (its other seeds failed), 0.3 two.
+    cases = {"": {0.0: [1.0, 3.0, 2.0], 0.1: [2.0, 4.0, 3.0], 0.2: [5.0], 0.3: [2.0, 4.0]}}
+    axes = study_report._Axes("loss", True, [], False, "")
+    fig = study_report._study_figure("collisions", axes, cases, "1–3 runs")
+    ax = fig.axes[0]
+    heights = _band_heights(ax)
+    assert heights and all(h > 0 for h in heights.values()), heights  # no waist
+    assert 0.2 not in heights and 0.3 not in heights  # no band to or from x = 0.2
+    assert heights[0.0] > 0 and heights[0.1] > 0
+    assert [t.get_text() for t in ax.texts] == ["n = 1"]
+    assert "confidence band" in ax.get_title()
+    # One seed everywhere: no interval anywhere, and the title says so.
+    one = {"": {0.0: [1.0], 0.1: [2.0]}}
+    ax = study_report._study_figure("collisions", axes, one, "1 run").axes[0]
+    assert _band_heights(ax) == {}
+    assert "no confidence interval" in ax.get_title()
+    assert [t.get_text() for t in ax.texts] == ["n = 1", "n = 1"]
