@@ -365,10 +365,15 @@ def test_acl_an_agent_publishes_only_its_own_robots(tmp_path: Path) -> None:
         _sessions(ep, access, "agent-0-2", "router-probe") as (agent, probe),
     ):
         seen = Observer(probe, f"{k}/**")
-        for key in ("cmd/4", "tx/4", "cmd/1", "tx/2"):
+        # another robot's keys, the world's, the launcher's and the operator's, and
+        # wildcards that would reach other robots' subscribers
+        denied = ("cmd/4", "tx/4", "ctl/report/4", "state/0", "rx/1", "clock")
+        denied += ("ctl/shutdown", "ctl/shutdown/0", "ctl/restart/2", "ctl/done")
+        denied += ("ctl/inject", "ctl/agent_exit", "ctl/agent_lost", "cmd/*", "**")
+        for key in (*denied, "cmd/1", "tx/2"):
             agent.wait_matching(f"{k}/{key}")  # so the denied puts are sent, not filtered
-        agent.publish(f"{k}/cmd/4", b"not mine")
-        agent.publish(f"{k}/tx/4", b"not mine")
+        for key in denied:
+            agent.publish(f"{k}/{key}", b"not mine")
         agent.publish(f"{k}/cmd/1", b"mine")
         agent.publish(f"{k}/tx/2", b"marker")
         assert seen.until(b"marker") == [(f"{k}/cmd/1", b"mine"), (f"{k}/tx/2", b"marker")]
