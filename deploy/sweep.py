@@ -371,6 +371,10 @@ class StudySpec:
             raise StudyError(
                 f"scheduler: expected an address tcp://HOST:PORT, got {self.scheduler!r}"
             )
+        if not isinstance(self.case_figures, bool):
+            raise StudyError(f"case_figures: expected true or false, got {self.case_figures!r}")
+        if self.x is not None and not isinstance(self.x, str):
+            raise StudyError(f"x: expected the name of a swept key, got {self.x!r}")
         for name in ("jobs", "retries"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -505,7 +509,7 @@ def load_study_file(path: Path | str) -> StudySpec:
             jobs=doc.get("jobs", 1),
             scheduler=doc.get("scheduler"),
             retries=doc.get("retries", 2),
-            case_figures=bool(doc.get("case_figures", False)),
+            case_figures=doc.get("case_figures", False),
         )
     except StudyError as exc:
         raise StudyError(f"study file {p}: {exc}") from exc

@@ -254,6 +254,8 @@ def test_the_study_file_reads_and_writes_back(tmp_path: Path) -> None:
         ("executor = 'dask'\nscheduler = 3\n", "scheduler: expected an address"),
         ("seeds = 0\n", "seeds: must be >= 1"),
         ("scenario = \n", "invalid TOML"),
+        ("case_figures = 'false'\n", "case_figures: expected true or false, got 'false'"),
+        ("x = 3\n", "x: expected the name of a swept key, got 3"),
     ],
 )
 def test_a_bad_study_file_says_why(tmp_path: Path, text: str, match: str) -> None:
