@@ -776,7 +776,8 @@ def test_swarm_run_secure_end_to_end(tmp_path: Path) -> None:
     missed; while it runs, a client without credentials cannot connect, and the run's
     operator user (which may publish only ctl/inject) puts garbage on robots' and the
     world's keys that reaches nobody, while its garbage on ctl/inject reaches the world
-    (counted bad_mac): nothing else is counted."""
+    (counted bad_mac): nothing else is counted. `swarm inject` works with the operator's
+    credentials and not with an agent's."""
     from protocol.transport import SyncTransport, TransportError
 
     scenario = six_robots(tmp_path / "secure.toml", seed=5, duration=60)
@@ -824,6 +825,18 @@ def test_swarm_run_secure_end_to_end(tmp_path: Path) -> None:
                 op.publish(f"{k}/{key}", b"garbage")
             op.wait_matching(f"{k}/ctl/inject")
             op.publish(f"{k}/ctl/inject", b"garbage")
+        # `swarm inject` with the run directory's operator credentials is applied; with
+        # an agent's (its put on ctl/inject denied by the router) it is not, in one line.
+        from tests.integration_util import run_cli
+
+        inject = ["inject", "--run-id", run_id, "--run-dir", str(out), "--timeout", "3"]
+        res = run_cli([*inject, "loss", "0.05"], timeout=60)
+        assert res.returncode == 0 and "applied at tick" in res.stdout, res
+        agent_cred = str(out / "keys" / "agent-0.cred")
+        res = run_cli([*inject, "--credentials", agent_cred, "loss", "0.05"], timeout=60)
+        assert res.returncode == 1, res
+        assert res.stderr.startswith(f"swarm inject: run {run_id!r}"), res.stderr
+        assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr, res.stderr
         drained = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
         drained.start()
         assert proc.wait(timeout=240) == 0, "".join(lines)
