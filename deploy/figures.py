@@ -1346,7 +1346,8 @@ def _sample_durations(t: np.ndarray) -> np.ndarray:
 def run_series(run_dir: Path) -> dict[str, Any]:
     """The time series the run figures draw, for overlaying runs (deploy/compare.py).
 
-    ``t`` (K,) s; ``spread`` (K,) m/s, the velocity spread; ``min_gap`` (K,) m, the
+    ``t`` (K,) s; ``spread`` (K,) m/s, the velocity spread (NaN with no robot alive);
+    ``min_gap`` (K,) m, the
     smallest gap between bodies at each sample (robots and obstacles, NaN without a
     pair); ``logical_degree`` (K,) the mean |LN_i| as reported (NaN with no robot
     alive); ``physical_t`` (k,) s and ``physical_degree`` (k,), the mean physical degree

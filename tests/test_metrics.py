@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.safety import in_safety_region
-from world import metric_table
+from world import analysis, metric_table
 from world.metric_table import Origin
 from world.metrics import COMPUTED_KEYS, EXTRA_KEYS, MetricsAccumulator
 
@@ -303,6 +303,26 @@ def test_spread_ignores_dead_robots() -> None:
         alive=np.array([True, True, False]),
     )
     assert acc.computed()["velocity_spread_initial"] == 0.0
+
+
+def test_a_swarm_with_no_live_robot_has_not_converged() -> None:
+    """All robots killed: no spread to speak of (null, "none live"), and no convergence
+    (it was 0 m/s, so a dead swarm 'converged' when it died); a sample without a live
+    robot counts as spread out, so a revived swarm converges after it."""
+    pos = [[0.0, 0.0], [1.0, 0.0]]
+    vel = [[1.0, 0.0], [1.5, 0.0]]  # 0.25 m/s from the mean: above 0.05
+    acc = _acc(2)
+    for k, alive in enumerate([[True, True], [True, False], [False, False], [False, False]]):
+        _tick(acc, k, pos, vel=vel, alive=np.array(alive))
+    out = acc.computed()
+    assert out["velocity_spread_initial"] == pytest.approx(0.25)
+    assert out["velocity_spread_final"] is None and out["convergence_time_s"] is None
+    assert metric_table.metric("velocity_spread_final").text(out) == "none live"
+    assert analysis.convergence_time([0.0, 0.1, 0.2, 0.3], [0.25, 0.0, np.nan, 0.0]) == 0.3
+    assert math.isnan(analysis.velocity_spread(np.zeros((2, 2)), np.zeros(2, dtype=bool)))
+    dead = _acc(2)
+    _tick(dead, 0, pos, vel=vel, alive=np.array([False, False]))
+    assert dead.computed()["velocity_spread_initial"] is None
 
 
 def test_connectivity_fractions_on_hand_made_graphs() -> None:

@@ -63,17 +63,20 @@ def _no_links() -> Links:
 
 
 def velocity_spread(vel: FloatArray, alive: BoolArray) -> float:
-    """max_i ‖v_i − v̄‖ over the live robots, v̄ their mean velocity (m/s); 0 if none."""
+    """max_i ‖v_i − v̄‖ over the live robots, v̄ their mean velocity (m/s); NaN if none
+    is alive: there is no swarm to agree (a swarm whose robots were all killed has not
+    converged; metrics.json says null)."""
     v = vel[alive]
     if v.shape[0] == 0:
-        return 0.0
+        return math.nan
     return float(_norms(v - v.mean(axis=0)).max())
 
 
 def spread_series(vel: FloatArray, alive: BoolArray) -> FloatArray:
     """:func:`velocity_spread` of every sample: vel (K, N, 2), alive (K, N) -> (K,) m/s.
 
-    Velocities of robots that are not alive are ignored (they may be NaN)."""
+    Velocities of robots that are not alive are ignored (they may be NaN); a sample
+    without a live robot is NaN."""
     return np.array([velocity_spread(vel[k], alive[k]) for k in range(vel.shape[0])])
 
 

@@ -447,7 +447,8 @@ METRICS: tuple[Metric, ...] = (
         origin=_A,
         spec=True,
         summary=True,
-        description="max_i ‖v_i − v̄‖ over live robots (v̄ their mean velocity; 0 if "
+        none_text="none live",
+        description="max_i ‖v_i − v̄‖ over live robots (v̄ their mean velocity; null if "
         "none is alive) at the first sample (world.analysis.velocity_spread).",
     ),
     Metric(
@@ -461,6 +462,7 @@ METRICS: tuple[Metric, ...] = (
         spec=True,
         summary=True,
         study=True,
+        none_text="none live",
         description="The same at the last sample.",
     ),
     Metric(
@@ -488,7 +490,9 @@ METRICS: tuple[Metric, ...] = (
         plot=True,
         description="Time of the first sample after which the spread stays below "
         "velocity_spread_threshold up to and including the last sample "
-        "(world.analysis.convergence_time); null if the last sample is not below it.",
+        "(world.analysis.convergence_time); null if the last sample is not below it. A "
+        "sample without a live robot is not below it: a swarm whose robots were all killed "
+        "has not converged.",
     ),
     # -- topology --------------------------------------------------------------------------
     Metric(

@@ -111,7 +111,7 @@ from foxglove.messages import (
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from world.analysis import is_connected
+from world.analysis import is_connected, velocity_spread
 from world.events import Blackout, EventSchedule, Partition
 from world.initial import pairs_inside, unsafe_reach
 from world.metrics import MetricsAccumulator
@@ -239,7 +239,9 @@ _METRICS_SCHEMA = {
         "k": _INT,
         "t": {"type": "number"},
         "final": {"type": "boolean"},
-        "velocity_spread": _described(_OPT_NUM, "max ‖v_i − v̄‖ over live robots, m/s"),
+        "velocity_spread": _described(
+            _OPT_NUM, "max ‖v_i − v̄‖ over live robots, m/s (null without any)"
+        ),
         "min_gap": _described(_OPT_NUM, "min ‖r_ij‖ − s_i − s_j over all pairs at t, m"),
         "min_separation": _described(
             _OPT_NUM, "smallest gap so far over whole steps (metrics.json min_separation_m), m"
@@ -392,9 +394,9 @@ class TickView:
     obstacle_contacts (C, 2) (i, o) with ‖r‖ < s + s now; unsafe (U, 2) and
     obstacle_unsafe (U, 2): pairs outside X^S now that do not touch; min_gap: min
     ‖r‖ − s − s over every pair now, m (inf: no pair); spread: max ‖v_i − v̄‖ over live
-    robots, m/s; blackouts: (k, region) of the region blackouts in force; blacked_out: live
-    robots whose radio a blackout silences now; partitions: (p, group label of every robot,
-    −1 unlisted) of the partitions in force.
+    robots, m/s (NaN: none live); blackouts: (k, region) of the region blackouts in
+    force; blacked_out: live robots whose radio a blackout silences now; partitions: (p,
+    group label of every robot, −1 unlisted) of the partitions in force.
     """
 
     physical: NDArray[np.int64]
@@ -527,7 +529,7 @@ class TickAnalysis:
             unsafe=pairs[outside & ~touching],
             obstacle_unsafe=ounsafe,
             min_gap=min_gap,
-            spread=_spread(vel, alive),
+            spread=velocity_spread(vel, alive),
             blackouts=regions,
             blacked_out=silenced,
             partitions=parts,
@@ -551,7 +553,7 @@ class TickAnalysis:
             "k": int(rec.k),
             "t": float(rec.t),
             "final": bool(rec.final),
-            "velocity_spread": view.spread,
+            "velocity_spread": _finite_or_none(view.spread),
             "min_gap": _finite_or_none(view.min_gap),
             "min_separation": _finite_or_none(self._running.min_separation_m),
             "contacts": touching,
@@ -720,15 +722,6 @@ def _without(pairs: NDArray[np.int64], drop: NDArray[np.int64]) -> NDArray[np.in
     gone = {tuple(row) for row in drop.tolist()}
     keep = [row not in gone for row in map(tuple, pairs.tolist())]
     return pairs[np.asarray(keep, dtype=bool)]
-
-
-def _spread(vel: NDArray[np.float64], alive: NDArray[np.bool_]) -> float:
-    """max ‖v_i − v̄‖ over the live robots (m/s); 0 with none (world/metrics.py)."""
-    v = vel[alive]
-    if not v.shape[0]:
-        return 0.0
-    dv = v - v.mean(axis=0)
-    return float(np.hypot(dv[:, 0], dv[:, 1]).max())
 
 
 # --------------------------------------------------------------------------- protobuf
