@@ -757,6 +757,8 @@ def test_a_missing_value_reads_as_what_it_is() -> None:
         assert m.text({"complete": True}) == (metric_table.NOT_RECORDED if always else "—")
     assert metric_table.metric("ticks").text(nothing) == "0"
     assert metric_table.metric("min_separation_m").text({"min_separation_m": None}) == "no pair"
+    sim = {"complete": True, "beacon_latency_ms_p50": None}  # the zenoh backend's sim clock
+    assert metric_table.metric("beacon_latency_ms_p50").text(sim) == "not measured"
     one_tick = {"complete": True, "ticks": 1, "lmst_connected_fraction": None}
     assert metric_table.metric("lmst_connected_fraction").text(one_tick) == (
         "no tick after discovery"
