@@ -89,12 +89,13 @@ _KERNELS = os.environ.get("LMST_SWARM_KERNELS", "1").strip() != "0"
 
 
 def _bind_kernels() -> None:
-    global _range_kernel, _escape_kernel, _keys_kernel
+    global _range_kernel, _escape_kernel, _keys_kernel, _control_kernel
     from agents import kernels
 
     _range_kernel = kernels.range_rows
     _escape_kernel = kernels.escape_rows
     _keys_kernel = kernels.safety_keys
+    _control_kernel = kernels.control_rows
 
 
 def _range_kernel(*args: Any) -> FloatArray:  # replaced by the kernel on first call
@@ -110,6 +111,11 @@ def _escape_kernel(*args: Any) -> FloatArray:  # replaced by the kernel on first
 def _keys_kernel(*args: Any) -> FloatArray:  # replaced by the kernel on first call
     _bind_kernels()
     return _keys_kernel(*args)
+
+
+def _control_kernel(*args: Any) -> tuple[FloatArray, FloatArray, NDArray[np.int64], FloatArray]:
+    _bind_kernels()  # replaced by the kernel on first call
+    return _control_kernel(*args)
 
 
 def _contiguous(args: tuple[Any, ...]) -> tuple[Any, ...]:
@@ -792,6 +798,18 @@ class _Prepared(NamedTuple):
     dv: list[tuple[float, float]]  # v_j - v_i (m/s) per kept neighbour
 
 
+class _Rows(NamedTuple):
+    """:func:`agents.kernels.control_rows`'s arrays, before they become :class:`_Prepared`."""
+
+    keep_n: NDArray[np.intp] | None
+    ranged: FloatArray  # (n, 5): F_x, F_y, f, then v_j - v_i, per kept neighbour
+    safety: FloatArray  # (k, 4): e_x, e_y, h, cooperative (1.0 / 0.0), per kept object
+    keep_s: NDArray[np.intp]  # kept objects in the cap's order; empty when all were kept
+    nominal: FloatArray  # (ok, u~_x, u~_y, t): the exact shortcut's test and point
+    vx: float
+    vy: float
+
+
 class SafeController:
     """One robot's safe consensus controller (SPEC §7): build once, call :meth:`solve`.
 
@@ -839,6 +857,23 @@ class SafeController:
         # Metres of predicted displacement over one beacon period per unit of u~.
         self._k_range = cfg.a_max * cfg.dt_c * cfg.beacon_period
         self._inv_adt = 1.0 / (cfg.a_max * cfg.dt_c)
+        # The constants of agents.kernels.control_rows, in the order it reads them.
+        self._row_constants = np.array(
+            [
+                cfg.beacon_period,
+                cfg.comm_range,
+                1.0 / self._k_range,
+                _H_CLIP,
+                cfg.dt_c,
+                cfg.a_max,
+                cfg.radius + cfg.safety_margin,
+                cfg.braking_fraction,
+                self._inv_adt,
+                cfg.radius,
+                cfg.v_max,
+                _SHORTCUT_TOL,
+            ]
+        )
         self._view["kappa"][...] = cfg.a_max * cfg.dt_c / cfg.v_max
         self._view["mu"][...] = cfg.weight_regulariser
         self._view["w_avoid"][...] = cfg.weight_avoid
@@ -934,21 +969,15 @@ class SafeController:
     def _rows(self, inp: ControllerInput) -> _Prepared:
         """The range and safety rows of ``inp``: all the exact shortcut needs.
 
-        Built by compiled kernels, or by their plain-float Python references when
-        ``LMST_SWARM_KERNELS=0`` (:meth:`_range_rows`, :meth:`_escape_rows`,
-        :meth:`_safety_first`; docs/performance.md, "Compiled kernels").
+        Built by one compiled kernel (:meth:`_compiled_rows`), or by the plain-float
+        Python references when ``LMST_SWARM_KERNELS=0`` (:meth:`_range_rows`,
+        :meth:`_escape_rows`, :meth:`_safety_first`; docs/performance.md, "Compiled
+        kernels").
         """
-        cfg = self.config
-        L, S = self._L, self._S
-        v_i = _check_speed(inp.v_i, cfg.v_max)
-        vx, vy = float(v_i[0]), float(v_i[1])
-
-        # Logical neighbours: the nearest l_max are kept.
-        rel, vel, rad = inp.neighbour_rel_pos, inp.neighbour_vel, inp.neighbour_radius
-        keep_n = None
-        if rel.shape[0] > L:
-            keep_n = np.argsort(np.einsum("ij,ij->i", rel, rel), kind="stable")[:L]
-            rel, vel, rad = rel[keep_n], vel[keep_n], rad[keep_n]
+        if _KERNELS:
+            return self._prepared(self._compiled_rows(inp))
+        vx, vy, keep_n, rel, vel, rad = self._kept_neighbours(inp)
+        S = self._S
         range_rows, dv = self._range_rows(vx, vy, rel, vel, rad)
 
         # Sensed objects: every row is built; beyond s_max the ones that matter for safety
@@ -963,6 +992,47 @@ class SafeController:
             safety_rows = [safety_rows[k] for k in keep_s.tolist()]
             coop = coop[keep_s]
         return _Prepared(keep_n, keep_s, range_rows, safety_rows, coop.tolist(), vx, vy, dv)
+
+    def _kept_neighbours(
+        self, inp: ControllerInput
+    ) -> tuple[float, float, NDArray[np.intp] | None, FloatArray, FloatArray, FloatArray]:
+        """v_i checked against v_max, and the logical neighbours kept: the nearest l_max."""
+        v_i = _check_speed(inp.v_i, self.config.v_max)
+        rel, vel, rad = inp.neighbour_rel_pos, inp.neighbour_vel, inp.neighbour_radius
+        keep_n = None
+        if rel.shape[0] > self._L:
+            keep_n = np.argsort(np.einsum("ij,ij->i", rel, rel), kind="stable")[: self._L]
+            rel, vel, rad = rel[keep_n], vel[keep_n], rad[keep_n]
+        return float(v_i[0]), float(v_i[1]), keep_n, rel, vel, rad
+
+    def _compiled_rows(self, inp: ControllerInput) -> _Rows:
+        """The rows and the exact shortcut's test in one :func:`agents.kernels.control_rows`
+        call (the references: :meth:`_range_rows_python`, :meth:`_escape_rows_python`,
+        :meth:`_safety_keys_python` and :meth:`_nominal_if_optimal`)."""
+        vx, vy, keep_n, rel, vel, rad = self._kept_neighbours(inp)
+        coop = np.asarray(inp.sensed_cooperative, dtype=bool)
+        args = (rel, vel, rad, inp.sensed_rel_pos, inp.sensed_vel, inp.sensed_radius)
+        args += (inp.sensed_a_max, coop, vx, vy, self._row_constants, self._S)
+        try:
+            ranged, safety, keep_s, nominal = _control_kernel(*args)
+        except TypeError:  # a layout the kernel was not compiled for (never from the agent)
+            ranged, safety, keep_s, nominal = _control_kernel(*_contiguous(args))
+        return _Rows(keep_n, ranged, safety, keep_s, nominal, vx, vy)
+
+    @staticmethod
+    def _prepared(rows: _Rows) -> _Prepared:
+        """:class:`_Prepared` (lists of float tuples) from the kernel's arrays."""
+        ranged, safety = rows.ranged.tolist(), rows.safety.tolist()
+        return _Prepared(
+            rows.keep_n,
+            rows.keep_s if rows.keep_s.size else None,
+            [(fx, fy, f) for fx, fy, f, _, _ in ranged],
+            [(ex, ey, h) for ex, ey, h, _ in safety],
+            [c != 0.0 for _, _, _, c in safety],
+            rows.vx,
+            rows.vy,
+            [(dx, dy) for _, _, _, dx, dy in ranged],
+        )
 
     def _range_rows(
         self, vx: float, vy: float, rel: FloatArray, vel: FloatArray, radius: FloatArray
@@ -1220,10 +1290,19 @@ class SafeController:
         """One control step: the command u (m/s^2) and diagnostics for ``inp``."""
         start = time.perf_counter()
         cfg = self.config
-        prep = self._rows(inp)
-        nominal = self._nominal_if_optimal(inp, prep, start)
-        if nominal is not None:
-            return nominal
+        if _KERNELS:
+            rows = self._compiled_rows(inp)
+            if self._shortcut and rows.nominal[0]:
+                _, ux, uy, t = rows.nominal.tolist()
+                truncated = rows.keep_n is not None or rows.keep_s.size > 0
+                point = (rows.vx, rows.vy, t, ux, uy)
+                return self._nominal(inp, rows.keep_n, truncated, point, start)
+            prep = self._prepared(rows)
+        else:
+            prep = self._rows(inp)
+            nominal = self._nominal_if_optimal(inp, prep, start)
+            if nominal is not None:
+                return nominal
         self._write_parameters(prep)
         qba = self.compiled.evaluate_qba(self._p)
         if self._reuse:
@@ -1244,7 +1323,7 @@ class SafeController:
 
         x = solution.x
         ux, uy = x[self._x_u]
-        u = self._enforce_limits(inp.v_i, ux * cfg.a_max, uy * cfg.a_max)
+        u = self._enforce_limits(prep.vx, prep.vy, ux * cfg.a_max, uy * cfg.a_max)
         m = len(prep.range_rows)
         b = [min(max(v, 0.0), 1.0) for v in x[self._x_b][:m]]
         b_sum = sum(b)
@@ -1307,11 +1386,26 @@ class SafeController:
         for ex, ey, h in prep.safety_rows:
             if ex * ux + ey * uy > h - _SHORTCUT_TOL:
                 return None
+        truncated = prep.keep_n is not None or prep.keep_s is not None
+        return self._nominal(inp, prep.keep_n, truncated, (vx, vy, t, ux, uy), start)
+
+    def _nominal(
+        self,
+        inp: ControllerInput,
+        keep_n: NDArray[np.intp] | None,
+        truncated: bool,
+        point: tuple[float, float, float, float, float],
+        start: float,
+    ) -> ControlResult:
+        """The result at the nominal point (the shortcut held): ``point`` is v_i as
+        checked, the eq. 17 scale t and u~ = t (mean of v_j - v_i) / a_max."""
+        cfg = self.config
+        vx, vy, t, ux, uy = point
         n_given, s_given = inp.neighbour_rel_pos.shape[0], inp.sensed_rel_pos.shape[0]
-        weights = [1.0 / m] * m if m else []
+        m = n_given if keep_n is None else len(keep_n)
         return ControlResult(
-            u=self._enforce_limits(inp.v_i, ux * cfg.a_max, uy * cfg.a_max),
-            weights=_scatter(weights, prep.keep_n, n_given),
+            u=self._enforce_limits(vx, vy, ux * cfg.a_max, uy * cfg.a_max),
+            weights=_scatter([1.0 / m] * m if m else [], keep_n, n_given),
             gain=t,
             w=np.zeros(2),
             safety_slack=np.zeros(s_given),
@@ -1319,15 +1413,14 @@ class SafeController:
             slack_active=False,
             status="nominal",
             solve_ms=(time.perf_counter() - start) * 1e3,
-            truncated=prep.keep_n is not None or prep.keep_s is not None,
+            truncated=truncated,
             iterations=0,
         )
 
-    def _enforce_limits(self, v_i: FloatArray, ux: float, uy: float) -> FloatArray:
-        """Project tiny solver tolerance violations of ||u|| <= a_max, ||v + u dt|| <= v_max."""
+    def _enforce_limits(self, vx: float, vy: float, ux: float, uy: float) -> FloatArray:
+        """Project tiny solver tolerance violations of ||u|| <= a_max, ||v + u dt|| <= v_max
+        (``(vx, vy)``: v_i as :func:`_check_speed` returned it)."""
         cfg = self.config
-        v = _check_speed(v_i, cfg.v_max)
-        vx, vy = float(v[0]), float(v[1])
         norm = math.hypot(ux, uy)
         if norm > cfg.a_max:
             ux, uy = ux * (cfg.a_max / norm), uy * (cfg.a_max / norm)

@@ -46,6 +46,8 @@ from agents import topology as _topology
 
 __all__ = [
     "ENABLED",
+    "column_sum",
+    "control_rows",
     "escape_rows",
     "farthest_row",
     "lmst_rows",
@@ -394,6 +396,139 @@ def safety_keys(
     return out
 
 
+@njit(_F8(_F2, types.int64, types.int64, types.int64), **_OPTIONS)
+def _pairwise(a: np.ndarray, col: int, start: int, n: int) -> float:
+    if n < 8:
+        res = 0.0
+        for i in range(start, start + n):
+            res += a[i, col]
+        return res
+    if n <= 128:
+        r = np.empty(8, dtype=np.float64)
+        for j in range(8):
+            r[j] = a[start + j, col]
+        i = 8
+        while i < n - n % 8:
+            for j in range(8):
+                r[j] += a[start + i + j, col]
+            i += 8
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        while i < n:
+            res += a[start + i, col]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pairwise(a, col, start, n2) + _pairwise(a, col, start + n2, n - n2)
+
+
+@njit(_F8(_F2, types.int64), **_OPTIONS)
+def column_sum(a: np.ndarray, col: int) -> float:
+    """``a[:, col].sum()`` as numpy adds it (its pairwise summation), bit for bit.
+
+    numpy sums fewer than 8 numbers in order from 0.0, up to 128 in eight interleaved
+    partial sums combined as a tree, and splits longer runs in halves at a multiple of 8.
+    """
+    return _pairwise(a, col, 0, a.shape[0])
+
+
+_I1 = types.Array(types.int64, 1, "C")
+_ROWS_OUT = types.Tuple((_OUT2, _OUT2, _I1, types.Array(types.float64, 1, "C")))
+
+
+@njit(
+    _ROWS_OUT(_F2, _F2, _F1, _F2, _F2, _F1, _F1, _B1, _F8, _F8, _F1, types.int64),
+    **_OPTIONS,
+)
+def control_rows(
+    rel: np.ndarray,
+    vel: np.ndarray,
+    radius: np.ndarray,
+    s_rel: np.ndarray,
+    s_vel: np.ndarray,
+    s_radius: np.ndarray,
+    s_a_max: np.ndarray,
+    coop: np.ndarray,
+    vx: float,
+    vy: float,
+    c: np.ndarray,
+    s_max: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One control step's rows and its exact shortcut test, in one call.
+
+    ``SafeController._rows`` and ``_nominal_if_optimal`` with the kernels on: the
+    range rows (:func:`range_rows`), the safety rows (:func:`escape_rows`), the
+    sensing cap's order when there are more than ``s_max`` objects (:func:`safety_keys`,
+    then ``lexsort`` as three stable sorts), and whether the nominal eq. 17 point
+    satisfies every kept row and the speed bound. The same float operations in the
+    same order as the references. ``c`` holds the constants (``_ROW_CONSTANTS``).
+
+    Returns ``(range, safety, keep_s, nominal)``: ``range`` (n, 5) as
+    :func:`range_rows`; ``safety`` (k, 4) the kept rows ``(e_x, e_y, h, cooperative)``;
+    ``keep_s`` the kept objects' indices in the cap's order (empty when all are kept,
+    in input order); ``nominal`` ``(ok, u~_x, u~_y, t)``.
+    """
+    horizon, comm_range, inv_k, h_clip = c[0], c[1], c[2], c[3]
+    dt, a_i, base, braking, inv_adt = c[4], c[5], c[6], c[7], c[8]
+    s_i, v_max, tol = c[9], c[10], c[11]
+    ranged = range_rows(rel, vel, radius, vx, vy, horizon, comm_range, inv_k, h_clip)
+    rows = escape_rows(
+        s_rel, s_vel, s_radius, s_a_max, coop, vx, vy, dt, a_i, base, braking, inv_adt
+    )
+    k = rows.shape[0]
+    if k > s_max:
+        keys = safety_keys(s_rel, s_vel, s_radius, np.ascontiguousarray(rows[:, 2]), vx, vy, s_i)
+        # lexsort((index, clearance, ttc, margin)): stable sorts, least significant first.
+        order = np.argsort(keys[:, 2], kind="mergesort")
+        order = order[np.argsort(keys[order, 1], kind="mergesort")]
+        order = order[np.argsort(keys[order, 0], kind="mergesort")]
+        keep = order[:s_max].copy()
+    else:
+        keep = np.empty(0, dtype=np.int64)
+    kept = keep.size if k > s_max else k
+    safety = np.empty((kept, 4), dtype=np.float64)
+    for r in range(kept):
+        src = keep[r] if k > s_max else r
+        safety[r, 0] = rows[src, 0]
+        safety[r, 1] = rows[src, 1]
+        safety[r, 2] = rows[src, 2]
+        safety[r, 3] = 1.0 if coop[src] else 0.0
+    # The exact shortcut (SafeController._nominal_if_optimal).
+    nominal = np.zeros(4, dtype=np.float64)
+    m = rel.shape[0]
+    if m:
+        mx = column_sum(vel, 0) / m - vx
+        my = column_sum(vel, 1) / m - vy
+        norm = py_hypot(mx, my)
+        if norm > 0.0:
+            t = a_i / norm
+            if not t < 1.0:  # min(1.0, a_max / norm)
+                t = 1.0
+        else:
+            t = 0.0
+    else:
+        mx = 0.0
+        my = 0.0
+        t = 0.0
+    ux = t * mx / a_i
+    uy = t * my / a_i
+    nominal[1] = ux
+    nominal[2] = uy
+    nominal[3] = t
+    nx = vx + t * mx * dt
+    ny = vy + t * my * dt
+    if py_hypot(nx, ny) > v_max * (1.0 - tol):
+        return ranged, safety, keep, nominal
+    for j in range(m):
+        if ranged[j, 0] * ux + ranged[j, 1] * uy > ranged[j, 2] - tol:
+            return ranged, safety, keep, nominal
+    for r in range(kept):
+        if safety[r, 0] * ux + safety[r, 1] * uy > safety[r, 2] - tol:
+            return ranged, safety, keep, nominal
+    nominal[0] = 1.0
+    return ranged, safety, keep, nominal
+
+
 def warm_up() -> None:
     """Call every kernel once on a small input, with the agent's argument types.
 
@@ -413,4 +548,6 @@ def warm_up() -> None:
     range_rows(xy, vel, radius, 0.5, 0.0, 0.5, 6.0, 1.0, 3.0)
     out = escape_rows(xy, vel, radius, ranges, coop, 0.5, 0.0, 0.1, 0.1, 0.1, 0.5, 100.0)
     safety_keys(xy, vel, radius, np.ascontiguousarray(out[:, 2]), 0.5, 0.0, 0.1)
+    constants = np.array([0.5, 6.0, 1.0, 3.0, 0.1, 0.1, 0.15, 0.5, 100.0, 0.1, 2.0, 1e-9])
+    control_rows(xy, vel, radius, xy, vel, radius, ranges, coop, 0.5, 0.0, constants, 2)
     py_hypot(3.0, 4.0)

@@ -92,6 +92,10 @@ class RobotAgent:
             raise ValueError("controller: the 'safe' controller needs a SafeController")
         self.params = params
         self._controller = controller
+        if controller is not None:
+            from agents.controller import ControllerInput  # with its controller only
+
+            self._trusted_input = ControllerInput.trusted
         rng = np.random.default_rng([params.seed, params.id, 0xBEAC])
         #: beacon phase in ticks (sim clock) and in seconds (wall clock)
         self.beacon_phase_ticks = int(rng.integers(params.beacon_every))
@@ -285,8 +289,6 @@ class RobotAgent:
         nb: Snapshot,
         st: State,
     ) -> ControlResult:
-        from agents.controller import ControllerInput
-
         assert self._controller is not None
         sensed = st.sensed
         rows = np.array(ln_rows, dtype=np.intp)  # converted once for both gathers
@@ -294,7 +296,7 @@ class RobotAgent:
         # (a homogeneous swarm's best guess); obstacles are not cooperative.
         a_max = dict(zip(nb.ids, nb.a_max, strict=True))
         own_a = self.params.a_max
-        inp = ControllerInput.trusted(
+        inp = self._trusted_input(
             v_i=own_vel,
             neighbour_rel_pos=nb.pos[rows] - own_pos,
             neighbour_vel=nb.vel[rows],

@@ -312,6 +312,31 @@ def _check_rows(ctl: SafeController, inp: ControllerInput) -> None:
         order = ctl._safety_first(vx, vy, s_rel, s_vel, s_rad, ref)
         ref_order = np.lexsort((np.arange(len(ref)), want_keys[2], want_keys[1], want_keys[0]))
         assert order.tolist() == ref_order.tolist()
+    _check_fused(ctl, inp)
+
+
+def _check_fused(ctl: SafeController, inp: ControllerInput) -> None:
+    """kernels.control_rows (the hot path's one call) equals the Python reference: the same
+    prepared rows, the same cap, and the same verdict and point of the exact shortcut."""
+    got = ctl._prepared(ctl._compiled_rows(inp))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(controller, "_KERNELS", False)
+        want = ctl._rows(inp)
+        reference = ctl._nominal_if_optimal(inp, want, 0.0)
+    for name in ("range_rows", "safety_rows", "dv"):
+        _assert_rows_equal(getattr(got, name), getattr(want, name))
+    assert got.cooperative == want.cooperative
+    assert (got.vx, got.vy) == (want.vx, want.vy)
+    for keep in ("keep_n", "keep_s"):
+        g, w = getattr(got, keep), getattr(want, keep)
+        assert (g is None) == (w is None) and (g is None or g.tolist() == w.tolist())
+    ok, ux, uy, t = ctl._compiled_rows(inp).nominal.tolist()
+    assert (bool(ok) and ctl._shortcut) == (reference is not None)
+    if reference is not None:
+        assert reference.gain == t
+        a = ctl.config.a_max
+        u = ctl._enforce_limits(got.vx, got.vy, ux * a, uy * a)
+        assert reference.u.tolist() == u.tolist()
 
 
 def _adversarial(cfg: ControllerConfig) -> list[ControllerInput]:
@@ -440,6 +465,7 @@ def test_controller_rows_dispatch_and_layouts(
         ("_range_kernel", kernels.range_rows),
         ("_escape_kernel", kernels.escape_rows),
         ("_keys_kernel", kernels.safety_keys),
+        ("_control_kernel", kernels.control_rows),
     ):
 
         def spy(*args, _k=kernel, _n=name):  # type: ignore[no-untyped-def]
@@ -448,7 +474,9 @@ def test_controller_rows_dispatch_and_layouts(
 
         monkeypatch.setattr(controller, name, spy)
     want = ctl._rows(inp)
-    assert sorted(set(calls)) == ["_escape_kernel", "_keys_kernel", "_range_kernel"]
+    assert calls == ["_control_kernel"]  # one call a step: the rows and the shortcut's test
+    ctl._range_rows(0.1, 0.0, inp.neighbour_rel_pos, inp.neighbour_vel, inp.neighbour_radius)
+    assert calls[1:] == ["_range_kernel"]
     # Fortran-ordered and strided copies of the same input; read-only arrays.
     wide = np.zeros((20, 4))
     wide[:, ::2] = inp.sensed_rel_pos
@@ -469,13 +497,24 @@ def test_controller_rows_dispatch_and_layouts(
     assert got.range_rows == want.range_rows and got.dv == want.dv
     assert got.safety_rows == want.safety_rows
     assert got.keep_s.tolist() == want.keep_s.tolist()
-    for kernel in (kernels.range_rows, kernels.escape_rows, kernels.safety_keys, kernels.py_hypot):
+    for kernel in (
+        kernels.range_rows,
+        kernels.escape_rows,
+        kernels.safety_keys,
+        kernels.control_rows,
+        kernels.py_hypot,
+    ):
         assert len(kernel.signatures) == 1
 
 
 def test_warm_up_covers_the_controller_kernels() -> None:
     """warm_up calls the row kernels with the hot path's types: nothing left to compile."""
     kernels.warm_up()
-    for kernel in (kernels.range_rows, kernels.escape_rows, kernels.safety_keys):
+    for kernel in (
+        kernels.range_rows,
+        kernels.escape_rows,
+        kernels.safety_keys,
+        kernels.control_rows,
+    ):
         assert len(kernel.signatures) == 1
         assert kernel.overloads  # compiled (or loaded from the cache), not lazily later
