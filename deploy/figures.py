@@ -25,6 +25,7 @@ import math
 import os
 import subprocess
 import sys
+import warnings
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -1161,12 +1162,37 @@ def _degree_fig(run: _Run, path: Path) -> Path:
     ax.set_ylabel("degree (neighbours per robot)")
     ax.grid(True, alpha=0.25)
     ax.legend(fontsize=8, loc="best")
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # nanmean of no sample: NaN
+        samples = {
+            "mean_physical_degree": float(np.nanmean(mean_p)),
+            "mean_logical_degree": float(np.nanmean(mean_l)),
+            "max_logical_degree": int(np.max(max_l)),
+        }
+    texts, source = _reported(run, samples)
     ax.set_title(
-        f"Node degree: mean physical {np.nanmean(mean_p):.2f}, mean logical "
-        f"{np.nanmean(mean_l):.2f}, max logical {int(np.max(max_l))} (bound {LMST_DEGREE_BOUND})"
+        f"Node degree ({source}): mean physical {texts['mean_physical_degree']}, mean logical "
+        f"{texts['mean_logical_degree']}, max logical {texts['max_logical_degree']} "
+        f"(bound {LMST_DEGREE_BOUND})"
     )
     _draw_events([ax], run)
     return save_figure(fig, path)
+
+
+def _reported(run: _Run, samples: Mapping[str, float]) -> tuple[dict[str, str], str]:
+    """The headline numbers of a figure, each key in its metric's format: metrics.json's
+    values when it has every key (a figure says what the metrics say: the degrees there
+    count the live robot-ticks after the discovery phase, not the plotted samples' mean),
+    else ``samples`` computed from the plotted series; and which of the two it is."""
+    if all(key in run.metrics for key in samples):
+        values, source = {key: run.metrics[key] for key in samples}, "metrics.json"
+    else:
+        values, source = dict(samples), "samples"
+    texts = {}
+    for key, value in values.items():
+        finite = isinstance(value, int | float) and math.isfinite(value)
+        texts[key] = metric_table.metric(key).format(value if finite else None)
+    return texts, source
 
 
 def _loss_fig(run: _Run, path: Path) -> Path:

@@ -700,6 +700,40 @@ def test_read_event_log(tmp_path: Path) -> None:
         figures.read_event_log(path)
 
 
+def test_the_degree_headline_is_what_metrics_json_says(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The degree figure's title gives metrics.json's mean and max degrees (which count
+    live robot-ticks after the discovery phase), not the mean of its plotted samples
+    (0.04 lower for the logical degree of a 6-robot run); without them, the samples'."""
+    write_synthetic_run(tmp_path, n=6, k=40, dt=0.1, obstacles=False)
+    titles: dict[str, str] = {}
+
+    def keep(fig, path: Path) -> Path:
+        titles[path.name] = fig.axes[0].get_title()
+        return path
+
+    monkeypatch.setattr(figures, "save_figure", keep)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    reported = {"mean_physical_degree": 4.1834, "mean_logical_degree": 1.6667}
+    (tmp_path / "metrics.json").write_text(
+        json.dumps({**metrics, **reported, "max_logical_degree": 5})
+    )
+    figures.make_run_figures(tmp_path)
+    assert titles["degree.png"] == (
+        "Node degree (metrics.json): mean physical 4.18, mean logical 1.67, max logical 5 (bound 6)"
+    )
+    (tmp_path / "metrics.json").write_text(json.dumps({**metrics, "mean_logical_degree": None}))
+    figures.make_run_figures(tmp_path)
+    run = figures._load(tmp_path)
+    mean_l, max_l = figures._logical_degree(run)
+    _, mean_p = figures._physical_degree(run)
+    assert titles["degree.png"] == (
+        f"Node degree (samples): mean physical {np.nanmean(mean_p):.2f}, mean logical "
+        f"{np.nanmean(mean_l):.2f}, max logical {int(max_l.max())} (bound 6)"
+    )
+
+
 def test_a_damaged_event_log_is_warned_about_not_fatal(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
