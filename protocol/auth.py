@@ -274,21 +274,33 @@ def _principal_code(principal: str) -> tuple[int, int]:
 # ------------------------------------------------------------------------ the wrapper
 
 
-def counting(counter: Any, logger: Any) -> Callable[[str], None]:
-    """A drop callback for :class:`SecureTransport`: count the reason in ``counter`` (a
-    protocol.messages.BadMessageCounter) and log it, rate-limited as decode drops are."""
+#: what a drop's reason may mean, in its log line
+_DROP_HINTS: Final = {
+    "bad_mac": "changed, moved, forged, or sealed with another swarm key",
+    "wrong_sender": "not its key's sender, or a key nobody may publish on",
+    "replayed": "not newer than the last from its sender",
+}
 
-    def drop(reason: str) -> None:
+
+def counting(counter: Any, logger: Any) -> Callable[..., None]:
+    """A drop callback for :class:`SecureTransport`: count the reason in ``counter`` (a
+    protocol.messages.BadMessageCounter) and log it with the key it came on,
+    rate-limited as decode drops are."""
+
+    def drop(reason: str, key_expr: str = "") -> None:
         total = counter.add(reason)
         emit, suppressed = counter.should_log(reason)
         if emit:
             logger.warning(
-                "dropped an unauthenticated message: %s (%d with this reason%s)",
+                "dropped an unauthenticated message%s: %s (%s; %d with this reason%s)",
+                f" on {key_expr}" if key_expr else "",
                 reason,
+                _DROP_HINTS.get(reason, "?"),
                 total,
                 f", {suppressed} not logged" if suppressed else "",
             )
 
+    drop.takes_key = True  # type: ignore[attr-defined]
     return drop
 
 
@@ -382,6 +394,7 @@ class SecureTransport:
         self.keyring = keyring
         self.run_id = keyring.run_id
         self._count = count
+        self._count_takes_key = bool(getattr(count, "takes_key", False))
         self.epoch = time.time_ns() if epoch is None else epoch
         self._seq: dict[str, int] = {}
         self._last: dict[str, tuple[int, int]] = {}
@@ -395,6 +408,13 @@ class SecureTransport:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._tr, name)
+
+    def _drop(self, reason: str, key_expr: str) -> None:
+        # count(reason) as documented; a callback from counting() is also told the key
+        if self._count_takes_key:
+            self._count(reason, key_expr)
+        else:
+            self._count(reason)
 
     def _key(self, principal: str) -> bytes | None:
         if principal not in self._keys:
@@ -442,14 +462,14 @@ class SecureTransport:
             # No envelope at all (or its magic is wrong) is a bad MAC; a well-formed one
             # from another principal than the key's sender is a wrong sender.
             bad = len(envelope) < HEADER_BYTES or envelope[:3] != MAGIC
-            self._count("bad_mac" if bad else "wrong_sender")
+            self._drop("bad_mac" if bad else "wrong_sender", key_expr)
             return None
         header = envelope[: _HEADER.size]
         payload = envelope[HEADER_BYTES:]
         if mac is None or not hmac.compare_digest(
             envelope[_HEADER.size : HEADER_BYTES], mac.tag(header, payload)
         ):
-            self._count("bad_mac")
+            self._drop("bad_mac", key_expr)
             return None
         stamp = _COUNTERS.unpack_from(envelope, _START.size)  # (epoch, seq)
         if sender == "operator":
@@ -460,7 +480,7 @@ class SecureTransport:
             if fresh:
                 self._last[sender] = stamp
         if not fresh:
-            self._count("replayed")
+            self._drop("replayed", key_expr)
             return None
         return payload
 

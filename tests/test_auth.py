@@ -225,6 +225,28 @@ def test_subscribe_opens_and_publish_seals() -> None:
     assert drops == ["replayed", "bad_mac"]
 
 
+def test_a_counted_drop_is_logged_with_its_key(caplog: pytest.LogCaptureFixture) -> None:
+    # An agent host given robot keys of another swarm key logged only "dropped an
+    # unauthenticated message: bad_mac", with nothing to say where or what it may mean.
+    import logging as logging_
+
+    from protocol.auth import counting
+    from protocol.messages import BadMessageCounter
+
+    bad = BadMessageCounter()
+    log = logging_.getLogger("test.auth.drops")
+    agent = SecureTransport(Wire(), Keyring.for_robots(RUN, KEY, [2]), counting(bad, log))
+    world_elsewhere = SecureTransport(Wire(), Keyring(RUN, new_swarm_key()), print)
+    with caplog.at_level(logging_.WARNING, logger="test.auth.drops"):
+        assert agent.open(k("state/2"), world_elsewhere.seal(k("state/2"), b"s")) is None
+        assert agent.open(k("ctl/nothing"), b"LS1" + bytes(HEADER_BYTES)) is None
+    assert bad.as_dict() == {"bad_mac": 1, "wrong_sender": 1}
+    first, second = (r.getMessage() for r in caplog.records)
+    assert first.startswith(f"dropped an unauthenticated message on {k('state/2')}: bad_mac (")
+    assert "another swarm key" in first
+    assert f"on {k('ctl/nothing')}: wrong_sender" in second
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=200))
 def test_arbitrary_bytes_never_pass_and_never_raise(data: bytes) -> None:
