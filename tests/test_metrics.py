@@ -743,8 +743,8 @@ def test_metric_table_flags_are_consistent() -> None:
 def test_a_missing_value_reads_as_what_it_is() -> None:
     """Null is the metric's own word; a key the run lacks is "not recorded" in a run
     that did not complete (not "not converged" for a run with no tick, not "—" for the
-    keys a salvage cannot replay) and for a key every complete run has; "—" for a key
-    of the distributed backend that an in-process run lacks."""
+    keys a salvage cannot replay) and for a key every complete run has; a key of the
+    distributed backend that an in-process run lacks reads as its null."""
     conv, lost = metric_table.metric("convergence_time_s"), metric_table.metric("bad_messages")
     complete = {"complete": True, "convergence_time_s": None, "bad_messages": 3}
     assert conv.text(complete) == "not converged" and lost.text(complete) == "3"
@@ -754,11 +754,12 @@ def test_a_missing_value_reads_as_what_it_is() -> None:
     for m in metric_table.SUMMARY_ROWS:
         assert m.text(nothing) == metric_table.NOT_RECORDED, m.name
         always = m.presence is metric_table.Presence.ALWAYS  # else an inproc run lacks it
-        assert m.text({"complete": True}) == (metric_table.NOT_RECORDED if always else "—")
+        assert m.text({"complete": True}) == (metric_table.NOT_RECORDED if always else m.none_text)
     assert metric_table.metric("ticks").text(nothing) == "0"
     assert metric_table.metric("min_separation_m").text({"min_separation_m": None}) == "no pair"
     sim = {"complete": True, "beacon_latency_ms_p50": None}  # the zenoh backend's sim clock
-    assert metric_table.metric("beacon_latency_ms_p50").text(sim) == "not measured"
+    latency = metric_table.metric("beacon_latency_ms_p50")
+    assert latency.text(sim) == latency.text({"complete": True}) == "not measured"  # inproc
     one_tick = {"complete": True, "ticks": 1, "lmst_connected_fraction": None}
     assert metric_table.metric("lmst_connected_fraction").text(one_tick) == (
         "no tick after discovery"

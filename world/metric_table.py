@@ -130,12 +130,13 @@ class Metric:
         should have it: every key in a run that did not complete (rebuilt from what was
         recorded: the key was lost with the world, or never computed, as in a run that
         recorded no tick), a key of every complete run in one (lost since, say with a
-        damaged metrics.json); else "—" (a key of the distributed backend in an
-        in-process run)."""
+        damaged metrics.json); else it reads as its null (a key of the distributed
+        backend in an in-process run: the beacon latency is "not measured" there as
+        under the distributed sim clock)."""
         if self.name in metrics:
             return self.format(metrics[self.name])
         lost = metrics.get("complete") is False or self.presence is Presence.ALWAYS
-        return NOT_RECORDED if lost else "—"
+        return NOT_RECORDED if lost else self.none_text
 
 
 _A, _C, _R = Origin.ACCUMULATOR, Origin.COUNTERS, Origin.RECORD
