@@ -338,6 +338,26 @@ def _stop_requested(name: str | None) -> Callable[[], bool]:
     return check
 
 
+def _abandoned() -> Callable[[], bool]:
+    """A check, from inside a Dask task, of whether the task is still wanted: the
+    scheduler cancels it when the study cancels it or when the study's client is gone
+    (a study killed outright: no Event is ever set, and its run would hold the worker's
+    thread to its end). False outside a worker."""
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+        key = worker.get_current_task()
+    except (ImportError, ValueError):  # ValueError: not in a worker's task
+        return lambda: False
+
+    def check() -> bool:
+        task = worker.state.tasks.get(key)
+        return task is None or task.state in ("cancelled", "released", "forgotten")
+
+    return check
+
+
 def _run_blocking(cmd: list[str], log: Path, stop: Callable[[], bool]) -> int:
     with open(log, "wb") as fh:
         proc = subprocess.Popen(
@@ -378,8 +398,11 @@ def run_case_on_worker(config_json: str, figures: bool, stop: str | None = None)
         run_dir.mkdir()
         (run_dir / "config.json").write_text(config_json)
         t0 = time.perf_counter()
+        requested, abandoned = _stop_requested(stop), _abandoned()
         rc = _run_blocking(
-            run_command(run_dir, backend, figures), run_dir / LOG, _stop_requested(stop)
+            run_command(run_dir, backend, figures),
+            run_dir / LOG,
+            lambda: requested() or abandoned(),
         )
         return {
             "returncode": rc,

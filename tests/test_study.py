@@ -853,3 +853,34 @@ def test_ctrl_c_stops_the_cases_running_on_the_cluster(tmp_path: Path) -> None:
         assert proc.returncode == 130, stderr
         wait_for(lambda: not _processes_with(runs), 30, "the worker's run to stop")
     assert {r["status"] for r in _rows(out / "cases.csv")} == {"not run"}
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_study_killed_outright_leaves_no_run_on_the_cluster(tmp_path: Path) -> None:
+    """kill -9 of the study's process group while a worker runs its case: the
+    scheduler cancels the dead client's task and the worker ends its run (it would
+    otherwise hold the worker's thread until the run's end, minutes for 3000 s simulated here)."""
+    out = tmp_path / "out"
+    with _dask_cluster(tmp_path, workers=1) as address:
+        cmd = [sys.executable, "-m", "deploy.cli", "study", "--scenario", "paper"]
+        cmd += ["--robots", "10", "--backend", "inproc", "--duration", "3000", "--seeds", "2"]
+        cmd += ["--executor", "dask", "--scheduler", address, "--out", str(out), "--quiet"]
+        proc = subprocess.Popen(
+            cmd,
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        try:
+            fixed = {"robots": 10, "backend": "inproc", "duration": 3000}
+            plan = plan_study(StudySpec(scenario="paper", fixed=fixed, seeds=2))
+            runs = [f"swarm run {c.config.run_id}" for c in plan.cases]  # retitled runs
+            wait_for(lambda: _processes_with(runs) or proc.poll() is not None, 120, "a run")
+            assert proc.poll() is None
+        finally:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+        wait_for(lambda: not _processes_with(runs), 60, "the worker's run to stop")
+        assert not any(_processing(address).values())  # nothing of it is left to run
