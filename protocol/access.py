@@ -126,10 +126,13 @@ def _read(path: Path, what: str) -> str:
         raise AccessError(f"{what} {path}: not text") from None
 
 
-def _parse_lines(text: str, path: Path, what: str) -> list[Credentials]:
+def _parse_lines(text: str, path: Path, what: str, *, comments: bool = True) -> list[Credentials]:
     out: list[Credentials] = []
     for n, raw in enumerate(text.splitlines(), 1):
         line = raw.strip()
+        if line.startswith("#") and not comments:
+            # zenoh reads the users file itself, and a comment stops its router
+            raise AccessError(f"{what} {path}:{n}: zenoh reads no comments; remove the line")
         if not line or line.startswith("#"):
             continue
         user, colon, password = line.partition(":")
@@ -169,7 +172,8 @@ def write_users_file(path: Path, users: Iterable[Credentials]) -> Path:
 
 def read_usernames(path: Path) -> list[str]:
     """The users of a users file, checked as zenoh will read it (AccessError if not)."""
-    users = [c.user for c in _parse_lines(_read(path, "users file"), path, "users file")]
+    found = _parse_lines(_read(path, "users file"), path, "users file", comments=False)
+    users = [c.user for c in found]
     if not users:
         raise AccessError(f"users file {path}: no `user:password` line in it")
     if len(set(users)) != len(users):

@@ -62,6 +62,23 @@ def test_credentials_files_round_trip_private_and_hide_the_password(tmp_path: Pa
     assert read_usernames(users) == ["agent-0-14", "world"]
 
 
+def test_a_users_file_with_a_comment_is_refused_before_zenoh_reads_it(tmp_path: Path) -> None:
+    # It passed the check (comments were skipped), and zenoh's router then failed to
+    # start: "router could not listen on tcp/127.0.0.1 after 8 attempt(s)".
+    users = write_key_file(tmp_path / "users", "# the swarm\nworld:abcdefgh12\n")
+    with pytest.raises(AccessError, match=r"users:1: zenoh reads no comments"):
+        read_usernames(users)
+    cred = write_key_file(tmp_path / "w.cred", "# mine\nworld:abcdefgh12\n")
+    assert read_credentials(cred).user == "world"  # read here, not by zenoh: fine
+    from tests.integration_util import run_cli
+
+    res = run_cli(["router", "--listen", "tcp/127.0.0.1:1", "--auth", str(users)], 60)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr == f"swarm router: users file {users}:1: zenoh reads no comments; " + (
+        "remove the line\n"
+    ), res.stderr
+
+
 def test_credentials_and_users_files_open_to_others_are_warned_of(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -141,8 +158,7 @@ def test_two_agent_users_for_one_robot_are_refused(tmp_path: Path) -> None:
     with pytest.raises(AccessError, match="'agent-0-2' and 'agent-2,5' are both robot 2's"):
         acl_config(["world", "agent-0-2", "agent-2,5"], RUN)
     acl_config(["agent-0-2", "agent-0-2", "agent-3-5"], RUN)  # a repeat is one user
-    users = tmp_path / "users"
-    users.write_text("agent-0-2:12345678aa\nagent-2-4:12345678bb\n")
+    users = write_key_file(tmp_path / "users", "agent-0-2:12345678aa\nagent-2-4:12345678bb\n")
     from tests.integration_util import run_cli
 
     res = run_cli(["router", "--listen", "tcp/127.0.0.1:1", "--auth", str(users), "--acl"], 60)
