@@ -365,6 +365,7 @@ def _study_figure(metric: str, axes: _Axes, cases: _Cases, runs_text: str) -> Fi
         ax, ax_miss = fig.subplots(2, 1, sharex=True, height_ratios=[3, 1.2])
     else:
         ax, ax_miss = fig.subplots(), None
+    any_ci = any(describe(v).ci_low is not None for by_x in cases.values() for v in by_x.values())
     all_x = sorted({xv for by_x in cases.values() for xv in by_x})
     if axes.log_x:
         spacing = float(np.min(np.diff(np.log10(all_x)))) if len(all_x) > 1 else 1.0
@@ -374,7 +375,8 @@ def _study_figure(metric: str, axes: _Axes, cases: _Cases, runs_text: str) -> Fi
         colour = palette(g_index % 10)
         xs = np.array(sorted(by_x))
         offset = 0.08 * spacing * (g_index - (len(cases) - 1) / 2.0)
-        _draw_means(ax, xs, by_x, colour, name, _shift(xs, offset, axes.log_x), axes.numeric)
+        shifted = _shift(xs, offset, axes.log_x)
+        _draw_means(ax, xs, by_x, colour, name, shifted, axes.numeric, mark_alone=any_ci)
         if ax_miss is not None:
             _draw_missing(
                 ax_miss, xs, by_x, colour, _dodge(xs, g_index, len(cases), spacing, axes.log_x)
@@ -385,7 +387,6 @@ def _study_figure(metric: str, axes: _Axes, cases: _Cases, runs_text: str) -> Fi
         ax.legend(fontsize=8, loc="best", title=axes.legend_title or None, title_fontsize=8)
     which = " (converged runs only)" if convergence else ""
     title = metric_table.metric(metric).title
-    any_ci = any(describe(v).ci_low is not None for by_x in cases.values() for v in by_x.values())
     band = (
         f"mean and {CONFIDENCE:.0%} confidence band (t)"
         if any_ci
@@ -408,11 +409,13 @@ def _draw_means(
     name: str,
     shifted: np.ndarray,
     numeric: bool,
+    mark_alone: bool = True,
 ) -> None:
     """The mean per x as a line with markers, the 95 % interval as a band (numeric x,
     between neighbouring points that both have one) or as error bars (categorical x, a
     point whose neighbours have none). A mean of fewer than two values has no interval:
-    a hollow marker labelled with its n, and the band has a gap there, not a waist."""
+    the band has a gap there, not a waist, and with ``mark_alone`` (some other mean of
+    the plot has one) it is a hollow marker labelled with its n."""
     stats = [describe(by_x[xv]) for xv in xs]
     keep = [i for i, s in enumerate(stats) if s.mean is not None]
     if not keep:
@@ -438,7 +441,7 @@ def _draw_means(
         yerr = np.maximum(0.0, np.vstack([mean[bars] - lo[bars], hi[bars] - mean[bars]]))
         ax.errorbar(sx[bars], mean[bars], yerr=yerr, color=colour, ls="", capsize=4, lw=1.2)
     alone = ~has_ci
-    if alone.any():
+    if mark_alone and alone.any():
         ax.plot(sx[alone], mean[alone], ls="", marker="o", ms=6, mfc="white", mec=colour, mew=1.5)
         for x, y, i in zip(sx[alone], mean[alone], np.asarray(keep)[alone], strict=True):
             ax.annotate(

@@ -223,4 +223,4 @@ def test_a_mean_of_one_value_has_no_band_not_a_zero_width_one() -> None:
     ax = study_report._study_figure("collisions", axes, one, "1 run").axes[0]
     assert _band_heights(ax) == {}
     assert "no confidence interval" in ax.get_title()
-    assert [t.get_text() for t in ax.texts] == ["n = 1", "n = 1"]
+    assert list(ax.texts) == []  # the title says it once, not at every point
