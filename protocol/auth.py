@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import hmac
+import itertools
 import logging
 import os
 import re
@@ -40,7 +41,7 @@ import secrets
 import struct
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -396,7 +397,9 @@ class SecureTransport:
         self._count = count
         self._count_takes_key = bool(getattr(count, "takes_key", False))
         self.epoch = time.time_ns() if epoch is None else epoch
-        self._seq: dict[str, int] = {}
+        # per sender, its next sequence numbers: a robot's direct handler (zenoh's
+        # thread) and the loop may both seal for it
+        self._seq: dict[str, Iterator[int]] = {}
         self._last: dict[str, tuple[int, int]] = {}
         self._operators = _Epochs()
         self._keys: dict[str, bytes | None] = {}
@@ -446,8 +449,10 @@ class SecureTransport:
         sender, start, mac = self._routes.get(key_expr) or self._route(key_expr)
         if sender is None or mac is None:
             raise AuthError(f"cannot publish on {key_expr!r}: this process holds no key for it")
-        seq = self._seq.get(sender, 0) + 1
-        self._seq[sender] = seq
+        counter = self._seq.get(sender)
+        if counter is None:  # setdefault: two threads sealing first get the same one
+            counter = self._seq.setdefault(sender, itertools.count(1))
+        seq = next(counter)  # one step under the GIL: no two threads get the same seq
         header = start + _COUNTERS.pack(self.epoch, seq)
         return header + mac.tag(header, payload) + payload
 

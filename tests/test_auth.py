@@ -209,6 +209,35 @@ def test_a_revived_old_agent_is_refused_after_its_restart() -> None:
     assert drops == ["replayed"]
 
 
+def test_threads_sealing_for_one_robot_never_share_a_sequence_number() -> None:
+    # The next seq was read, incremented and stored: with an agent's direct handler on
+    # zenoh's thread and its loop both sealing, two envelopes could carry one seq, and
+    # the world dropped the second as replayed (~5 % of them here, before).
+    import struct
+    import sys
+    import threading
+
+    tx = SecureTransport(Wire(), Keyring.for_robots(RUN, KEY, [3]), print)
+    sealed: list[list[bytes]] = [[], []]
+
+    def seal(i: int) -> None:
+        key = k("cmd/3") if i else k("tx/3")
+        sealed[i].extend(tx.seal(key, b"x") for _ in range(20_000))
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+    try:
+        threads = [threading.Thread(target=seal, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(interval)
+    seqs = {struct.unpack_from(">Q", env, 16)[0] for env in sealed[0] + sealed[1]}
+    assert seqs == set(range(1, 40_001))
+
+
 def test_subscribe_opens_and_publish_seals() -> None:
     wire = Wire()
     drops: list[str] = []
