@@ -212,30 +212,32 @@ def test_a_revived_old_agent_is_refused_after_its_restart() -> None:
 def test_threads_sealing_for_one_robot_never_share_a_sequence_number() -> None:
     # The next seq was read, incremented and stored: with an agent's direct handler on
     # zenoh's thread and its loop both sealing, two envelopes could carry one seq, and
-    # the world dropped the second as replayed (~5 % of them here, before).
+    # the world dropped the second as replayed. Here both threads are held right after
+    # reading the sender's entry, the worst interleaving, every time.
     import struct
-    import sys
     import threading
 
     tx = SecureTransport(Wire(), Keyring.for_robots(RUN, KEY, [3]), print)
-    sealed: list[list[bytes]] = [[], []]
+    both_read = threading.Barrier(2, timeout=10)
 
-    def seal(i: int) -> None:
-        key = k("cmd/3") if i else k("tx/3")
-        sealed[i].extend(tx.seal(key, b"x") for _ in range(20_000))
+    class Racing(dict):
+        def get(self, *args):
+            value = super().get(*args)
+            both_read.wait()
+            return value
 
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
-    try:
-        threads = [threading.Thread(target=seal, args=(i,)) for i in range(2)]
+    sealed: list[bytes] = []
+    for _ in range(3):  # the first seal of the sender, and two later ones
+        tx._seq = Racing(tx._seq)
+        threads = [
+            threading.Thread(target=lambda key=key: sealed.append(tx.seal(key, b"x")))
+            for key in (k("tx/3"), k("cmd/3"))
+        ]
         for t in threads:
             t.start()
         for t in threads:
-            t.join()
-    finally:
-        sys.setswitchinterval(interval)
-    seqs = {struct.unpack_from(">Q", env, 16)[0] for env in sealed[0] + sealed[1]}
-    assert seqs == set(range(1, 40_001))
+            t.join(timeout=10)
+    assert sorted(struct.unpack_from(">Q", env, 16)[0] for env in sealed) == [1, 2, 3, 4, 5, 6]
 
 
 def test_subscribe_opens_and_publish_seals() -> None:
