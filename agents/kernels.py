@@ -51,6 +51,7 @@ __all__ = [
     "escape_rows",
     "farthest_row",
     "lmst_rows",
+    "neighbourhood",
     "py_hypot",
     "range_rows",
     "safety_keys",
@@ -152,6 +153,72 @@ def farthest_row(xy: np.ndarray, centre: int, rows: np.ndarray) -> float:
         if d > far:
             far = d
     return far
+
+
+_NEIGHBOURHOOD = types.Tuple((types.Array(types.int64, 1, "C"), types.float64, types.int64))
+
+
+@njit(
+    _NEIGHBOURHOOD(
+        types.Array(types.float64, 2, "C", readonly=True),
+        types.Array(types.float64, 2, "C", readonly=True),
+        types.Array(types.float64, 1, "C", readonly=True),
+        types.float64,
+        types.float64,
+        types.float64,
+        types.int64,
+        types.float64,
+        types.float64,
+        types.float64,
+    ),
+    **_OPTIONS,
+)
+def neighbourhood(
+    nb_pos: np.ndarray,
+    nb_vel: np.ndarray,
+    nb_range: np.ndarray,
+    own_x: float,
+    own_y: float,
+    own_range: float,
+    centre: int,
+    inv_resolution: float,
+    horizon: float,
+    band: float,
+) -> tuple[np.ndarray, float, int]:
+    """One robot's LMST and eq. 15's leavers from its neighbour snapshot, in one call.
+
+    ``RobotAgent._topology``'s G_i (the neighbours' rows with the robot's own inserted
+    at row ``centre``), then :func:`lmst_rows` and :func:`farthest_row` on it, and
+    :func:`agents.netchange.count_leavers` over the neighbours (the squared offset
+    decides unless within ``band`` of l², where ``np.hypot`` does): the tree's rows in
+    G_i, its radius (m) and the number of predicted leavers.
+    """
+    n = nb_pos.shape[0]
+    xy = np.empty((n + 1, 2), dtype=np.float64)
+    ranges = np.empty(n + 1, dtype=np.float64)
+    for r in range(n + 1):
+        if r == centre:
+            xy[r, 0] = own_x
+            xy[r, 1] = own_y
+            ranges[r] = own_range
+        else:
+            src = r if r < centre else r - 1
+            xy[r, 0] = nb_pos[src, 0]
+            xy[r, 1] = nb_pos[src, 1]
+            ranges[r] = nb_range[src]
+    rows = lmst_rows(xy, ranges, centre, inv_resolution)
+    radius = farthest_row(xy, centre, rows)
+    limit = own_range * own_range
+    low = limit * (1.0 - band)
+    high = limit * (1.0 + band)
+    leaving = 0
+    for j in range(n):
+        ax = nb_pos[j, 0] + nb_vel[j, 0] * horizon - own_x
+        ay = nb_pos[j, 1] + nb_vel[j, 1] * horizon - own_y
+        d2 = ax * ax + ay * ay
+        if d2 > high or (d2 >= low and np.hypot(ax, ay) > own_range):
+            leaving += 1
+    return rows, radius, leaving
 
 
 # --------------------------------------------------------------------------------------
@@ -540,6 +607,7 @@ def warm_up() -> None:
     ranges = np.full(3, 2.0, dtype=np.float64)
     rows = lmst_rows(xy, ranges, np.int64(0), 1.0e9)
     farthest_row(xy, np.int64(0), rows)
+    neighbourhood(xy, xy, ranges, 0.5, 0.5, 2.0, 1, 1.0e9, 0.1, 1e-9)
     # The controller's rows, with the types SafeController._rows passes: float64 arrays,
     # a bool array, Python floats.
     vel = np.zeros((3, 2), dtype=np.float64)

@@ -13,12 +13,13 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+from agents import topology as _topology_module
 from agents.neighbours import NeighbourTable, Snapshot
-from agents.netchange import count_leavers, expected_entering
+from agents.netchange import _HYPOT_BAND, count_leavers, expected_entering
 from agents.topology import farthest, local_tree_rows, local_variant
 from protocol.messages import Beacon, Command, RxBatch, State
 
@@ -39,6 +40,15 @@ def _checked(cls: type[_Message], **fields: object) -> _Message:
     out-of-range value still never leaves the agent. ~1.5 µs cheaper a message.
     """
     return cls.from_wire(fields)
+
+
+def _with_own(nb: Snapshot, own_pos: np.ndarray, centre: int) -> np.ndarray:
+    """G_i's positions: ``nb.pos`` with ``own_pos`` inserted at row ``centre``."""
+    xy = np.empty((len(nb.ids) + 1, 2))  # cheaper than np.concatenate
+    xy[:centre] = nb.pos[:centre]
+    xy[centre] = own_pos
+    xy[centre + 1 :] = nb.pos[centre:]
+    return xy
 
 
 @dataclass(frozen=True)
@@ -92,6 +102,7 @@ class RobotAgent:
             raise ValueError("controller: the 'safe' controller needs a SafeController")
         self.params = params
         self._controller = controller
+        self._neighbourhood_kernel: Any = None  # agents.kernels.neighbourhood, bound on use
         if controller is not None:
             from agents.controller import ControllerInput  # with its controller only
 
@@ -188,8 +199,8 @@ class RobotAgent:
         nb = self.table.snapshot(now)
         own_pos = np.array(st.pos)  # the codec's (float, float): float64
         own_vel = np.array(st.vel)
-        ln_sorted, ln_rows, tx_radius = self._topology(nb, own_pos)
-        net = self.net_change(own_pos, nb)
+        ln_sorted, ln_rows, tx_radius, leavers = self._topology(nb, own_pos)
+        net = self.net_change(nb, leavers)
 
         solve_ms = 0.0
         slack_active = False
@@ -224,8 +235,11 @@ class RobotAgent:
             net_change=float(net),
         )
 
-    def _topology(self, nb: Snapshot, own_pos: np.ndarray) -> tuple[list[int], list[int], float]:
-        """LMST step: the sorted logical neighbours, their rows in ``nb`` and tx radius (m).
+    def _topology(
+        self, nb: Snapshot, own_pos: np.ndarray
+    ) -> tuple[list[int], list[int], float, int]:
+        """LMST step: the sorted logical neighbours, their rows in ``nb``, the tx radius
+        (m), and eq. 15's predicted leavers (computed on the same snapshot).
 
         Sets :attr:`tree` (LN_i) and :attr:`logical` (the set controlled with).
         """
@@ -233,13 +247,7 @@ class RobotAgent:
         # G_i on N_i ∪ {i}, rows in increasing id order (the LMST's tie-break order).
         centre = bisect.bisect_left(nb.ids, p.id)
         ids = [*nb.ids[:centre], p.id, *nb.ids[centre:]]
-        # nb.pos with own_pos inserted at row centre (cheaper than np.concatenate).
-        xy = np.empty((len(ids), 2))
-        xy[:centre] = nb.pos[:centre]
-        xy[centre] = own_pos
-        xy[centre + 1 :] = nb.pos[centre:]
-        ranges = np.array([*nb.comm_range[:centre], p.comm_range, *nb.comm_range[centre:]])
-        tree_rows, lmst_radius = local_tree_rows(xy, ranges, centre)
+        tree_rows, lmst_radius, leavers = self._neighbourhood(nb, own_pos, centre)
         own_ln = {ids[r] for r in tree_rows}
         self.tree = frozenset(own_ln)
         if p.lmst_variant != "directed":
@@ -254,15 +262,50 @@ class RobotAgent:
         # Transmission radius after topology control: the farthest neighbour this robot
         # must reach — its logical neighbours, or every physical one when flooding.
         if p.controller == "flooding":
-            tx_radius = farthest(xy, centre, [r for r in range(len(ids)) if r != centre])
+            others = [r for r in range(len(ids)) if r != centre]
+            tx_radius = farthest(_with_own(nb, own_pos, centre), centre, others)
         elif p.lmst_variant == "directed":
             tx_radius = lmst_radius
         else:
-            tx_radius = farthest(xy, centre, [r + (r >= centre) for r in ln_rows])
-        return ln_sorted, ln_rows, tx_radius
+            rows = [r + (r >= centre) for r in ln_rows]
+            tx_radius = farthest(_with_own(nb, own_pos, centre), centre, rows)
+        return ln_sorted, ln_rows, tx_radius, leavers
 
-    def net_change(self, own_pos: np.ndarray, nb: Snapshot) -> float:
-        """Δn_i of eq. 15 over one beacon period (n̂^e cached per n_i: it depends on nothing else).
+    def _neighbourhood(
+        self, nb: Snapshot, own_pos: np.ndarray, centre: int
+    ) -> tuple[list[int], float, int]:
+        """The LMST of G_i (rows of G_i, radius m) and the predicted leavers of eq. 15:
+        :func:`agents.kernels.neighbourhood` in one call, or with the kernels off
+        (``LMST_SWARM_KERNELS=0``) :func:`local_tree_rows` and :func:`count_leavers`."""
+        p = self.params
+        if _topology_module._KERNELS:
+            if self._neighbourhood_kernel is None:
+                from agents.kernels import neighbourhood
+
+                self._neighbourhood_kernel = neighbourhood
+            x, y = own_pos.tolist()
+            rows, radius, leavers = self._neighbourhood_kernel(
+                nb.pos,
+                nb.vel,
+                np.array(nb.comm_range, dtype=np.float64),
+                x,
+                y,
+                p.comm_range,
+                centre,
+                _topology_module._INV_RESOLUTION,
+                p.beacon_period,
+                _HYPOT_BAND,
+            )
+            return rows.tolist(), radius, leavers
+        xy = _with_own(nb, own_pos, centre)
+        ranges = np.array([*nb.comm_range[:centre], p.comm_range, *nb.comm_range[centre:]])
+        tree_rows, radius = local_tree_rows(xy, ranges, centre)
+        leavers = count_leavers(own_pos, nb.pos, nb.vel, p.comm_range, p.beacon_period)
+        return tree_rows, radius, leavers
+
+    def net_change(self, nb: Snapshot, leavers: int) -> float:
+        """Δn_i of eq. 15 over one beacon period: n̂^e (cached per n_i: it depends on
+        nothing else) minus ``leavers``, n̂^l as :meth:`_neighbourhood` counted them.
 
         S_0 is the scenario's area, but at least the disk of radius l^R + r that the
         entry model integrates over, so that p_e stays a probability in small scenarios.
@@ -277,9 +320,7 @@ class RobotAgent:
                 p.n_robots, n_i, p.comm_range, 2.0 * p.v_max, p.beacon_period, area
             )
             self._entering[n_i] = entering
-        if not nb.ids:
-            return entering
-        return entering - count_leavers(own_pos, nb.pos, nb.vel, p.comm_range, p.beacon_period)
+        return entering - leavers if nb.ids else entering
 
     def _solve_safe(
         self,

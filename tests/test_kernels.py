@@ -14,8 +14,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents import controller, kernels, topology
+from agents import controller, kernels, netchange, topology
 from agents.controller import ControllerConfig, ControllerInput, SafeController, load_or_compile
+from agents.netchange import count_leavers
 from agents.topology import (
     _farthest_numpy,
     _local_tree_neighbours_numpy,
@@ -518,3 +519,53 @@ def test_warm_up_covers_the_controller_kernels() -> None:
     ):
         assert len(kernel.signatures) == 1
         assert kernel.overloads  # compiled (or loaded from the cache), not lazily later
+
+
+def _neighbourhood_reference(
+    xy: np.ndarray, vel: np.ndarray, ranges: np.ndarray, centre: int, horizon: float
+) -> tuple[list[int], float, int]:
+    """The LMST (numpy reference) and eq. 15's leavers (agents.netchange) of row centre."""
+    rows = _local_tree_neighbours_numpy(xy, ranges, centre)
+    others = np.delete(np.arange(len(xy)), centre)
+    leavers = count_leavers(xy[centre], xy[others], vel[others], float(ranges[centre]), horizon)
+    return rows, _farthest_numpy(xy, centre, rows), leavers
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 30),
+    kind=st.sampled_from(["lattice", "uniform", "clustered"]),
+    on_the_edge=st.booleans(),
+)
+def test_neighbourhood_kernel_equals_the_references(
+    seed: int, n: int, kind: str, on_the_edge: bool
+) -> None:
+    """kernels.neighbourhood (the agent's one call for its LMST and eq. 15's leavers)
+    gives the numpy LMST's rows and radius and count_leavers' count, bit for bit,
+    including neighbours whose predicted offset lies within the hypot band of l^R."""
+    xy, ranges = _scene(seed, n, kind)
+    rng = np.random.default_rng(seed)
+    vel = rng.uniform(-2.0, 2.0, (n, 2))
+    centre, horizon = int(rng.integers(n)), float(rng.choice([0.0, 0.1, 0.5]))
+    if on_the_edge and n > 1:  # a neighbour predicted exactly at l^R (the band decides)
+        j = (centre + 1) % n
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        edge = xy[centre] + ranges[centre] * np.array([np.cos(angle), np.sin(angle)])
+        xy[j] = edge - vel[j] * horizon
+    want = _neighbourhood_reference(xy, vel, ranges, centre, horizon)
+    others = np.delete(np.arange(n), centre)
+    x, y = xy[centre].tolist()
+    rows, radius, leavers = kernels.neighbourhood(
+        np.ascontiguousarray(xy[others]),
+        np.ascontiguousarray(vel[others]),
+        np.ascontiguousarray(ranges[others]),
+        x,
+        y,
+        float(ranges[centre]),
+        centre,
+        topology._INV_RESOLUTION,
+        horizon,
+        netchange._HYPOT_BAND,
+    )
+    assert (rows.tolist(), _bits(radius), leavers) == (want[0], _bits(want[1]), want[2])
