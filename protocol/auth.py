@@ -25,7 +25,7 @@ restarted agent starts a new, larger epoch and is accepted.
 
 Pure: no zenoh, no asyncio. :class:`SecureTransport` wraps any transport with
 ``publish``/``subscribe`` (protocol.transport.Transport) and seals / opens on the way.
-What it protects against and what it does not: docs/protocol.md, "Security model".
+What it protects against and what it does not: docs/security.md.
 """
 
 from __future__ import annotations
@@ -378,10 +378,10 @@ class SecureTransport:
 
     ``transport``: anything with ``publish(key, payload)`` and ``subscribe(key_expr,
     handler)`` (protocol.transport.Transport); every other attribute passes through.
-    ``count(reason)`` is called for every dropped message. The sender of a publication
-    is the expected sender of its key (:func:`expected_sender`): publishing on a key
-    whose key this process does not hold raises AuthError (a robot cannot speak for
-    another).
+    ``count(reason)`` is called for every dropped message (``count(reason, key_expr)``
+    if ``count.takes_key``, as :func:`counting`'s is). The sender of a publication is
+    the expected sender of its key (:func:`expected_sender`): publishing on a key whose
+    key this process does not hold raises AuthError (a robot cannot speak for another).
     """
 
     def __init__(
