@@ -1,11 +1,11 @@
 """What one robot's tick costs inside an agent process, phase by phase, replayed.
 
-    python benchmarks/bench_agent_step.py [--robots 30] [--duration 20]
+    python benchmarks/bench_agent_step.py [--scenario paper] [--robots N] [--duration 20]
                                           [--control-period 0.1] [--seed 0]
                                           [--save FILE.npz] [--compare FILE.npz]
 
-An in-process run (the paper scenario, sim clock) records the wire payloads every
-robot receives at every tick (its `state` and, when beacons arrive, its `rx`). Each
+An in-process run (the paper scenario or ``--scenario``'s, sim clock) records the wire
+payloads every robot receives at every tick (its `state` and, when beacons arrive, its `rx`). Each
 robot's inputs are then replayed through a fresh agent, as the agent process handles
 them: open the envelopes (authentication), decode, step (ingest, beacon, control),
 encode, seal. Reported: µs per robot-tick for each phase (median over robots of the
@@ -116,7 +116,8 @@ def replay(cfg, inputs) -> tuple[dict[str, list[float]], np.ndarray]:  # type: i
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--robots", type=int, default=30)
+    ap.add_argument("--scenario", default="paper", help="a shipped name or a TOML file")
+    ap.add_argument("--robots", type=int, help="N (default: the scenario's)")
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--control-period", type=float, default=0.1, help="ΔT_c = ΔT, s")
     ap.add_argument("--seed", type=int, default=0)
@@ -125,7 +126,7 @@ def main() -> None:
     args = ap.parse_args()
     cfg = resolve(
         with_overrides(
-            load_scenario("paper"),
+            load_scenario(args.scenario),
             robots=args.robots,
             duration=args.duration,
             control_period=args.control_period,
@@ -138,7 +139,10 @@ def main() -> None:
     med = {p: statistics.median(v) for p, v in per_phase.items()}
     total = sum(med.values())
     ticks = sum(len(v) for v in inputs.values())
-    print(f"{args.robots} robots, {ticks} robot-ticks, ΔT_c = {args.control_period} s")
+    print(
+        f"{args.scenario}: {cfg.world.robots} robots, {ticks} robot-ticks, "
+        f"ΔT_c = {args.control_period} s"
+    )
     print("| phase | µs per robot-tick (median over robots) | share |")
     print("| --- | --- | --- |")
     for p in PHASES:
