@@ -224,3 +224,56 @@ def test_a_mean_of_one_value_has_no_band_not_a_zero_width_one() -> None:
     assert _band_heights(ax) == {}
     assert "no confidence interval" in ax.get_title()
     assert list(ax.texts) == []  # the title says it once, not at every point
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_study_killed_outright_resumes_without_loss_or_duplicates(tmp_path: Path) -> None:
+    """kill -9 of the study's process group once a case has finished, two running:
+    their runs end with it (PR_SET_PDEATHSIG), the next start drops their attempts,
+    keeps the finished case and runs the rest once each; the tables are those of a
+    study that was never interrupted."""
+    out = tmp_path / "out"
+    argv = ["study", "--scenario", "paper", "--robots", "4", "--backend", "inproc"]
+    argv += ["--duration", "2", "--seeds", "3", "--jobs", "2", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *argv],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+
+        def one_finished() -> bool:
+            done = [p for p in (out / "cases").glob("*/case.json") if ".partial-" not in str(p)]
+            return bool(done) or proc.poll() is not None
+
+        wait_for(one_finished, 120, "a finished case")
+        assert proc.poll() is None, "the study ended before it could be killed"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    kept = {
+        p.parent.name: p.stat().st_mtime_ns
+        for p in (out / "cases").glob("*/case.json")
+        if ".partial-" not in p.parent.name
+    }
+    assert kept
+    plan = plan_study(
+        StudySpec(
+            scenario="paper", fixed={"robots": 4, "backend": "inproc", "duration": 2}, seeds=3
+        )
+    )
+    runs = [f"swarm run {c.config.run_id}" for c in plan.cases]
+    wait_for(lambda: not any(r in p for p in _processes() for r in runs), 30, "its runs to end")
+    resumed = run_cli(argv, 240)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"{len(kept)} finished already, {3 - len(kept)} to run" in resumed.stderr
+    rows = _rows(out / "cases.csv")
+    assert [r["status"] for r in rows] == ["ok"] * 3
+    assert sorted(r["run_dir"] for r in rows) == sorted(f"cases/{c.id}" for c in plan.cases)
+    assert sorted(p.name for p in (out / "cases").iterdir()) == sorted(c.id for c in plan.cases)
+    for name, mtime in kept.items():  # the finished cases were kept, not run again
+        assert (out / "cases" / name / "case.json").stat().st_mtime_ns == mtime
+    (summary,) = _rows(out / "summary.csv")
+    assert summary["cases"] == summary["ok"] == "3" and summary["collisions_n"] == "3"
