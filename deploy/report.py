@@ -155,6 +155,23 @@ class _Reader:
 _WANTED = frozenset(TOPICS[k] for k in ("config", "tick", "events", "summary"))
 
 
+class _Bounded:
+    """A binary file whose reads never ask for more than the file still holds: a
+    length field that damage made huge (a chunk's data length, say) gives a short read,
+    which mcap reports as a cut (EndOfFile, a CRC mismatch), instead of a MemoryError
+    allocating it."""
+
+    def __init__(self, fh: Any, size: int) -> None:
+        self._fh, self._size = fh, size
+
+    def read(self, n: int = -1) -> bytes:
+        left = max(0, self._size - self._fh.tell())
+        return self._fh.read(left if n is None or n < 0 or n > left else n)
+
+    def __getattr__(self, name: str) -> Any:  # seek, tell, … of the file itself
+        return getattr(self._fh, name)
+
+
 def read_recording(path: str | os.PathLike[str]) -> Contents:
     """Read recording.mcap up to its footer or to the end of what its writer flushed.
 
@@ -171,7 +188,9 @@ def read_recording(path: str | os.PathLike[str]) -> Contents:
     with fh:
         size = os.fstat(fh.fileno()).st_size
         # No record is longer than the file: a placeholder length (an open chunk) stops here.
-        stream = StreamReader(fh, validate_crcs=True, record_size_limit=max(size, 1))
+        stream = StreamReader(
+            _Bounded(fh, size), validate_crcs=True, record_size_limit=max(size, 1)
+        )
         footer = False
         try:
             for record in stream.records:

@@ -338,6 +338,39 @@ def test_corrupt_chunk_stops_the_reading_there(run: Run, tmp_path: Path) -> None
     assert m is not None and m["complete"] is False
 
 
+def _chunk_data_length_offsets(data: bytes) -> list[int]:
+    """Where each chunk record's data_length field is (MCAP: opcode u8, length u64,
+    then a chunk's start, end and uncompressed size u64, crc u32, compression string)."""
+    offsets, at = [], 8  # after the magic
+    while at + 9 <= len(data):
+        opcode, length = data[at], int.from_bytes(data[at + 1 : at + 9], "little")
+        if opcode == 0x06:  # Chunk
+            name = int.from_bytes(data[at + 37 : at + 41], "little")
+            offsets.append(at + 41 + name)
+        if opcode == 0x0F:  # Footer
+            break
+        at += 9 + length
+    return offsets
+
+
+def test_a_huge_length_inside_a_chunk_is_damage_not_a_memory_error(
+    run: Run, tmp_path: Path
+) -> None:
+    """A chunk whose data_length field damage set huge (its record's own length is
+    fine) was read with one allocation of that size: MemoryError (OverflowError from
+    2^63) out of `swarm report`. It is a chunk that does not decode: the file is read
+    up to there."""
+    offsets = _chunk_data_length_offsets(run.data)
+    assert len(offsets) >= 3, offsets
+    data = bytearray(run.data)
+    for huge in (2**40, 2**63):
+        data[offsets[1] : offsets[1] + 8] = huge.to_bytes(8, "little")
+        (tmp_path / RECORDING_NAME).write_bytes(bytes(data))
+        c = read_recording(tmp_path / RECORDING_NAME)
+        assert c.truncated and 0 < len(c.ticks) < TICKS
+        _assert_prefix(c.ticks, run.messages)
+
+
 def test_salvage_never_raises(tmp_path: Path) -> None:
     assert salvage(tmp_path / "nowhere", "world died") is None
     assert salvage(tmp_path, "world died") is None  # no recording.mcap
