@@ -461,7 +461,19 @@ def cmd_world(args: argparse.Namespace) -> int:
     if not args.config or not recorded.exists():
         _write_config(cfg, recorded)
     with claim_run_dir(out, "world"):
+        return _run_role(spec, "world")
+
+
+def _run_role(spec: RoleSpec, command: str) -> int:
+    """`swarm world` / `swarm agent` in this process: a router it cannot join (or that
+    refuses its credentials) is one line and status 1, as for `swarm run`."""
+    from protocol.transport import TransportError
+
+    try:
         return roles.run_role(spec)
+    except TransportError as exc:
+        print(f"swarm {command}: {exc}", file=sys.stderr)
+        return 1
 
 
 def _access_fields(args: argparse.Namespace) -> dict[str, str]:
@@ -479,13 +491,13 @@ def cmd_agent(args: argparse.Namespace) -> int:
     access = _access_fields(args)
     if args.config:
         spec = RoleSpec.agents(cfg.run_id, args.config, connect, ids, world_timeout)
-        return roles.run_role(_checked_role(replace(spec, key_path=key_path, **access)))
+        return _run_role(_checked_role(replace(spec, key_path=key_path, **access)), "agent")
     with tempfile.TemporaryDirectory(prefix="swarm-agent-") as tmp:
         config_path = str(Path(tmp) / "config.json")
         spec = RoleSpec.agents(cfg.run_id, config_path, connect, ids, world_timeout)
         spec = _checked_role(replace(spec, key_path=key_path, **access))
         _write_config(cfg, Path(config_path))
-        return roles.run_role(spec)
+        return _run_role(spec, "agent")
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
@@ -503,6 +515,8 @@ def cmd_keygen(args: argparse.Namespace) -> int:
         raise UsageError("--ids needs --from SWARM_KEY (robot keys are derived from the swarm key)")
     if args.source is not None and not args.ids:
         raise UsageError("--from needs --ids (the robots of the agent host)")
+    if args.source is not None and out.exists() and _same_file(out, Path(args.source)):
+        raise UsageError(f"{out} is the swarm key --from reads: not overwritten with robot keys")
     try:
         if args.source is None:
             text = new_swarm_key().hex() + "\n"
@@ -523,6 +537,13 @@ def cmd_keygen(args: argparse.Namespace) -> int:
     else:
         print(f"keys of robots {args.ids} written to {out} (mode 0600); give it to that agent host")
     return 0
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # b missing or unreadable: reading it names the problem
+        return False
 
 
 def _write_config(cfg: SwarmConfig, path: Path) -> str:
@@ -547,6 +568,8 @@ def cmd_users(args: argparse.Namespace) -> int:
         write_users_file,
     )
 
+    if not args.dir.strip():
+        raise UsageError("DIR: an empty name (give the directory to write into)")
     out = Path(args.dir)
     try:
         groups = [roles.parse_ids(ids) for ids in args.agents]
@@ -561,13 +584,18 @@ def cmd_users(args: argparse.Namespace) -> int:
             raise AccessError(f"{out / 'users'} exists (--force to overwrite)")
         creds = [Credentials.generate(name) for name in names]
         _writable_dir(out, "DIR")
+        # Every target checked before any is written: no half-written directory.
+        for target in [out / "users", *(out / f"{c.user}.cred" for c in creds)]:
+            if target.exists() and not target.is_file():
+                raise AccessError(f"{target} exists and is not a regular file (not overwritten)")
         users = write_users_file(out / "users", creds)
         for c in creds:
             write_credentials(out / f"{c.user}.cred", c)
     except (AccessError, ValueError) as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:
-        raise UsageError(f"{out}: cannot write it ({exc.strerror or exc})") from None
+        where = exc.filename or out
+        raise UsageError(f"{where}: cannot write it ({exc.strerror or exc})") from None
     print(f"users file {users} (mode 0600): give it to the router (--auth); to each process")
     for c in creds:
         print(f"  {c.user}: {out / (c.user + '.cred')}")

@@ -200,7 +200,41 @@ def test_world_and_agent_refuse_bad_arguments(
     assert not Path("runs").exists()
 
 
+@pytest.mark.parametrize("role", ["world", "agent"])
+def test_world_and_agent_that_cannot_join_their_router_say_so_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], role: str
+) -> None:
+    """No router at --connect: status 1 and `swarm <role>: could not connect to ...`,
+    as `swarm run` says it, not a traceback of the role."""
+    argv = [role, "--swarm-key", str(_key(tmp_path)), "--connect", "tcp/127.0.0.1:1"]
+    capsys.readouterr()
+    err = _fails([*argv, "--run-id", "nobody", *SMALL], capsys, code=1)
+    assert "tcp/127.0.0.1:1" in err.strip().splitlines()[-1]
+
+
 # --- 4: keygen and users targets --------------------------------------------------------
+
+
+def test_keygen_never_overwrites_the_swarm_key_it_derives_from(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    key = _key(tmp_path)
+    before = key.read_text()
+    (tmp_path / "alias.key").symlink_to(key)
+    for source in (key, tmp_path / "alias.key"):
+        argv = ["keygen", "--force", "--from", str(source), "--ids", "0-2", str(key)]
+        assert "--from reads" in _fails(argv, capsys)
+    assert key.read_text() == before
+
+
+def test_users_checks_every_target_before_writing_any(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "access" / "operator.cred").mkdir(parents=True)
+    err = _fails(["users", "access", "--agents", "0-3"], capsys)
+    assert "operator.cred" in err
+    assert sorted(p.name for p in (tmp_path / "access").iterdir()) == ["operator.cred"]
+    assert "empty" in _fails(["users", "", "--agents", "0-3"], capsys)
 
 
 def test_keygen_refuses_what_is_not_a_regular_file(
