@@ -551,8 +551,9 @@ def _fault_intervals(
 def _load_events(run_dir: Path, t: np.ndarray, n_robots: int) -> tuple[EventInterval, ...]:
     """The run's event intervals from config.json and events.jsonl (none without them),
     clipped to the run's time span [t_0, t_end]. A line of events.jsonl that is not an
-    event, or a file that cannot be read, is warned about and left out: the shading
-    annotates the figures, it never keeps them from being drawn."""
+    event or has a field that is wrong, or a file that cannot be read, is warned about
+    and left out: the shading annotates the figures, it never keeps them from being
+    drawn (a bad event table of config.json is still a ValueError)."""
     config: dict[str, Any] = {}
     path = run_dir / "config.json"
     if path.is_file():
@@ -563,12 +564,33 @@ def _load_events(run_dir: Path, t: np.ndarray, n_robots: int) -> tuple[EventInte
     dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1.0
     lines = _lenient_event_log(run_dir / "events.jsonl")
     t0, t1 = float(t[0]), float(t[-1])
+
+    def intervals(log: Sequence[Mapping[str, Any]]) -> list[EventInterval]:
+        return event_intervals(events, log, t1, n_robots=n_robots, merge_within_s=2.0 * dt)
+
+    try:
+        found = intervals(lines)
+    except (ValueError, TypeError, KeyError):  # a line with a bad field (or the config's)
+        found = intervals([line for line in lines if _drawable(line, t1, n_robots)])
     out = []
-    for iv in event_intervals(events, lines, t1, n_robots=n_robots, merge_within_s=2.0 * dt):
+    for iv in found:
         if iv.end < t0:
             continue
         out.append(dataclasses.replace(iv, start=max(iv.start, t0)) if iv.start < t0 else iv)
     return tuple(out)
+
+
+def _drawable(line: Mapping[str, Any], t_end: float, n_robots: int) -> bool:
+    """Whether an events.jsonl line makes an interval (warned about and False if one of
+    its fields is wrong: an injection that is not valid, a robot that is no number)."""
+    try:
+        event_intervals([], [line], t_end, n_robots=n_robots)
+    except (ValueError, TypeError, KeyError) as exc:
+        log.warning(
+            "events.jsonl: %s line at t = %s not shaded (%s)", line.get("kind"), line.get("t"), exc
+        )
+        return False
+    return True
 
 
 def _lenient_event_log(path: Path) -> list[dict[str, Any]]:
@@ -930,7 +952,11 @@ def _draw_initial_lmst(ax: Axes, run: _Run, p0: np.ndarray, pad: float) -> None:
     beacon: the first sample with edges after the discovery phase (metrics.json
     `discovery_s`, ΔT + ΔT_c), not the first partial one."""
     has_edges = np.flatnonzero(np.diff(run.edge_start) > 0)
-    discovery = float(run.metrics.get("discovery_s") or 0.0)
+    value = run.metrics.get("discovery_s")
+    value = 0.0 if value is None else value  # no metrics.json: from the start
+    if not (isinstance(value, int | float) and math.isfinite(value)):
+        raise ValueError(f"metrics.json: 'discovery_s' must be a number: {value!r}")
+    discovery = float(value)
     settled = has_edges[run.t[has_edges] >= discovery - 1e-9] if has_edges.size else has_edges
     if settled.size:
         has_edges = settled

@@ -340,6 +340,9 @@ def test_other_bad_inputs(tmp_path: Path) -> None:
     (tmp_path / "metrics.json").write_text('{"convergence_time_s": "soon"}')
     with pytest.raises(ValueError, match="convergence_time_s"):
         figures.make_run_figures(tmp_path)
+    (tmp_path / "metrics.json").write_text('{"discovery_s": [0.2]}')  # was a TypeError
+    with pytest.raises(ValueError, match="discovery_s"):
+        figures.make_run_figures(tmp_path)
     (tmp_path / "metrics.json").write_text('{"velocity_spread_threshold": -1}')
     with pytest.raises(ValueError, match="velocity_spread_threshold"):
         figures.make_run_figures(tmp_path)
@@ -740,12 +743,23 @@ def test_a_damaged_event_log_is_warned_about_not_fatal(
     """A line of events.jsonl that is not an event costs its shading, not the figures."""
     write_synthetic_run(tmp_path, n=3, k=40, dt=0.1)
     exit_, failed = json.dumps(LOG[4]), json.dumps(LOG[5])  # robot 2 fails at 3.0 s
-    (tmp_path / "events.jsonl").write_text(f'{exit_}\n{{"t": 1.0, "kind": "agent_fai\n{failed}\n')
+    wrong = [  # JSON events with a field that is wrong: not shaded either
+        {"t": 1.5, "kind": "agent_failed", "robot": None, "tick": 15, "reason": "?"},
+        {"t": 2.0, "kind": "inject", "t_effect": 2.0, "event": {"type": "warp"}},
+        {"t": 2.5, "kind": "inject", "t_effect": None, "event": {"type": "channel"}},
+    ]
+    (tmp_path / "events.jsonl").write_text(
+        f'{exit_}\n{{"t": 1.0, "kind": "agent_fai\n{failed}\n'
+        + "".join(json.dumps(line) + "\n" for line in wrong)
+    )
     with caplog.at_level(logging.WARNING, logger="swarm.figures"):
         paths = figures.make_run_figures(tmp_path)
     assert [p.name for p in paths] == [f"{name}.png" for name in figures._FIGURES]
     assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
     assert "line 2 is not JSON" in caplog.text
+    assert "agent_failed line at t = 1.5 not shaded" in caplog.text
+    assert "inject line at t = 2.0 not shaded" in caplog.text
+    assert "inject line at t = 2.5 not shaded" in caplog.text
     t_end = float(figures._load(tmp_path).t[-1])
     kept = figures.event_intervals([], LOG[4:6], t_end, n_robots=3, merge_within_s=0.2)
     assert kept and figures._load(tmp_path).events == tuple(kept)
