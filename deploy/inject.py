@@ -347,7 +347,11 @@ def inject(
             ) from exc
         transport.publish(keys.ctl(run_id, "inject"), payload)
         if not waiter.arrived.wait(_left(deadline)):
-            raise InjectError(f"{where}: no acknowledgement from the world within {timeout_s:g} s")
+            raise InjectError(
+                f"{where}: no acknowledgement from the world within {timeout_s:g} s (a world "
+                "drops an injection sealed with another swarm key; a router refuses one from "
+                "credentials that may not publish ctl/inject: the operator's?)"
+            )
     finally:
         _close(raw)
     ack = waiter.ack

@@ -426,6 +426,12 @@ def _close_if_opened(future: concurrent.futures.Future[zenoh.Session]) -> None:
 # --------------------------------------------------------------------------- router
 
 
+def _first_line(error: BaseException | None) -> str:
+    """zenoh's reason, on one line and without the source location it appends."""
+    text = str(error).strip().splitlines()[0] if error is not None and str(error).strip() else ""
+    return text.split(" at /", 1)[0][:200] or "no reason given"
+
+
 class EmbeddedRouter:
     """A zenoh router inside this process, listening on ``<scheme>/<host>:<port>``.
 
@@ -478,6 +484,7 @@ class EmbeddedRouter:
         if self._session is not None:
             return self
         last_error: zenoh.ZError | None = None
+        endpoint = f"{self._scheme}/{self._host}"
         for _ in range(self._attempts):
             port = self._port if self._port is not None else free_loopback_port()
             endpoint = f"{self._scheme}/{self._host}:{port}"
@@ -490,9 +497,10 @@ class EmbeddedRouter:
             self._endpoint = endpoint
             log.info("embedded zenoh router listening on %s", endpoint)
             return self
+        where = endpoint if self._port is not None else f"{self._scheme}/{self._host}"
         raise TransportError(
-            f"router could not listen on {self._scheme}/{self._host} after "
-            f"{self._attempts} attempt(s)"
+            f"router could not listen on {where} after {self._attempts} attempt(s)"
+            f" ({_first_line(last_error)})"
         ) from last_error
 
     def close(self) -> None:

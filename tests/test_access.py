@@ -853,6 +853,7 @@ def test_swarm_run_secure_end_to_end(tmp_path: Path) -> None:
         assert res.returncode == 1, res
         assert res.stderr.startswith(f"swarm inject: run {run_id!r}"), res.stderr
         assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr, res.stderr
+        assert "may not publish ctl/inject" in res.stderr, res.stderr  # what to check
         drained = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
         drained.start()
         assert proc.wait(timeout=240) == 0, "".join(lines)

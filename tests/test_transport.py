@@ -112,8 +112,11 @@ def test_embedded_router_endpoint_and_busy_port() -> None:
         # the port is really taken by the router now
         with socket.socket() as sock, pytest.raises(OSError):
             sock.bind(("127.0.0.1", int(port)))
-        with pytest.raises(TransportError, match="could not listen"):
+        with pytest.raises(TransportError, match="could not listen") as refused:
             EmbeddedRouter(int(port)).open()
+        # The port asked for and zenoh's reason, on one line.
+        assert f"127.0.0.1:{port} after 1 attempt" in str(refused.value)
+        assert "in use" in str(refused.value) and "\n" not in str(refused.value)
     with pytest.raises(TransportError, match="not open"):
         _ = embedded.endpoint
 
