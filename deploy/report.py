@@ -397,8 +397,8 @@ def fault_metrics(
     those (an older log, or no `end`: the world was killed), up to the later of
     ``t_end`` (the recording's last tick, s) and the last event's t, in simulated
     seconds from its start: under the sim clock, whose time stands still in an outage,
-    a lower bound. A line that does not fit (no robot, one out of range, a bad field)
-    is skipped with a warning: a replay never raises.
+    a lower bound. A line that does not fit (no robot, one out of range, a bad field,
+    a time that is not finite) is skipped with a warning: a replay never raises.
     """
     record = FaultRecord(n_robots)
     outage_since = 0.0
@@ -410,7 +410,7 @@ def fault_metrics(
         kind = event.get("kind")
         try:
             t, robot, status, tick, reason, lasted = _fault_fields(event, n_robots)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:  # int(Infinity)
             log.warning("event %d (%s) left out of the fault metrics: %s", no, kind, exc)
             continue
         t_last = max(t_last, t)
@@ -455,7 +455,7 @@ def _fault_fields(
     them (-1, "" or None for those it has not); ValueError, KeyError or TypeError for
     a field that is missing or wrong."""
     kind = event.get("kind")
-    t = float(event["t"])
+    t = _finite(event["t"], "t")
     robot = status = tick = -1
     reason, lasted = "", None
     if kind in _ROBOT_EVENTS:
@@ -467,8 +467,16 @@ def _fault_fields(
     elif kind == "agent_failed":
         tick, reason = int(event["tick"]), str(event["reason"])
     elif kind == "transport_restored" and event.get("outage_s") is not None:
-        lasted = float(event["outage_s"])
+        lasted = _finite(event["outage_s"], "outage_s")
     return t, robot, status, tick, reason, lasted
+
+
+def _finite(value: Any, name: str) -> float:
+    """float(value), ValueError if it is not finite (json reads NaN and Infinity)."""
+    x = float(value)
+    if not math.isfinite(x):
+        raise ValueError(f"{name} is {x}")
+    return x
 
 
 _ROBOT_EVENTS = frozenset({"agent_failed", "agent_exit", "agent_restarted"})

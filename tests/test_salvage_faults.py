@@ -269,6 +269,23 @@ def test_nothing_recorded_still_leaves_metrics(
     assert "metrics.json not written" in capsys.readouterr().err
 
 
+def test_json_infinity_and_nan_in_events_are_skipped(recorded: Path, tmp_path: Path) -> None:
+    """json reads NaN and Infinity: a damaged events.jsonl with them had the replay
+    raise OverflowError (int(Infinity)) out of the salvage and `swarm report`, or write
+    a NaN failure time that metrics.json cannot hold. Such lines are skipped."""
+    run = _cut(recorded, tmp_path / "cut", ticks=12)
+    with (run / "events.jsonl").open("a") as fh:
+        fh.write(
+            '{"t": 0.5, "kind": "agent_failed", "robot": Infinity, "tick": 5, "reason": "x"}\n'
+        )
+        fh.write('{"t": NaN, "kind": "agent_failed", "robot": 1, "tick": 5, "reason": "x"}\n')
+        fh.write('{"t": 0.7, "kind": "agent_failed", "robot": 2, "tick": 7, "reason": "ok"}\n')
+    m = salvage(run, "world died", figures=False)
+    assert m is not None and m["complete"] is False
+    assert m["agents_failed"] == 1 and m["agent_failures"][0]["robot"] == 2
+    assert json.loads((run / "metrics.json").read_text()) == m
+
+
 def test_a_second_report_keeps_why_a_salvaged_run_ended(recorded: Path, tmp_path: Path) -> None:
     """The launcher's reason (the role that died) is what the recording cannot say: a
     later `swarm report` of the salvaged directory keeps it instead of replacing it with

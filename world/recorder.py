@@ -380,7 +380,7 @@ def read_event_log(
     path: Path, on_bad: Callable[[int, str], None] | None = None
 ) -> list[dict[str, Any]]:
     """The lines of an events.jsonl ([] without the file). A last line cut short by a
-    crash is left out; any other line that is not a JSON object with a time 't' is a
+    crash is left out; any other line that is not a JSON object with a finite time 't' is a
     ValueError naming it, or, given ``on_bad``, reported as ``on_bad(line_no, why)`` and
     left out. A file that cannot be read is a ValueError."""
     if not path.is_file():
@@ -401,10 +401,11 @@ def read_event_log(
                 break
             why = f" is not JSON ({exc})"
         else:
-            if isinstance(obj, dict) and isinstance(obj.get("t"), int | float):
+            t = obj.get("t") if isinstance(obj, dict) else None
+            if isinstance(t, int | float) and math.isfinite(t):  # json reads NaN, Infinity
                 out.append(obj)
                 continue
-            why = ": expected an object with a time 't'"
+            why = ": expected an object with a time 't' (a finite number)"
         if on_bad is None:
             raise ValueError(f"{path}: line {no}{why}")
         on_bad(no, why.lstrip(": "))
