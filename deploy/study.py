@@ -198,8 +198,9 @@ def _rows(out: Path, plan: Plan) -> list[dict[str, Any]]:
         row.update({k: value_text(v) for k, v in case.params.items()})
         row["status"] = status(manifest, metrics)
         row["run_dir"] = directory.relative_to(out).as_posix()
-        if manifest is not None and row["status"] != "ok":
-            row["reason"] = str(manifest.get("reason") or "")  # report.md's, not a column
+        reason = str(manifest.get("reason") or "") if manifest is not None else ""
+        if row["status"] != "ok" and reason and reason not in row["status"]:
+            row["reason"] = reason  # report.md's, not a column (an error: is its own reason)
         if row["status"] == "ok" and metrics is not None:
             row.update({c: metric_value(metrics.get(c)) for c in STUDY_COLUMNS})
         rows.append(row)
@@ -349,8 +350,9 @@ def _reason_of(out: Path, case: Any) -> str:
     """``": <why>"`` of a case that failed, from its manifest (empty if none is kept)."""
     from deploy.study_exec import MANIFEST, case_dir, read_json
 
-    reason = (read_json(case_dir(out, case.id) / MANIFEST) or {}).get("reason")
-    return f": {reason}" if reason else ""
+    manifest = read_json(case_dir(out, case.id) / MANIFEST) or {}
+    reason = manifest.get("reason")
+    return f": {reason}" if reason and reason not in str(manifest.get("status")) else ""
 
 
 def run_study(args: argparse.Namespace) -> int:

@@ -31,6 +31,7 @@ import asyncio
 import contextlib
 import fcntl
 import json
+import logging
 import os
 import re
 import shutil
@@ -107,7 +108,7 @@ def status(manifest: dict[str, Any] | None, metrics: dict[str, Any] | None) -> s
         return "not run"
     rc = manifest.get("returncode")
     if rc is None:
-        return f"error: {manifest.get('error') or 'did not run'}"
+        return f"error: {_one_line(str(manifest.get('error') or 'did not run'))}"
     if rc != 0:
         return f"exit {rc}"
     return "ok" if metrics is not None and metrics.get("complete") is True else "incomplete"
@@ -189,10 +190,13 @@ def failure_reason(run_dir: Path, outcome: Outcome, metrics: dict[str, Any] | No
         reason = f"killed by signal {-outcome.returncode}"
     if not reason:
         reason = "no metrics.json" if metrics is None else "the run did not complete"
-    reason = " ".join(reason.split())
-    if len(reason) > _REASON_CHARS:
-        reason = reason[: _REASON_CHARS - 1] + "…"
-    return reason
+    return _one_line(reason)
+
+
+def _one_line(text: str) -> str:
+    """``text`` on one line (whitespace runs as one space), at most _REASON_CHARS."""
+    text = " ".join(text.split())
+    return text if len(text) <= _REASON_CHARS else text[: _REASON_CHARS - 1] + "…"
 
 
 def _commit(out: Path, case: Case, partial: Path, outcome: Outcome) -> str:
@@ -434,36 +438,56 @@ def _local_cluster(say: Callable[[str], None]) -> Iterator[str]:
     """A Dask cluster on 127.0.0.1 for this study only (``--executor dask`` without
     ``--scheduler``): a scheduler and one single-threaded worker process per core, no
     dashboard; its address. Closed (workers ended) when the block exits, however."""
-    import logging
-
     from distributed import LocalCluster
 
     workers = local_workers()
-    # The study's log is the cases' progress: dask's INFO lines (scheduler, nannies,
-    # connections, a dashboard port taken) are not for it. Its worker processes log
-    # on their own.
-    quiet = logging.getLogger("distributed")
-    level = quiet.level
-    quiet.setLevel(logging.ERROR)
+    cluster = LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    )
     try:
-        cluster = LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
+        say(
+            f"swarm study: started a local Dask cluster on {cluster.scheduler_address}: "
+            f"{workers} worker process(es) × 1 thread (one per core); closed at the end"
         )
-        try:
-            say(
-                f"swarm study: started a local Dask cluster on {cluster.scheduler_address}: "
-                f"{workers} worker process(es) × 1 thread (one per core); closed at the end"
-            )
-            yield cluster.scheduler_address
-        finally:
-            cluster.close(timeout=30)
+        yield cluster.scheduler_address
     finally:
-        quiet.setLevel(level)
+        cluster.close(timeout=30)
+
+
+class _NotDask(logging.Filter):
+    """Drops dask's records (``distributed.*``) but the critical ones."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        dask = record.name == "distributed" or record.name.startswith("distributed.")
+        return not dask or record.levelno >= logging.CRITICAL
+
+
+@contextlib.contextmanager
+def _quiet_dask_logs() -> Iterator[None]:
+    """Dask's own log lines in the study's process kept out of the study's stderr
+    (unless it logs at DEBUG, ``-v``): scheduler and nanny INFO of a local cluster, a
+    dashboard port taken, the client's traceback of a scheduler it lost. What matters
+    of them reaches every case's record as its error, which the study reports. (A
+    filter on the handlers: dask sets levels of its own on ``distributed.client`` and
+    others, so the level of ``distributed`` alone would not do.)"""
+    root = logging.getLogger()
+    if root.getEffectiveLevel() <= logging.DEBUG:
+        yield
+        return
+    quiet = _NotDask()
+    handlers = list(root.handlers)
+    for handler in handlers:
+        handler.addFilter(quiet)
+    try:
+        yield
+    finally:
+        for handler in handlers:
+            handler.removeFilter(quiet)
 
 
 def run_dask(
@@ -486,6 +510,7 @@ def run_dask(
             "--executor dask needs dask.distributed: pip install 'lmst-swarm[cluster]'"
         ) from exc
     with contextlib.ExitStack() as stack:
+        stack.enter_context(_quiet_dask_logs())
         if scheduler is None:
             scheduler = stack.enter_context(_local_cluster(say))
         try:
@@ -529,11 +554,12 @@ def _store_dask_result(out: Path, case: Case, future: Any) -> str:
     partial = _partial(out, case)
     try:
         result = future.result()
-    except Exception as exc:  # the task's error after its retries, or KilledWorker: recorded
-        (partial / "config.json").write_text(case.config.to_json())
-        (partial / LOG).write_text(f"the case did not run to an exit on the cluster: {exc!r}\n")
-        outcome = Outcome(None, 0.0, "", "dask", error=f"{type(exc).__name__}: {exc}")
-    else:
         _write_files(partial, result["files"])
         outcome = Outcome(result["returncode"], result["wall_s"], result["host"], "dask")
+    except Exception as exc:  # the task's error after its retries, KilledWorker, the
+        # scheduler lost, a result that is not a run directory's: recorded, the study goes on
+        partial = _partial(out, case)  # afresh: no half of a result's files
+        (partial / "config.json").write_text(case.config.to_json())
+        (partial / LOG).write_text(f"the case did not run to an exit on the cluster: {exc!r}\n")
+        outcome = Outcome(None, 0.0, "", "dask", error=_one_line(f"{type(exc).__name__}: {exc}"))
     return _commit(out, case, partial, outcome)

@@ -884,3 +884,62 @@ def test_a_study_killed_outright_leaves_no_run_on_the_cluster(tmp_path: Path) ->
             proc.wait(timeout=30)
         wait_for(lambda: not _processes_with(runs), 60, "the worker's run to stop")
         assert not any(_processing(address).values())  # nothing of it is left to run
+
+
+def test_a_result_that_is_not_a_run_directory_is_that_cases_error(tmp_path: Path) -> None:
+    plan = plan_study(StudySpec(scenario="crossing", fixed={"duration": 1}))
+    case = plan.cases[0]
+
+    class Future:
+        def result(self) -> dict:
+            files = {"metrics.json": b"{}", "../evil": b"x"}
+            return {"returncode": 0, "wall_s": 1.0, "host": "w", "files": files}
+
+    status = study_exec._store_dask_result(tmp_path, case, Future())
+    assert status.startswith("error: StudyError: a worker returned a file outside"), status
+    assert not (tmp_path / "cases" / "evil").exists() and not (tmp_path / "evil").exists()
+    directory = study_exec.case_dir(tmp_path, case.id)
+    assert sorted(p.name for p in directory.iterdir()) == ["case.json", "config.json", "swarm.log"]
+    assert not list((tmp_path / "cases").glob("*.partial-*"))
+
+
+@pytest.mark.integration
+def test_a_lost_scheduler_fails_the_cases_in_one_line_each(tmp_path: Path) -> None:
+    """The scheduler killed while a worker runs a case: every case is recorded as
+    `error: …` on one line, the study exits 1 and prints no traceback."""
+    from distributed import Client
+
+    out = tmp_path / "out"
+    with _dask_cluster(tmp_path, workers=1) as address:
+        with Client(address, timeout="30s") as client:
+            scheduler_pid = client.run_on_scheduler(os.getpid)
+        cmd = [sys.executable, "-m", "deploy.cli", "study", "--scenario", "paper"]
+        cmd += ["--robots", "10", "--backend", "inproc", "--duration", "300", "--seeds", "2"]
+        cmd += ["--executor", "dask", "--scheduler", address, "--out", str(out), "--quiet"]
+        proc = subprocess.Popen(
+            cmd,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        try:
+            wait_for(
+                lambda: any(_processing(address).values()) or proc.poll() is not None,
+                120,
+                "a case running",
+            )
+            os.kill(scheduler_pid, signal.SIGKILL)
+            _, stderr = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.communicate(timeout=30)
+    assert proc.returncode == 1, stderr
+    assert "Traceback" not in stderr, stderr
+    rows = _rows(out / "cases.csv")
+    assert [r["status"].split(":")[0] for r in rows] == ["error", "error"], rows
+    assert all("\n" not in r["status"] for r in rows)
+    assert "2 of 2 case(s) failed" in stderr
+    assert rows[0]["status"] in (out / "report.md").read_text()

@@ -116,22 +116,34 @@ def test_resolving_many_cases_says_how_far_it_is(capsys: pytest.CaptureFixture[s
     assert capsys.readouterr().err == "swarm study: resolving the cases' configs: 4/10, 3 s\n"
 
 
+FAILING_STUDY = """
+scenario = "paper"
+[set]
+robots = 2
+duration = 2
+deadline = 0.000001
+"faults.on_agent_failure" = "fail"
+"faults.missed_deadlines" = 1
+"""
+
+
 def test_a_failing_case_fails_the_study_with_its_reason(tmp_path: Path) -> None:
-    """A real run that fails (its agents miss their 1 µs deadline, and the failure
-    policy is fail): recorded as failed with the run's reason, exit status 1, named in
-    report.md and on stderr."""
+    """A real run that fails (its agents cannot answer within 1 µs, one miss fails a
+    robot, and the failure policy is fail): recorded as failed with the run's reason,
+    exit status 1, named in report.md and on stderr."""
     out = tmp_path / "out"
-    argv = ["study", "--scenario", "paper", "--robots", "2", "--duration", "2"]
-    argv += ["--deadline", "0.000001", "--on-agent-failure", "fail"]
-    res = run_cli([*argv, "--out", str(out), "--quiet"], 240)
+    (tmp_path / "study.toml").write_text(FAILING_STUDY)
+    res = run_cli(["study", "--file", str(tmp_path / "study.toml"), "--out", str(out)], 240)
     assert res.returncode == 1, res.stderr
     (row,) = _rows(out / "cases.csv")
     assert row["status"] == "exit 1", row
     manifest = json.loads((out / row["run_dir"] / study_exec.MANIFEST).read_text())
-    assert "missed 3 consecutive deadlines" in manifest["reason"], manifest
+    assert "RunAborted: the agent of robot" in manifest["reason"], manifest
+    assert "consecutive deadline" in manifest["reason"], manifest
     assert ".partial-" not in manifest["reason"]
     assert "1 of 1 case(s) failed" in res.stderr
     assert f"case 0 exit 1: {manifest['reason']}" in res.stderr
+    assert f"case 0 seed=0 [exit 1: {manifest['reason']}]: FAILED" in res.stderr  # progress
     assert f"exit 1 ({manifest['reason']})" in (out / "report.md").read_text()
 
 
