@@ -295,6 +295,10 @@ def write_outputs(out: Path, plan: Plan, replot: bool = False) -> tuple[list[dic
             plots = _plots(out, plan, cases_csv, replot)
         except (ValueError, OSError) as exc:
             print(f"swarm study: plots not written: {exc}", file=sys.stderr)
+    else:  # nothing to draw: no plot of an earlier state of the directory stays
+        for old in (out / "plots").glob("study_*.png"):
+            old.unlink()
+        (out / "plots" / "index.json").unlink(missing_ok=True)
     _report(out, plan, rows, summary, plots)
     return rows, plots
 
@@ -363,6 +367,8 @@ def run_study(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else Path("runs") / f"study-{datetime.now(UTC):%Y%m%d-%H%M%S}"
     try:
+        if args.out is not None and not args.out.strip():
+            raise StudyError("--out: an empty path (leave --out out for runs/study-<time>)")
         spec = spec_from_args(args, out)
         plan = plan_study(spec, progress=None if args.quiet else _planning_progress())
         _study_dir(out)

@@ -289,3 +289,21 @@ def test_a_study_killed_outright_resumes_without_loss_or_duplicates(tmp_path: Pa
         assert (out / "cases" / name / "case.json").stat().st_mtime_ns == mtime
     (summary,) = _rows(out / "summary.csv")
     assert summary["cases"] == summary["ok"] == "3" and summary["collisions_n"] == "3"
+
+
+def test_no_plot_of_an_earlier_state_stays_when_nothing_is_ok(tmp_path: Path) -> None:
+    plan = _one_case_plan()
+    plots = tmp_path / "plots"
+    plots.mkdir(parents=True)
+    (plots / "study_collisions.png").write_bytes(b"an earlier study's")
+    (plots / "index.json").write_text('{"digest": "x", "files": ["plots/study_collisions.png"]}')
+    rows, drawn = study.write_outputs(tmp_path, plan)  # its one case has not run
+    assert [r["status"] for r in rows] == ["not run"] and drawn == []
+    assert list(plots.iterdir()) == []
+    assert "study_collisions" not in (tmp_path / "report.md").read_text()
+
+
+def test_an_empty_out_is_an_error(tmp_path: Path) -> None:
+    res = run_cli(["study", "--out", "", "--duration", "1"], 60)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines()[-1].startswith("swarm study: --out: an empty path")
