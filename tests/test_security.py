@@ -259,3 +259,51 @@ def test_malformed_and_foreign_envelopes_are_each_counted_and_logged_without_a_t
     assert m["complete"] is True and m["deadline_misses"] == 0 and m["collisions"] == 0
     for log in (tmp_path / "run" / "logs").iterdir():
         assert "Traceback" not in log.read_text(), log
+
+
+@pytest.mark.integration
+def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(tmp_path: Path) -> None:
+    """A real router, a world with swarm key A, robot 0's agent with robot keys of A and
+    robot 1's with robot keys derived from another swarm key B. Robot 1's agent is
+    present (liveliness carries no MAC) but can verify nothing, so it never answers: it
+    is failed after its missed deadlines, and the reason says what to check."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.integration_util import REPO, wait_for
+
+    cli = [sys.executable, "-m", "deploy.cli"]
+    for name in ("a.key", "b.key"):
+        assert subprocess.run([*cli, "keygen", str(tmp_path / name)], cwd=REPO).returncode == 0
+    for name, source, ids in (("r0.keys", "a.key", "0"), ("r1.keys", "b.key", "1")):
+        made = [*cli, "keygen", "--from", str(tmp_path / source), "--ids", ids]
+        assert subprocess.run([*made, str(tmp_path / name)], cwd=REPO).returncode == 0
+    run = ["--run-id", "wrongkeys", "--robots", "2", "--duration", "1", "--seed", "1"]
+    out = tmp_path / "run"
+    with EmbeddedRouter() as router:
+        common = ["--connect", router.endpoint, *run, "--swarm-key"]
+        world_args = [str(tmp_path / "a.key"), "--deadline", "0.5", "--out", str(out)]
+        roles = [
+            [*cli, "world", *common, *world_args],
+            [*cli, "agent", *common, str(tmp_path / "r0.keys"), "--ids", "0"],
+            [*cli, "agent", *common, str(tmp_path / "r1.keys"), "--ids", "1"],
+        ]
+        logs = [tmp_path / f"role-{i}.log" for i in range(len(roles))]
+        procs = []
+        for r, log_path in zip(roles, logs, strict=True):
+            with log_path.open("wb") as log:
+                procs.append(subprocess.Popen(r, cwd=REPO, stdout=log, stderr=log))
+        try:
+            assert procs[0].wait(timeout=120) == 0, logs[0].read_text()
+            wait_for(lambda: (out / "metrics.json").exists(), 30, "the world's metrics.json")
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                p.wait(timeout=30)
+    metrics = json.loads((out / "metrics.json").read_text())
+    (failure,) = metrics["agent_failures"]
+    assert failure["robot"] == 1, failure
+    assert "missed 3 consecutive deadlines" in failure["reason"]
+    assert "another swarm key" in failure["reason"], failure

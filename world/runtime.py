@@ -704,6 +704,18 @@ class WorldRuntime:
         self._back_by = None
         log.info("tick %d: link and agents back; the tick is sent again", self.core.k)
 
+    def _never_heard_hint(self) -> str:
+        """Why a present agent may never have answered: the failure reason's hint."""
+        if self.keyring is None:
+            return "; its agent, though present, never sent a command (hung from the start?)"
+        # Its token is up (tokens carry no MAC) but nothing it sent verified, or it could
+        # not verify the world's states: the usual cause is an agent host given robot
+        # keys derived from another swarm key.
+        return (
+            "; its agent, though present, never sent a command that verified (robot keys "
+            "from another swarm key? its log counts the world's messages it dropped)"
+        )
+
     def _deadline_missed(self) -> None:
         core = self.core
         late = core.missing()
@@ -713,7 +725,10 @@ class WorldRuntime:
         for rid in late:
             n = self._missed[rid] = self._missed.get(rid, 0) + 1
             if n >= self.policy.missed_deadlines:
-                self._agent_lost(rid, f"missed {n} consecutive deadlines", missed_deadline=True)
+                reason = f"missed {n} consecutive deadlines"
+                if rid not in self._heard:
+                    reason += self._never_heard_hint()
+                self._agent_lost(rid, reason, missed_deadline=True)
 
     # --- realtime clock ------------------------------------------------------------------
     async def _run_realtime(self, every: int) -> None:
