@@ -24,13 +24,15 @@ Nothing here starts a process or draws; :mod:`deploy.study` does.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import itertools
 import json
+import logging
 import math
 import tomllib
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
@@ -695,6 +697,46 @@ def plan_study(spec: StudySpec, progress: Callable[[int, int], None] | None = No
     if total > MAX_CASES:
         sizes = " × ".join(f"{k} {len(v)}" for k, v in sweep.items())
         raise StudyError(f"{total} cases ({sizes}): at most {MAX_CASES} in one study")
+    with _once(logging.getLogger("deploy.config")):
+        cases = _resolve_cases(doc, name, fixed, sweep, total, progress)
+    return Plan(spec, name, names, seed_key, fixed, tuple(cases))
+
+
+class _Once(logging.Filter):
+    """Lets each distinct message through once: a scenario's warning (an event after
+    the end of the run, …) is the same for every case, and was said once per case."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: set[tuple[int, str]] = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        key = (record.levelno, record.getMessage())
+        if key in self.seen:
+            return False
+        self.seen.add(key)
+        return True
+
+
+@contextlib.contextmanager
+def _once(logger: logging.Logger) -> Iterator[None]:
+    once = _Once()
+    logger.addFilter(once)
+    try:
+        yield
+    finally:
+        logger.removeFilter(once)
+
+
+def _resolve_cases(
+    doc: Mapping[str, Any],
+    name: str,
+    fixed: dict[str, Any],
+    sweep: dict[str, list[Any]],
+    total: int,
+    progress: Callable[[int, int], None] | None,
+) -> list[Case]:
+    names = tuple(sweep)
     cases = []
     for index, combo in enumerate(itertools.product(*sweep.values())):
         params = dict(zip(names, combo, strict=True))
@@ -708,7 +750,7 @@ def plan_study(spec: StudySpec, progress: Callable[[int, int], None] | None = No
         cases.append(Case(index, params, cfg, digest))
         if progress is not None:
             progress(index + 1, total)
-    return Plan(spec, name, names, seed_key, fixed, tuple(cases))
+    return cases
 
 
 # --------------------------------------------------------------------------- writing it down

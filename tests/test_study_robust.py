@@ -307,3 +307,20 @@ def test_an_empty_out_is_an_error(tmp_path: Path) -> None:
     res = run_cli(["study", "--out", "", "--duration", "1"], 60)
     assert res.returncode == 2
     assert res.stderr.strip().splitlines()[-1].startswith("swarm study: --out: an empty path")
+
+
+def test_a_scenarios_warning_is_said_once_not_once_per_case(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    caplog.set_level("WARNING", logger="deploy.config")
+    spec = StudySpec(scenario="lossy", fixed={"robots": 6, "duration": 2}, seeds=3)
+    assert len(plan_study(spec).cases) == 3
+    said = [r.getMessage() for r in caplog.records if r.name == "deploy.config"]
+    assert any("is after the end of the run" in m for m in said), said
+    assert len(said) == len(set(said)), said
+    # The filter is gone afterwards: the next plan says them again, once.
+    caplog.clear()
+    plan_study(spec)
+    assert sorted(r.getMessage() for r in caplog.records if r.name == "deploy.config") == sorted(
+        said
+    )
