@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import sys
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -374,7 +375,7 @@ def run_study(args: argparse.Namespace) -> int:
         _study_dir(out)
         with study_exec.study_lock(out):
             study_exec.clean_partials(out)
-            (out / STUDY_FILE).write_text(spec_to_toml(spec))
+            write_study_file(out, spec_to_toml(spec))
             runs = plan.runs
             todo = [
                 c
@@ -421,6 +422,20 @@ def run_study(args: argparse.Namespace) -> int:
             print(f"  … and {len(failed) - _FAILED_SHOWN} more", file=sys.stderr)
         return 1
     return 0
+
+
+def write_study_file(out: Path, text: str) -> Path:
+    """``out/study.toml`` replaced whole (a temporary file renamed over it): a study
+    killed while writing it leaves the one it had, and ``swarm study --out DIR`` can
+    resume it still."""
+    path = out / STUDY_FILE
+    tmp = path.with_name(f".{STUDY_FILE}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def _study_dir(out: Path) -> None:

@@ -324,3 +324,19 @@ def test_a_scenarios_warning_is_said_once_not_once_per_case(
     assert sorted(r.getMessage() for r in caplog.records if r.name == "deploy.config") == sorted(
         said
     )
+
+
+def test_the_kept_study_file_is_replaced_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    kept = study.write_study_file(tmp_path, "seeds = 2\n")
+    assert kept.read_text() == "seeds = 2\n"
+
+    def killed(*_args: object) -> None:
+        raise KeyboardInterrupt  # the study stopped between writing and renaming
+
+    monkeypatch.setattr(study.os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        study.write_study_file(tmp_path, "seeds = 3\n# ...")
+    assert kept.read_text() == "seeds = 2\n"  # the study it had, whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.toml"]
