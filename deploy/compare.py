@@ -109,7 +109,7 @@ def compare_rows(runs: Sequence[RunSummary]) -> list[Row]:
     rows += _config_rows(runs)
     for m in SUMMARY_ROWS:
         values = tuple(r.metrics.get(m.name) for r in runs)
-        texts = tuple(m.format(v) for v in values)
+        texts = tuple(m.text(r.metrics) for r in runs)
         rows.append(
             Row(
                 m.name,

@@ -115,9 +115,7 @@ def run_status(metrics: dict[str, Any]) -> str:
 def summary_table(metrics: dict[str, Any]) -> str:
     """The run's status line, then one row per summary metric of world/metric_table.py
     (its title, its value in its format; a sub-row is indented under the row above)."""
-    rows = [
-        (("  " if m.indent else "") + m.title, m.format(metrics.get(m.name))) for m in SUMMARY_ROWS
-    ]
+    rows = [(("  " if m.indent else "") + m.title, m.text(metrics)) for m in SUMMARY_ROWS]
     width = max(len(label) for label, _ in rows)
     lines = [f"  {label:<{width}}  {text}" for label, text in rows]
     return "\n".join([f"  {'run':<{width}}  {run_status(metrics)}", *lines])

@@ -133,6 +133,10 @@ def test_a_salvaged_run_has_its_agent_faults(recorded: Path, tmp_path: Path) -> 
     shown = _shown(m)
     assert shown["agent failures"] == "2" and shown["bad messages dropped"] == NOT_RECORDED
     assert shown["beacons lost in transport"] == NOT_RECORDED  # unknown, not 0
+    # The plain summary (a pipe, CI) says the same as the terminal's table.
+    for label in ("beacons lost in transport", "bad messages dropped"):
+        (line,) = [s for s in table.splitlines() if s.strip().startswith(label + "  ")]
+        assert line.split("  ")[-1].strip() == NOT_RECORDED, line
     assert shown["convergence time (s)"] == metric("convergence_time_s").format(
         m["convergence_time_s"]
     )  # computed up to the last recorded tick: "not converged" only if it is null
