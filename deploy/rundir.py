@@ -12,11 +12,13 @@ runs/<run-id>/
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
+import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -180,7 +182,8 @@ def run_swarm(
         if cfg.backend == "inproc":
             if zygote is not None:
                 zygote.stop()  # not needed after all (the scenario chose inproc)
-            metrics = _run_inproc(cfg, out, progress)
+            with _signals_interrupt():
+                metrics = _run_inproc(cfg, out, progress)
         else:
             key = None if insecure else (swarm_key or _new_swarm_key(out))
             metrics = asyncio.run(
@@ -198,7 +201,7 @@ def run_swarm(
             )
     except Interrupted as exc:
         print(f"swarm run: {exc}; all processes stopped", file=sys.stderr)
-        _salvage(cfg, out, f"interrupted ({exc})", figures, quiet)
+        _salvage(cfg, out, str(exc), figures, quiet)
         return 130
     except RunFailed as exc:
         print(f"swarm run: FAILED: {exc}", file=sys.stderr)
@@ -278,6 +281,24 @@ def print_summary(metrics: dict[str, Any]) -> None:
     from deploy.ui import print_summary as show
 
     show(metrics)
+
+
+@contextlib.contextmanager
+def _signals_interrupt() -> Iterator[None]:
+    """Within: SIGINT and SIGTERM raise :class:`deploy.launcher.Interrupted` in this
+    (the main) thread, so that an in-process run stopped by either is salvaged as the
+    distributed one is (its launcher turns them into Interrupted too)."""
+    from deploy.launcher import Interrupted
+
+    def stop(signum: int, _frame: object) -> None:
+        raise Interrupted(signum)
+
+    before = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
 
 
 def _run_inproc(

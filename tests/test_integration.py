@@ -316,13 +316,18 @@ def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path, auth: str) -> No
     assert ("dropped bad State message" if auth == "insecure" else "bad_mac") in agent_log
 
 
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str) -> None:
-    """Ctrl-C / SIGTERM on `swarm run`: exit 130, a clear line, no process left."""
+@pytest.mark.parametrize(
+    "sig, backend", [("SIGINT", "zenoh"), ("SIGTERM", "zenoh"), ("SIGTERM", "inproc")]
+)
+def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str, backend: str) -> None:
+    """Ctrl-C / SIGTERM on `swarm run`: exit 130, a clear line, no process left, and the
+    part that ran salvaged (metrics.json complete: false, saying why), on either backend."""
+    import json
     import signal
 
     tag = str(tmp_path)
-    proc = start_run_until_progress(_small(tmp_path, seed=9, duration=120.0), tmp_path / "run", tag)
+    scenario = _small(tmp_path, seed=9, duration=120.0)
+    proc = start_run_until_progress(scenario, tmp_path / "run", tag, ("--backend", backend))
     assert proc.stderr is not None
     proc.send_signal(getattr(signal, sig))
     rest = proc.stderr.read()
@@ -330,6 +335,8 @@ def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str) -> None:
     proc.stderr.close()
     assert f"interrupted by {sig}" in rest
     assert run_processes(tag, run_id_for(tag)) == []
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["complete"] is False and metrics["incomplete_reason"] == f"interrupted by {sig}"
 
 
 def test_killed_zygote_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> None:
