@@ -98,7 +98,15 @@ def set_aside(out: Path) -> Path | None:
 def run_status(metrics: dict[str, Any]) -> str:
     """One line: complete or not, and why a complete run is degraded (faults it had)."""
     if not metrics.get("complete", True):
-        return f"INCOMPLETE: {metrics.get('incomplete_reason', 'the run did not finish')}"
+        # One line: metrics.json keeps the whole reason (with a log's last lines).
+        reason = str(metrics.get("incomplete_reason") or "").strip() or "the run did not finish"
+        first = reason.splitlines()[0]
+        head, _, log_path = first.partition("; last lines of ")
+        return (
+            f"INCOMPLETE: {head} (see {log_path.rstrip(':')})"
+            if log_path
+            else f"INCOMPLETE: {first}"
+        )
     faults = []
     if metrics.get("agents_failed"):
         robots = sorted({f["robot"] for f in metrics.get("agent_failures", [])})

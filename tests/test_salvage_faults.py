@@ -330,3 +330,24 @@ def test_an_agent_failing_the_start_under_fail_leaves_metrics(tmp_path: Path) ->
     assert all(f["robot"] == 3 for f in m.get("agent_failures", []))
     assert "INCOMPLETE: agent-3 died" in res.stdout
     assert processes_mentioning(f"swarm agent {run_id}") == []
+
+
+def test_the_status_line_of_a_run_whose_process_died_is_one_line() -> None:
+    """metrics.json keeps the whole reason, a log's last lines with it; the summary's
+    status line is its first line, pointing to the log."""
+    from deploy.rundir import run_status
+
+    reason = (
+        "world died: world exited with status -9 before the run finished; last lines of "
+        "/r/logs/world.log:\nINFO tick 40\nINFO tick 41"
+    )
+    status = run_status({"complete": False, "incomplete_reason": reason})
+    assert status == (
+        "INCOMPLETE: world died: world exited with status -9 before the run finished "
+        "(see /r/logs/world.log)"
+    )
+    assert run_status({"complete": False, "incomplete_reason": "  "}) == (
+        "INCOMPLETE: the run did not finish"
+    )
+    table = summary_table({"complete": False, "incomplete_reason": reason})
+    assert "INFO tick" not in table
