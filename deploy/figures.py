@@ -135,6 +135,11 @@ class _Run:
         return e[analysis.live_links(e, self.alive[k])]
 
 
+def _count(n: int, noun: str) -> str:
+    """``n`` and ``noun``, plural unless n is 1: "1 robot", "30 robots"."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _require_shape(name: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> None:
     ok = arr.ndim == len(shape) and all(
         want is None or got == want for got, want in zip(arr.shape, shape, strict=True)
@@ -919,13 +924,15 @@ def _fig7(run: _Run, path: Path) -> Path:
     alive0 = np.flatnonzero(run.alive[0])
     p0 = run.pos[0, alive0] if alive0.size else np.zeros((1, 2))
     pad = 0.05 * float(np.ptp(p0, axis=0).max()) + 0.5
-    fig.suptitle(f"Run overview: {run.n_robots} robots, {run.t[-1] - run.t[0]:.1f} s", fontsize=13)
+    fig.suptitle(
+        f"Run overview: {_count(run.n_robots, 'robot')}, {run.t[-1] - run.t[0]:.1f} s", fontsize=13
+    )
 
     ax = axes[0, 0]
     _draw_robots(ax, run, 0, filled=False)
     _draw_obstacles(ax, run, 0)
     _set_limits(ax, p0, pad)
-    ax.set_title(f"(a) Initial positions, t = {run.t[0]:.2f} s ({alive0.size} robots)")
+    ax.set_title(f"(a) Initial positions, t = {run.t[0]:.2f} s ({_count(alive0.size, 'robot')})")
     _draw_initial_flooding(axes[0, 1], run, p0, pad)
     _draw_initial_lmst(axes[1, 0], run, p0, pad)
     _draw_trajectories(axes[1, 1], run)
