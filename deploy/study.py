@@ -20,11 +20,13 @@ when a study runs).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
+import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -362,7 +364,7 @@ def _reason_of(out: Path, case: Any) -> str:
 
 def run_study(args: argparse.Namespace) -> int:
     """`swarm study`: 0 when every case is ok, 1 if some failed, 2 for an invalid
-    study, 130 when interrupted (the finished cases are kept and tabulated)."""
+    study, 130 when interrupted, 143 when terminated (the finished cases are kept and tabulated)."""
     from deploy import study_exec
     from deploy.sweep import StudyError, plan_study, spec_to_toml
 
@@ -389,12 +391,13 @@ def run_study(args: argparse.Namespace) -> int:
                 f"{len(todo)} to run ({spec.executor}) -> {out}",
                 file=sys.stderr,
             )
-            interrupted = False
+            interrupted: int | None = None
             try:
-                if todo:
-                    _execute(plan, todo, out, args.quiet, kept)
+                with _sigterm_as_sigint() as terminated:
+                    if todo:
+                        _execute(plan, todo, out, args.quiet, kept)
             except KeyboardInterrupt:
-                interrupted = True
+                interrupted = 128 + signal.SIGTERM if terminated else 130
                 print("swarm study: interrupted; finished cases are kept", file=sys.stderr)
             rows, _ = write_outputs(out, plan, replot=args.replot)
     except StudyError as exc:
@@ -404,8 +407,8 @@ def run_study(args: argparse.Namespace) -> int:
     print(f"summary: {out / 'summary.csv'}")
     print(f"report: {out / 'report.md'}")
     failed = [r for r in rows if r["status"] not in ("ok", "not run")]
-    if interrupted:
-        return 130
+    if interrupted is not None:
+        return interrupted
     if failed:
         print(
             f"swarm study: {len(failed)} of {len(rows)} case(s) failed (run the study "
@@ -422,6 +425,28 @@ def run_study(args: argparse.Namespace) -> int:
             print(f"  … and {len(failed) - _FAILED_SHOWN} more", file=sys.stderr)
         return 1
     return 0
+
+
+@contextlib.contextmanager
+def _sigterm_as_sigint() -> Iterator[list[bool]]:
+    """SIGTERM (``kill PID``, ``timeout``, a batch system's stop) handled as Ctrl-C while
+    the cases run: the running ones are stopped, the finished ones tabulated. Yields a
+    list that is ``[True]`` once a SIGTERM came (the study then exits 143, not 130)."""
+    got: list[bool] = []
+
+    def on_term(_sig: int, _frame: Any) -> None:
+        got.append(True)
+        os.kill(os.getpid(), signal.SIGINT)  # asyncio's and KeyboardInterrupt's path
+
+    try:
+        previous = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread: leave SIGTERM as it is
+        yield got
+        return
+    try:
+        yield got
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def write_study_file(out: Path, text: str) -> Path:

@@ -340,3 +340,41 @@ def test_the_kept_study_file_is_replaced_whole(
         study.write_study_file(tmp_path, "seeds = 3\n# ...")
     assert kept.read_text() == "seeds = 2\n"  # the study it had, whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study.toml"]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_stops_the_study_as_ctrl_c_does_and_tabulates_what_finished(
+    tmp_path: Path,
+) -> None:
+    """`kill PID` (or `timeout`, a batch system's stop) once a case has finished: the
+    running case is stopped and dropped, the tables say ok / not run, exit 143 (it
+    died at once before, leaving no cases.csv and its run to PR_SET_PDEATHSIG)."""
+    out = tmp_path / "out"
+    argv = ["study", "--scenario", "paper", "--robots", "4", "--backend", "inproc"]
+    argv += ["--duration", "20", "--seeds", "3", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *argv],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+
+        def one_finished() -> bool:
+            done = [p for p in (out / "cases").glob("*/case.json") if ".partial-" not in str(p)]
+            return bool(done) or proc.poll() is not None
+
+        wait_for(one_finished, 120, "a finished case")
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=30)
+    assert proc.returncode == 143, stderr
+    assert "interrupted; finished cases are kept" in stderr
+    statuses = [r["status"] for r in _rows(out / "cases.csv")]
+    assert "ok" in statuses and "not run" in statuses and set(statuses) == {"ok", "not run"}
+    assert not list((out / "cases").glob("*.partial-*"))
