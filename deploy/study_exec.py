@@ -441,14 +441,17 @@ def _local_cluster(say: Callable[[str], None]) -> Iterator[str]:
     from distributed import LocalCluster
 
     workers = local_workers()
-    cluster = LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
-    )
+    try:
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    except (OSError, RuntimeError, TimeoutError) as exc:
+        raise StudyError(f"--executor dask: cannot start a local cluster ({exc})") from exc
     try:
         say(
             f"swarm study: started a local Dask cluster on {cluster.scheduler_address}: "
