@@ -378,3 +378,16 @@ def test_sigterm_stops_the_study_as_ctrl_c_does_and_tabulates_what_finished(
     statuses = [r["status"] for r in _rows(out / "cases.csv")]
     assert "ok" in statuses and "not run" in statuses and set(statuses) == {"ok", "not run"}
     assert not list((out / "cases").glob("*.partial-*"))
+
+
+def test_a_local_cluster_that_cannot_start_is_a_study_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    distributed = pytest.importorskip("distributed")
+
+    def refuse(**_kw: object) -> None:
+        raise OSError("no port free")
+
+    monkeypatch.setattr(distributed, "LocalCluster", refuse)
+    with pytest.raises(StudyError, match=r"cannot start a local cluster \(no port free\)"):
+        study_exec.run_dask([], tmp_path, None, 0, False, lambda *_: None)
