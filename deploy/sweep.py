@@ -676,6 +676,11 @@ def _seed_sweep(spec: StudySpec, fixed: dict[str, Any], sweep: dict) -> tuple[di
     if any(is_seed(k) for k in sweep):
         return fixed, sweep
     fixed_seed = next((k for k in fixed if is_seed(k)), None)
+    if fixed_seed is not None and isinstance(spec.seeds, list):
+        raise StudyError(
+            f"{fixed_seed} {value_text(fixed[fixed_seed])} with seeds {value_text(spec.seeds)}: "
+            "a fixed seed is where a count of seeds starts; give the list alone"
+        )
     start = int(fixed.pop(fixed_seed)) if fixed_seed is not None else 0
     seeds = spec.seeds if spec.seeds is not None else 1
     values = list(seeds) if isinstance(seeds, list) else list(range(start, start + seeds))

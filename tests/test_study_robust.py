@@ -391,3 +391,12 @@ def test_a_local_cluster_that_cannot_start_is_a_study_error(
     monkeypatch.setattr(distributed, "LocalCluster", refuse)
     with pytest.raises(StudyError, match=r"cannot start a local cluster \(no port free\)"):
         study_exec.run_dask([], tmp_path, None, 0, False, lambda *_: None)
+
+
+def test_a_fixed_seed_with_a_list_of_seeds_is_an_error_not_ignored() -> None:
+    with pytest.raises(StudyError, match=r"seed 7 with seeds \[0, 4\]: a fixed seed is where"):
+        plan_study(StudySpec(fixed={"seed": 7}, seeds=[0, 4]))
+    assert [c.params["seed"] for c in plan_study(StudySpec(fixed={"seed": 7}, seeds=2)).cases] == [
+        7,
+        8,
+    ]
