@@ -469,9 +469,11 @@ def load_study_file(path: Path | str) -> StudySpec:
     the file."""
     p = Path(path)
     try:
-        doc = tomllib.loads(p.read_text())
+        doc = tomllib.loads(p.read_text(encoding="utf-8"))
     except OSError as exc:
         raise StudyError(f"study file {p}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError:
+        raise StudyError(f"study file {p}: not a TOML file (not UTF-8 text)") from None
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(f"study file {p}: invalid TOML: {exc}") from exc
     unknown = sorted(set(doc) - _FILE_KEYS - set(_FILE_SHORTCUTS))
@@ -553,7 +555,12 @@ def scenario_document(ref: str | None) -> tuple[dict[str, Any], str]:
     if ref is None:
         text, source = shipped.joinpath("paper.toml").read_text(), "paper.toml"
     elif Path(ref).is_file():
-        text, source = Path(ref).read_text(), ref
+        try:
+            text, source = Path(ref).read_text(encoding="utf-8"), ref
+        except OSError as exc:
+            raise StudyError(f"scenario {ref}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError:
+            raise StudyError(f"scenario {ref}: not a TOML file (not UTF-8 text)") from None
     else:
         name = Path(ref).name
         item = shipped.joinpath(name if Path(name).suffix else name + ".toml")

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from deploy import study, study_exec
-from deploy.sweep import MAX_CASES, StudyError, StudySpec, plan_study
+from deploy.sweep import MAX_CASES, StudyError, StudySpec, load_study_file, plan_study
 from tests.integration_util import REPO, run_cli, wait_for
 
 
@@ -400,3 +400,17 @@ def test_a_fixed_seed_with_a_list_of_seeds_is_an_error_not_ignored() -> None:
         7,
         8,
     ]
+
+
+def test_a_study_or_scenario_file_that_is_not_text_is_named(tmp_path: Path) -> None:
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\xff\xfe\x00 seeds = 2")
+    with pytest.raises(StudyError, match=f"study file {binary}: not a TOML file"):
+        load_study_file(binary)
+    with pytest.raises(StudyError, match=f"scenario {binary}: not a TOML file"):
+        plan_study(StudySpec(scenario=str(binary)))
+    res = run_cli(["study", "--out", str(tmp_path / "out"), "--file", str(binary)], 60)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert (
+        res.stderr.strip() == f"swarm study: study file {binary}: not a TOML file (not UTF-8 text)"
+    )
