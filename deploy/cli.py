@@ -331,11 +331,6 @@ def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
         )
     if args.live and cfg.backend == "inproc":
         raise UsageError("--live is served by the world process: not with --backend inproc")
-    if cfg.backend == "inproc" and cfg.clock != "sim":
-        raise UsageError(
-            f"--clock {cfg.clock}: the in-process backend runs the sim clock only "
-            "(--backend zenoh for the wall clock)"
-        )
     if args.swarm_key and not args.insecure:
         _swarm_key_file(args.swarm_key)
     _tls_ca(args.tls_ca)

@@ -838,10 +838,16 @@ def events_within(events: Any, n_robots: int, scenario: str) -> tuple[dict[str, 
 
 
 def check_channel_and_events(cfg: SwarmConfig) -> None:
-    """ConfigError unless ``cfg``'s channel is a valid ChannelConfig and its events are
-    valid and name only robots 0..N-1 (N = ``cfg.world.robots``): what :func:`resolve`
-    and :func:`config_from_json` both check."""
+    """ConfigError unless ``cfg``'s channel is a valid ChannelConfig, its events are
+    valid and name only robots 0..N-1 (N = ``cfg.world.robots``), and its backend can
+    run its clock: what :func:`resolve` and :func:`config_from_json` both check."""
     from world.channel import ChannelConfig
+
+    if cfg.backend == "inproc" and cfg.clock != "sim":
+        raise ConfigError(
+            f"clock {cfg.clock}: the in-process backend runs the sim clock only "
+            "(backend zenoh for the wall clock)"
+        )
 
     try:
         ChannelConfig.from_dict(cfg.channel)

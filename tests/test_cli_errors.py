@@ -319,6 +319,7 @@ STUDY = ["study", "--backend", "inproc", "--quiet", *SMALL, "--out", "st"]
         (["--seeds", "2,2"], "seeds"),
         (["--executor", "dask", "--scheduler", "garbage"], "garbage"),
         (["--sweep", "world.v_init=[1,inf]"], "world.v_init"),
+        (["--sweep", "clock=realtime,sim"], "sim clock only"),  # refused before any case runs
     ],
 )
 def test_study_refuses_bad_sweeps(

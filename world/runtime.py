@@ -725,7 +725,7 @@ class WorldRuntime:
         for rid in late:
             n = self._missed[rid] = self._missed.get(rid, 0) + 1
             if n >= self.policy.missed_deadlines:
-                reason = f"missed {n} consecutive deadlines"
+                reason = f"missed {n} consecutive deadlines" if n > 1 else "missed its deadline"
                 if rid not in self._heard:
                     reason += self._never_heard_hint()
                 self._agent_lost(rid, reason, missed_deadline=True)
