@@ -279,6 +279,8 @@ class StudyProgress:
         self._task: Any = None
 
     def __enter__(self) -> StudyProgress:
+        if self.enabled and self.tty:  # the bar from the start, not after the first case
+            self._start().refresh()
         return self
 
     def __exit__(self, *_exc: object) -> None:

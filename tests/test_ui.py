@@ -180,6 +180,7 @@ def test_study_progress_resumed_counts_only_new_cases_for_the_eta() -> None:
 def test_study_progress_on_a_terminal() -> None:
     clock, console = FakeClock(), tty()
     with StudyProgress(3, console=console, clock=clock) as study:
+        assert "0/3" in ANSI.sub("", text_of(console))  # shown before the first case ends
         clock.now += 1.0
         study.case_done(True)
         clock.now += 1.0
