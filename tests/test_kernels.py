@@ -569,3 +569,15 @@ def test_neighbourhood_kernel_equals_the_references(
         netchange._HYPOT_BAND,
     )
     assert (rows.tolist(), _bits(radius), leavers) == (want[0], _bits(want[1]), want[2])
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 8, 9, 15, 16, 17, 127, 128, 129, 255, 256, 257, 1000])
+def test_column_sum_is_numpys_pairwise_sum(n: int) -> None:
+    """column_sum adds as numpy's pairwise summation does, so the exact shortcut's mean
+    is numpy's bit for bit: on every block-size edge, with values whose sum depends on
+    the order of the additions (mixed magnitudes, cancellations)."""
+    rng = np.random.default_rng(n)
+    a = rng.standard_normal((n, 2)) * 10.0 ** rng.integers(-8, 9, (n, 2))
+    a = np.ascontiguousarray(a)
+    for col in (0, 1):
+        assert _bits(kernels.column_sum(a, col)) == _bits(float(a[:, col].sum()))
