@@ -139,7 +139,7 @@ def test_a_failing_case_fails_the_study_with_its_reason(tmp_path: Path) -> None:
     assert row["status"] == "exit 1", row
     manifest = json.loads((out / row["run_dir"] / study_exec.MANIFEST).read_text())
     assert "RunAborted: the agent of robot" in manifest["reason"], manifest
-    assert "consecutive deadline" in manifest["reason"], manifest
+    assert "missed its deadline" in manifest["reason"], manifest  # one miss fails it
     assert ".partial-" not in manifest["reason"]
     assert "1 of 1 case(s) failed" in res.stderr
     assert f"case 0 exit 1: {manifest['reason']}" in res.stderr
