@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -9,7 +10,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +42,29 @@ class RunResult:
     def trajectory(self) -> dict[str, np.ndarray]:
         with np.load(self.out / "trajectory.npz") as z:
             return {k: z[k] for k in z.files}
+
+
+@contextlib.contextmanager
+def cli_process(args: list[str], *, capture: bool = True) -> Iterator[subprocess.Popen[str]]:
+    """`python -m deploy.cli ARGS` in its own process group, for a test that signals or
+    kills it while it runs: stdout and stderr piped as text (``capture``) or discarded.
+    Whatever the test does, the whole group is killed on the way out if the process still
+    runs (no orphans)."""
+    where = subprocess.PIPE if capture else subprocess.DEVNULL
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=REPO,
+        stdout=where,
+        stderr=where,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=30)
 
 
 def run_cli(args: list[str], timeout: float = 240.0, env: dict | None = None) -> CliResult:

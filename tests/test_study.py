@@ -40,7 +40,7 @@ from deploy.sweep import (
     split_values,
     value_text,
 )
-from tests.integration_util import REPO, CliResult, run_cli, wait_for
+from tests.integration_util import REPO, CliResult, cli_process, run_cli, wait_for
 from world.metric_table import STUDY_COLUMNS, STUDY_PLOTS, WALL_CLOCK_KEYS
 
 # --------------------------------------------------------------------------- keys and values
@@ -611,17 +611,9 @@ def _processes_with(needles: list[str]) -> list[int]:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_ctrl_c_keeps_the_finished_cases_and_stops_the_running_one(tmp_path: Path) -> None:
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "deploy.cli", "study", "--scenario", "paper", "--robots", "8"]
+    cmd = ["study", "--scenario", "paper", "--robots", "8"]
     cmd += ["--backend", "inproc", "--duration", "20", "--seeds", "6", "--out", str(out)]
-    proc = subprocess.Popen(
-        cmd,
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
+    with cli_process(cmd) as proc:
 
         def finished() -> bool:
             cases = (out / "cases").glob("*/case.json")
@@ -630,10 +622,6 @@ def test_ctrl_c_keeps_the_finished_cases_and_stops_the_running_one(tmp_path: Pat
         wait_for(finished, 120, "a finished case")
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate(timeout=30)
     assert proc.returncode == 130, stderr
     assert "interrupted; finished cases are kept" in stderr
     rows = _rows(out / "cases.csv")
@@ -785,18 +773,10 @@ def test_a_lost_workers_case_runs_on_another(tmp_path: Path) -> None:
 
     out = tmp_path / "out"
     with _dask_cluster(tmp_path, workers=2, nanny=False) as address:
-        cmd = [sys.executable, "-m", "deploy.cli", "study", "--scenario", "paper"]
+        cmd = ["study", "--scenario", "paper"]
         cmd += ["--robots", "8", "--backend", "inproc", "--duration", "30", "--seeds", "2"]
         cmd += ["--executor", "dask", "--scheduler", address, "--out", str(out)]
-        proc = subprocess.Popen(
-            cmd,
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-        try:
+        with cli_process(cmd) as proc:
             busy: dict[str, list[str]] = {}
 
             def running() -> bool:
@@ -809,10 +789,6 @@ def test_a_lost_workers_case_runs_on_another(tmp_path: Path) -> None:
                 pid = client.run(os.getpid, workers=[victim])[victim]
             os.kill(pid, signal.SIGKILL)
             _, stderr = proc.communicate(timeout=300)
-        finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.communicate(timeout=30)
     assert proc.returncode == 0, stderr
     rows = _rows(out / "cases.csv")
     assert [r["status"] for r in rows] == ["ok", "ok"]
@@ -828,28 +804,16 @@ def test_a_lost_workers_case_runs_on_another(tmp_path: Path) -> None:
 def test_ctrl_c_stops_the_cases_running_on_the_cluster(tmp_path: Path) -> None:
     out = tmp_path / "out"
     with _dask_cluster(tmp_path, workers=1) as address:
-        cmd = [sys.executable, "-m", "deploy.cli", "study", "--scenario", "paper"]
+        cmd = ["study", "--scenario", "paper"]
         cmd += ["--robots", "10", "--backend", "inproc", "--duration", "300", "--seeds", "2"]
         cmd += ["--executor", "dask", "--scheduler", address, "--out", str(out)]
-        proc = subprocess.Popen(
-            cmd,
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-        try:
+        with cli_process(cmd) as proc:
             fixed = {"robots": 10, "backend": "inproc", "duration": 300}
             plan = plan_study(StudySpec(scenario="paper", fixed=fixed, seeds=2))
             runs = [f"swarm run {c.config.run_id}" for c in plan.cases]  # retitled runs
             wait_for(lambda: _processes_with(runs) or proc.poll() is not None, 120, "a run")
             proc.send_signal(signal.SIGINT)
             _, stderr = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.communicate(timeout=30)
         assert proc.returncode == 130, stderr
         wait_for(lambda: not _processes_with(runs), 30, "the worker's run to stop")
     assert {r["status"] for r in _rows(out / "cases.csv")} == {"not run"}
@@ -863,24 +827,16 @@ def test_a_study_killed_outright_leaves_no_run_on_the_cluster(tmp_path: Path) ->
     otherwise hold the worker's thread until the run's end, minutes for 3000 s simulated here)."""
     out = tmp_path / "out"
     with _dask_cluster(tmp_path, workers=1) as address:
-        cmd = [sys.executable, "-m", "deploy.cli", "study", "--scenario", "paper"]
+        cmd = ["study", "--scenario", "paper"]
         cmd += ["--robots", "10", "--backend", "inproc", "--duration", "3000", "--seeds", "2"]
         cmd += ["--executor", "dask", "--scheduler", address, "--out", str(out), "--quiet"]
-        proc = subprocess.Popen(
-            cmd,
-            cwd=REPO,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        try:
+        with cli_process(cmd, capture=False) as proc:
             fixed = {"robots": 10, "backend": "inproc", "duration": 3000}
             plan = plan_study(StudySpec(scenario="paper", fixed=fixed, seeds=2))
             runs = [f"swarm run {c.config.run_id}" for c in plan.cases]  # retitled runs
             wait_for(lambda: _processes_with(runs) or proc.poll() is not None, 120, "a run")
             assert proc.poll() is None
-        finally:
-            os.killpg(proc.pid, signal.SIGKILL)
+            os.killpg(proc.pid, signal.SIGKILL)  # kill -9 of the study's whole group
             proc.wait(timeout=30)
         wait_for(lambda: not _processes_with(runs), 60, "the worker's run to stop")
         assert not any(_processing(address).values())  # nothing of it is left to run
@@ -913,18 +869,10 @@ def test_a_lost_scheduler_fails_the_cases_in_one_line_each(tmp_path: Path) -> No
     with _dask_cluster(tmp_path, workers=1) as address:
         with Client(address, timeout="30s") as client:
             scheduler_pid = client.run_on_scheduler(os.getpid)
-        cmd = [sys.executable, "-m", "deploy.cli", "study", "--scenario", "paper"]
+        cmd = ["study", "--scenario", "paper"]
         cmd += ["--robots", "10", "--backend", "inproc", "--duration", "300", "--seeds", "2"]
         cmd += ["--executor", "dask", "--scheduler", address, "--out", str(out), "--quiet"]
-        proc = subprocess.Popen(
-            cmd,
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
-        try:
+        with cli_process(cmd) as proc:
             wait_for(
                 lambda: any(_processing(address).values()) or proc.poll() is not None,
                 120,
@@ -932,10 +880,6 @@ def test_a_lost_scheduler_fails_the_cases_in_one_line_each(tmp_path: Path) -> No
             )
             os.kill(scheduler_pid, signal.SIGKILL)
             _, stderr = proc.communicate(timeout=120)
-        finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.communicate(timeout=30)
     assert proc.returncode == 1, stderr
     assert "Traceback" not in stderr, stderr
     rows = _rows(out / "cases.csv")

@@ -8,7 +8,6 @@ import csv
 import json
 import os
 import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import pytest
 
 from deploy import study, study_exec
 from deploy.sweep import MAX_CASES, StudyError, StudySpec, load_study_file, plan_study
-from tests.integration_util import REPO, run_cli, wait_for
+from tests.integration_util import cli_process, run_cli, wait_for
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
@@ -170,20 +169,8 @@ def test_dask_without_a_scheduler_runs_on_a_local_cluster_and_closes_it(tmp_path
     out = tmp_path / "out"
     argv = ["study", "--scenario", "crossing", "--backend", "inproc", "--duration", "2"]
     argv += ["--sweep", "loss=0,0.5", "--executor", "dask", "--out", str(out)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", *argv],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
+    with cli_process(argv) as proc:
         _, stderr = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate(timeout=30)
     assert proc.returncode == 0, stderr
     workers = study_exec.local_workers()
     assert "started a local Dask cluster on tcp://127.0.0.1:" in stderr
@@ -247,14 +234,7 @@ def test_a_study_killed_outright_resumes_without_loss_or_duplicates(tmp_path: Pa
     out = tmp_path / "out"
     argv = ["study", "--scenario", "paper", "--robots", "4", "--backend", "inproc"]
     argv += ["--duration", "2", "--seeds", "3", "--jobs", "2", "--out", str(out), "--quiet"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", *argv],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    try:
+    with cli_process(argv, capture=False) as proc:
 
         def one_finished() -> bool:
             done = [p for p in (out / "cases").glob("*/case.json") if ".partial-" not in str(p)]
@@ -262,8 +242,7 @@ def test_a_study_killed_outright_resumes_without_loss_or_duplicates(tmp_path: Pa
 
         wait_for(one_finished, 120, "a finished case")
         assert proc.poll() is None, "the study ended before it could be killed"
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)  # kill -9 of the study's whole group
         proc.wait(timeout=30)
     kept = {
         p.parent.name: p.stat().st_mtime_ns
@@ -352,15 +331,7 @@ def test_sigterm_stops_the_study_as_ctrl_c_does_and_tabulates_what_finished(
     out = tmp_path / "out"
     argv = ["study", "--scenario", "paper", "--robots", "4", "--backend", "inproc"]
     argv += ["--duration", "20", "--seeds", "3", "--out", str(out), "--quiet"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", *argv],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
-    try:
+    with cli_process(argv) as proc:
 
         def one_finished() -> bool:
             done = [p for p in (out / "cases").glob("*/case.json") if ".partial-" not in str(p)]
@@ -369,10 +340,6 @@ def test_sigterm_stops_the_study_as_ctrl_c_does_and_tabulates_what_finished(
         wait_for(one_finished, 120, "a finished case")
         proc.send_signal(signal.SIGTERM)
         _, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate(timeout=30)
     assert proc.returncode == 143, stderr
     assert "interrupted; finished cases are kept" in stderr
     statuses = [r["status"] for r in _rows(out / "cases.csv")]
