@@ -810,6 +810,45 @@ class _Rows(NamedTuple):
     vy: float
 
 
+def _row_constants(cfg: ControllerConfig, k_range: float, inv_adt: float) -> FloatArray:
+    """The constants of :func:`agents.kernels.control_rows`, in the order it reads them
+    (``k_range`` = a_max ΔT_c ΔT, ``inv_adt`` = 1 / (a_max ΔT_c))."""
+    return np.array(
+        [
+            cfg.beacon_period,
+            cfg.comm_range,
+            1.0 / k_range,
+            _H_CLIP,
+            cfg.dt_c,
+            cfg.a_max,
+            cfg.radius + cfg.safety_margin,
+            cfg.braking_fraction,
+            inv_adt,
+            cfg.radius,
+            cfg.v_max,
+            _SHORTCUT_TOL,
+        ]
+    )
+
+
+def _solver_settings(clarabel: Any, max_iter: int, equilibrate: bool) -> Any:
+    """clarabel's settings for a solver whose data is updated in place every step."""
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.presolve_enable = False  # data updates need the original problem
+    settings.input_sparse_dropzeros = False  # keep the fixed sparsity pattern
+    settings.chordal_decomposition_enable = False
+    # Refinement costs ~40 % of a solve here and buys nothing at these sizes (measured,
+    # docs/controller.md); equilibration scalings would be frozen at the first data.
+    settings.iterative_refinement_enable = False
+    settings.equilibrate_enable = equilibrate
+    # 1e-10 gaps cost one iteration over the defaults and make u ~10x more accurate.
+    settings.tol_gap_abs = _GAP_TOLERANCE
+    settings.tol_gap_rel = _GAP_TOLERANCE
+    settings.max_iter = max_iter
+    return settings
+
+
 class SafeController:
     """One robot's safe consensus controller (SPEC §7): build once, call :meth:`solve`.
 
@@ -857,23 +896,7 @@ class SafeController:
         # Metres of predicted displacement over one beacon period per unit of u~.
         self._k_range = cfg.a_max * cfg.dt_c * cfg.beacon_period
         self._inv_adt = 1.0 / (cfg.a_max * cfg.dt_c)
-        # The constants of agents.kernels.control_rows, in the order it reads them.
-        self._row_constants = np.array(
-            [
-                cfg.beacon_period,
-                cfg.comm_range,
-                1.0 / self._k_range,
-                _H_CLIP,
-                cfg.dt_c,
-                cfg.a_max,
-                cfg.radius + cfg.safety_margin,
-                cfg.braking_fraction,
-                self._inv_adt,
-                cfg.radius,
-                cfg.v_max,
-                _SHORTCUT_TOL,
-            ]
-        )
+        self._row_constants = _row_constants(cfg, self._k_range, self._inv_adt)
         self._view["kappa"][...] = cfg.a_max * cfg.dt_c / cfg.v_max
         self._view["mu"][...] = cfg.weight_regulariser
         self._view["w_avoid"][...] = cfg.weight_avoid
@@ -890,20 +913,7 @@ class SafeController:
             )(dim)
             for kind, dim in compiled.meta["cones"]
         ]
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.presolve_enable = False  # data updates need the original problem
-        settings.input_sparse_dropzeros = False  # keep the fixed sparsity pattern
-        settings.chordal_decomposition_enable = False
-        # Refinement costs ~40 % of a solve here and buys nothing at these sizes (measured,
-        # docs/controller.md); equilibration scalings would be frozen at the first data.
-        settings.iterative_refinement_enable = False
-        settings.equilibrate_enable = equilibrate
-        # 1e-10 gaps cost one iteration over the defaults and make u ~10x more accurate.
-        settings.tol_gap_abs = _GAP_TOLERANCE
-        settings.tol_gap_rel = _GAP_TOLERANCE
-        settings.max_iter = cfg.max_iter
-        self._settings = settings
+        self._settings = _solver_settings(clarabel, cfg.max_iter, equilibrate)
         # P only depends on mu, a per-robot constant: evaluate it once.
         p_data = compiled.arrays["p0"] + compiled.arrays["p_map"] @ self._p
         self._P = sparse.csc_array(

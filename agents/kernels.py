@@ -500,7 +500,58 @@ def column_sum(a: np.ndarray, col: int) -> float:
 
 
 _I1 = types.Array(types.int64, 1, "C")
-_ROWS_OUT = types.Tuple((_OUT2, _OUT2, _I1, types.Array(types.float64, 1, "C")))
+_OUT1 = types.Array(types.float64, 1, "C")
+_ROWS_OUT = types.Tuple((_OUT2, _OUT2, _I1, _OUT1))
+
+
+@njit(_OUT1(_OUT2, _OUT2, _F2, _F8, _F8, _F8, _F8, _F8, _F8), **_OPTIONS)
+def _shortcut(
+    ranged: np.ndarray,
+    safety: np.ndarray,
+    vel: np.ndarray,
+    vx: float,
+    vy: float,
+    a_i: float,
+    dt: float,
+    v_max: float,
+    tol: float,
+) -> np.ndarray:
+    """The exact shortcut's test (SafeController._nominal_if_optimal): ``(ok, u~_x,
+    u~_y, t)`` of the nominal eq. 17 point, ``ok`` 1.0 when it satisfies the speed
+    bound and every kept row (``ranged``, ``safety``) within ``tol``."""
+    nominal = np.zeros(4, dtype=np.float64)
+    m = vel.shape[0]
+    if m:
+        mx = column_sum(vel, 0) / m - vx
+        my = column_sum(vel, 1) / m - vy
+        norm = py_hypot(mx, my)
+        if norm > 0.0:
+            t = a_i / norm
+            if not t < 1.0:  # min(1.0, a_max / norm)
+                t = 1.0
+        else:
+            t = 0.0
+    else:
+        mx = 0.0
+        my = 0.0
+        t = 0.0
+    ux = t * mx / a_i
+    uy = t * my / a_i
+    nominal[1] = ux
+    nominal[2] = uy
+    nominal[3] = t
+    nx = vx + t * mx * dt
+    ny = vy + t * my * dt
+    if py_hypot(nx, ny) > v_max * (1.0 - tol):
+        return nominal
+    for j in range(m):
+        if ranged[j, 0] * ux + ranged[j, 1] * uy > ranged[j, 2] - tol:
+            return nominal
+    for r in range(safety.shape[0]):
+        if safety[r, 0] * ux + safety[r, 1] * uy > safety[r, 2] - tol:
+            return nominal
+    nominal[0] = 1.0
+    return nominal
 
 
 @njit(
@@ -560,39 +611,7 @@ def control_rows(
         safety[r, 1] = rows[src, 1]
         safety[r, 2] = rows[src, 2]
         safety[r, 3] = 1.0 if coop[src] else 0.0
-    # The exact shortcut (SafeController._nominal_if_optimal).
-    nominal = np.zeros(4, dtype=np.float64)
-    m = rel.shape[0]
-    if m:
-        mx = column_sum(vel, 0) / m - vx
-        my = column_sum(vel, 1) / m - vy
-        norm = py_hypot(mx, my)
-        if norm > 0.0:
-            t = a_i / norm
-            if not t < 1.0:  # min(1.0, a_max / norm)
-                t = 1.0
-        else:
-            t = 0.0
-    else:
-        mx = 0.0
-        my = 0.0
-        t = 0.0
-    ux = t * mx / a_i
-    uy = t * my / a_i
-    nominal[1] = ux
-    nominal[2] = uy
-    nominal[3] = t
-    nx = vx + t * mx * dt
-    ny = vy + t * my * dt
-    if py_hypot(nx, ny) > v_max * (1.0 - tol):
-        return ranged, safety, keep, nominal
-    for j in range(m):
-        if ranged[j, 0] * ux + ranged[j, 1] * uy > ranged[j, 2] - tol:
-            return ranged, safety, keep, nominal
-    for r in range(kept):
-        if safety[r, 0] * ux + safety[r, 1] * uy > safety[r, 2] - tol:
-            return ranged, safety, keep, nominal
-    nominal[0] = 1.0
+    nominal = _shortcut(ranged, safety, vel, vx, vy, a_i, dt, v_max, tol)
     return ranged, safety, keep, nominal
 
 
