@@ -102,9 +102,13 @@ class WorldCore:
         #: live robots that sensed more than s_max objects at the last observe()
         self._sensed_truncated = 0
         #: what the ticks add up to (metrics, trajectory, counters; world/tick.py)
-        self.record = RunRecord(setup)
+        self._record = RunRecord(setup)
         #: called with every TickRecord after the world accounted for it (recording)
         self.sinks: list[Callable[[TickRecord], None]] = []
+        #: True: advance() leaves its tick's accounting for flush_records() (the sim
+        #: loop does it while the agents work on the next tick); False: at once
+        self.defer_records = False
+        self._unrecorded: list[tuple[TickRecord, cKDTree]] = []
         self._apply_events(-math.inf, 0.0)
 
     # --- time -----------------------------------------------------------------------
@@ -115,6 +119,22 @@ class WorldCore:
     @property
     def done(self) -> bool:
         return self.k >= self.setup.ticks
+
+    @property
+    def record(self) -> RunRecord:
+        """What the ticks add up to, every advanced tick accounted for."""
+        self.flush_records()
+        return self._record
+
+    def flush_records(self) -> None:
+        """Account for the ticks advanced since the last call (metrics, trajectory,
+        sinks), in tick order. A TickRecord holds arrays that advance() replaces and
+        never writes into, so it can wait."""
+        pending, self._unrecorded = self._unrecorded, []
+        for rec, tree in pending:
+            self._record.add(rec, tree=tree)
+            for sink in self.sinks:
+                sink(rec)
 
     def live_ids(self) -> list[int]:
         return np.flatnonzero(self.alive).tolist()
@@ -325,9 +345,9 @@ class WorldCore:
             sensed_truncated=self._sensed_truncated,
             commands=_command_stats([cmd for _, cmd in applied]),
         )
-        self.record.add(rec, tree=self._tree())
-        for sink in self.sinks:
-            sink(rec)
+        self._unrecorded.append((rec, self._tree()))
+        if not self.defer_records:
+            self.flush_records()
         self.pos, self.vel = res.pos, res.vel
         self.obs_pos = step_obstacles(self.obs_pos, self.obs_vel, s.dt)
         self._beacons.clear()
@@ -390,7 +410,11 @@ class WorldCore:
         self._resets[i] = "restart"
 
     def _apply_events(self, t_prev: float, t_now: float) -> None:
-        for ev in self.events.due(t_prev, t_now):
+        due = self.events.due(t_prev, t_now)
+        if due:
+            # An event's line is logged (and recorded) after the ticks before it.
+            self.flush_records()
+        for ev in due:
             self._apply_event(ev, t_now)
 
     def _apply_event(self, ev: Event, t_now: float) -> None:

@@ -249,7 +249,9 @@ METRICS: tuple[Metric, ...] = (
         presence=_ZENOH,
         wall_clock=True,
         description="The world's mean wall time per tick in each phase of its loop: "
-        "under the sim clock advance, observe_publish, wait_agents; under the realtime "
+        "under the sim clock advance (with the tick's accounting: metrics, trajectory and "
+        "recording, done after the next tick's publication, while the agents work), "
+        "observe_publish, wait_agents; under the realtime "
         "clock advance, observe_publish and receive_idle (the rest of the period, in "
         "which the loop handles the agents' messages), plus overrun_fraction (not ms: the "
         "fraction of periods whose work left no time to wait, so the loop fell behind "

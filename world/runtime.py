@@ -642,20 +642,28 @@ class WorldRuntime:
         core = self.core
         clock = time.perf_counter
         phases = self.phase_s
+        # The last tick's accounting (metrics, trajectory, recording) is done once the
+        # next tick is out, while the agents work on it, instead of holding back its
+        # states (the same records, in the same order; WorldCore.flush_records).
+        core.defer_records = True
         while not core.done:
             t0 = clock()
             self._answered.clear()
             self._publish_tick()
             self._check_answered()
             t1 = clock()
+            core.flush_records()
+            if core.k:
+                self._progress(every)
+            t2 = clock()
             await self._await_answers()
             self._raise_if_fatal()
-            t2 = clock()
+            t3 = clock()
             core.advance()
-            self._progress(every)
             phases["observe_publish"] += t1 - t0
-            phases["wait_agents"] += t2 - t1
-            phases["advance"] += clock() - t2
+            phases["wait_agents"] += t3 - t2
+            phases["advance"] += clock() - t3 + (t2 - t1)  # its accounting included
+        self._progress(every)
 
     async def _await_answers(self) -> None:
         """Wait for this tick's answers: until all are in, or the deadline passes (a
