@@ -89,7 +89,12 @@ def add_study_parser(
     g.add_argument("--group", help="the plots' lines: swept keys, comma-separated")
     g.add_argument("--out", help="study directory (default: runs/study-<time>); again: resume it")
     g.add_argument("--executor", choices=("local", "dask"), help="local (default) | dask")
-    g.add_argument("--jobs", type=int, help="local: cases run side by side (default 1)")
+    g.add_argument(
+        "--jobs",
+        type=int,
+        help="cases run side by side: local processes (default 1), or the workers of "
+        "dask's cluster on this machine (default one per core)",
+    )
     g.add_argument(
         "--scheduler", help="dask: the scheduler, tcp://HOST:8786 (none: a local cluster here)"
     )
@@ -321,9 +326,11 @@ def _execute(plan: Plan, todo: list, out: Path, quiet: bool, kept: int) -> None:
             progress.case_done(status == "ok", f"case {case.index} {case.label}{detail}")
 
         if spec.executor == "dask":
-            study_exec.run_dask(todo, out, spec.scheduler, spec.retries, spec.case_figures, done)
+            study_exec.run_dask(
+                todo, out, spec.scheduler, spec.retries, spec.case_figures, done, spec.jobs
+            )
         else:
-            study_exec.run_local(todo, out, spec.jobs, spec.case_figures, done)
+            study_exec.run_local(todo, out, spec.jobs or 1, spec.case_figures, done)
 
 
 #: resolving the cases says how far it is after this long, and then as often (s)

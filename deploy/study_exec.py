@@ -434,13 +434,16 @@ def local_workers() -> int:
 
 
 @contextlib.contextmanager
-def _local_cluster(say: Callable[[str], None]) -> Iterator[str]:
+def _local_cluster(say: Callable[[str], None], workers: int | None = None) -> Iterator[str]:
     """A Dask cluster on 127.0.0.1 for this study only (``--executor dask`` without
-    ``--scheduler``): a scheduler and one single-threaded worker process per core, no
-    dashboard; its address. Closed (workers ended) when the block exits, however."""
+    ``--scheduler``): a scheduler and ``workers`` single-threaded worker processes
+    (default: one per core), no dashboard; its address. Closed (workers ended) when the
+    block exits, however."""
     from distributed import LocalCluster
 
-    workers = local_workers()
+    per_core = workers is None
+    if workers is None:
+        workers = local_workers()
     try:
         cluster = LocalCluster(
             n_workers=workers,
@@ -455,7 +458,8 @@ def _local_cluster(say: Callable[[str], None]) -> Iterator[str]:
     try:
         say(
             f"swarm study: started a local Dask cluster on {cluster.scheduler_address}: "
-            f"{workers} worker process(es) × 1 thread (one per core); closed at the end"
+            f"{workers} worker process(es) × 1 thread "
+            f"({'one per core' if per_core else '--jobs'}); closed at the end"
         )
         yield cluster.scheduler_address
     finally:
@@ -500,10 +504,12 @@ def run_dask(
     retries: int,
     figures: bool,
     done: OnDone,
+    workers: int | None = None,
     say: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True),
 ) -> None:
     """Send every case to the Dask cluster at ``scheduler`` (None: a local cluster of
-    :func:`_local_cluster`, for this call only) and write each result into the study
+    :func:`_local_cluster` with ``workers`` workers, default one per core, for this
+    call only) and write each result into the study
     directory as it comes back. Ctrl-C sets the study's stop event (the workers
     interrupt their runs), cancels what has not started and raises KeyboardInterrupt."""
     try:
@@ -515,7 +521,12 @@ def run_dask(
     with contextlib.ExitStack() as stack:
         stack.enter_context(_quiet_dask_logs())
         if scheduler is None:
-            scheduler = stack.enter_context(_local_cluster(say))
+            scheduler = stack.enter_context(_local_cluster(say, workers))
+        elif workers is not None:
+            say(
+                f"swarm study: jobs = {workers} is not used: the workers of the cluster at "
+                f"{scheduler} run the cases, as many at once as their threads (--nthreads)"
+            )
         try:
             client = Client(scheduler, timeout="30s")
         except (OSError, ValueError) as exc:  # ValueError: not an address ("missing port")

@@ -359,7 +359,7 @@ class StudySpec:
     x: str | None = None
     group: tuple[str, ...] | None = None
     executor: str = "local"
-    jobs: int = 1
+    jobs: int | None = None  # cases side by side; None: 1 here, one per core for dask
     scheduler: str | None = None
     retries: int = 2
     case_figures: bool = False
@@ -379,9 +379,11 @@ class StudySpec:
             raise StudyError(f"x: expected the name of a swept key, got {self.x!r}")
         for name in ("jobs", "retries"):
             value = getattr(self, name)
+            if value is None and name == "jobs":
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise StudyError(f"{name}: must be an integer >= 0, got {value!r}")
-        if self.jobs < 1:
+        if self.jobs is not None and self.jobs < 1:
             raise StudyError(f"jobs: must be >= 1, got {self.jobs}")
         unknown = [m for m in self.metrics if m not in STUDY_COLUMNS]
         if unknown:
@@ -510,7 +512,7 @@ def load_study_file(path: Path | str) -> StudySpec:
             x=doc.get("x"),
             group=None if group is None else _names(group, "group"),
             executor=doc.get("executor", "local"),
-            jobs=doc.get("jobs", 1),
+            jobs=doc.get("jobs"),
             scheduler=doc.get("scheduler"),
             retries=doc.get("retries", 2),
             case_figures=doc.get("case_figures", False),
@@ -799,10 +801,11 @@ def spec_to_toml(spec: StudySpec) -> str:
         lines.append(f"group = {_toml(list(spec.group))}")
     lines += [
         f"executor = {_toml(spec.executor)}",
-        f"jobs = {spec.jobs}",
         f"retries = {spec.retries}",
         f"case_figures = {_toml(spec.case_figures)}",
     ]
+    if spec.jobs is not None:
+        lines.append(f"jobs = {spec.jobs}")
     if spec.scheduler:
         lines.append(f"scheduler = {_toml(spec.scheduler)}")
     lines += ["", "[set]"]

@@ -318,6 +318,7 @@ STUDY = ["study", "--backend", "inproc", "--quiet", *SMALL, "--out", "st"]
         (["--sweep", "world.beacon_period=1,1.0"], "world.beacon_period"),
         (["--seeds", "2,2"], "seeds"),
         (["--executor", "dask", "--scheduler", "garbage"], "garbage"),
+        (["--jobs", "0"], "jobs: must be >= 1"),
         (["--sweep", "world.v_init=[1,inf]"], "world.v_init"),
         (["--sweep", "clock=realtime,sim"], "sim clock only"),  # refused before any case runs
     ],

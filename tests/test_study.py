@@ -236,6 +236,9 @@ def test_the_study_file_reads_and_writes_back(tmp_path: Path) -> None:
     again = tmp_path / "again.toml"
     again.write_text(spec_to_toml(spec))
     assert load_study_file(again) == spec
+    # Jobs not given stays not given (1 here, one per core on dask's local cluster).
+    again.write_text(spec_to_toml(StudySpec(scenario="crossing", executor="dask")))
+    assert "jobs" not in again.read_text() and load_study_file(again).jobs is None
     assert StudySpec().plot_metrics == STUDY_PLOTS
     # A scenario file next to the study file is found from there.
     (tmp_path / "mine.toml").write_text('name = "mine"\n[world]\nrobots = 4\n')
@@ -252,6 +255,7 @@ def test_the_study_file_reads_and_writes_back(tmp_path: Path) -> None:
         ("[set]\nduration = 'long'\n", "duration: expected a number"),
         ("metrics = ['speed']\n", "metrics: 'speed' is not a study column"),
         ("executor = 'dask'\nscheduler = 3\n", "scheduler: expected an address"),
+        ("jobs = 0\n", "jobs: must be >= 1"),
         ("seeds = 0\n", "seeds: must be >= 1"),
         ("scenario = \n", "invalid TOML"),
         ("case_figures = 'false'\n", "case_figures: expected true or false, got 'false'"),
@@ -719,6 +723,8 @@ def test_a_study_on_a_dask_cluster(tmp_path: Path) -> None:
                 "dask",
                 "--scheduler",
                 address,
+                "--jobs",
+                "2",
                 "--out",
                 str(out),
             ],
@@ -726,6 +732,7 @@ def test_a_study_on_a_dask_cluster(tmp_path: Path) -> None:
         )
     assert res.returncode == 0, res.stderr
     assert "2/2 cases (0 failed)" in res.stderr
+    assert f"jobs = 2 is not used: the workers of the cluster at {address}" in res.stderr
     rows = _rows(out / "cases.csv")
     assert [r["status"] for r in rows] == ["ok", "ok"]
     lost = {r["loss"]: int(r["beacons_lost"]) for r in rows}

@@ -191,6 +191,19 @@ def test_dask_without_a_scheduler_runs_on_a_local_cluster_and_closes_it(tmp_path
     )
 
 
+@pytest.mark.integration
+def test_jobs_sets_the_workers_of_the_local_cluster() -> None:
+    distributed = pytest.importorskip("distributed", reason="dask.distributed is not installed")
+    said: list[str] = []
+    with (
+        study_exec._local_cluster(said.append, workers=1) as address,
+        distributed.Client(address, timeout="30s") as client,
+    ):
+        workers = client.scheduler_info()["workers"]
+    assert len(workers) == 1
+    assert said and "1 worker process(es) × 1 thread (--jobs)" in said[0]
+
+
 def _band_heights(ax) -> dict[float, float]:
     """x -> the height of the confidence band there (fill_between's polygons)."""
     ys: dict[float, list[float]] = {}
