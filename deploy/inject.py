@@ -335,7 +335,9 @@ def inject(
         raise InjectError(f"{where}: cannot connect: {exc}") from exc
     transport: Any = raw
     if keyring is not None:
-        transport = SecureTransport(raw, keyring, lambda reason: log.warning("dropped: %s", reason))
+        transport = SecureTransport(
+            raw, keyring, lambda reason, key: log.warning("dropped on %s: %s", key, reason)
+        )
     try:
         transport.subscribe(keys.ctl(run_id, "inject/ack"), waiter.on_sample)
         try:

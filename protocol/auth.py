@@ -283,12 +283,12 @@ _DROP_HINTS: Final = {
 }
 
 
-def counting(counter: Any, logger: Any) -> Callable[..., None]:
+def counting(counter: Any, logger: Any) -> Callable[[str, str], None]:
     """A drop callback for :class:`SecureTransport`: count the reason in ``counter`` (a
     protocol.messages.BadMessageCounter) and log it with the key it came on,
     rate-limited as decode drops are."""
 
-    def drop(reason: str, key_expr: str = "") -> None:
+    def drop(reason: str, key_expr: str) -> None:
         total = counter.add(reason)
         emit, suppressed = counter.should_log(reason)
         if emit:
@@ -301,7 +301,6 @@ def counting(counter: Any, logger: Any) -> Callable[..., None]:
                 f", {suppressed} not logged" if suppressed else "",
             )
 
-    drop.takes_key = True  # type: ignore[attr-defined]
     return drop
 
 
@@ -378,8 +377,8 @@ class SecureTransport:
 
     ``transport``: anything with ``publish(key, payload)`` and ``subscribe(key_expr,
     handler)`` (protocol.transport.Transport); every other attribute passes through.
-    ``count(reason)`` is called for every dropped message (``count(reason, key_expr)``
-    if ``count.takes_key``, as :func:`counting`'s is). The sender of a publication is
+    ``count(reason, key_expr)`` is called for every dropped message (:func:`counting`
+    makes one that counts and logs). The sender of a publication is
     the expected sender of its key (:func:`expected_sender`): publishing on a key whose
     key this process does not hold raises AuthError (a robot cannot speak for another).
     """
@@ -388,14 +387,13 @@ class SecureTransport:
         self,
         transport: Any,
         keyring: Keyring,
-        count: Callable[[str], object],
+        count: Callable[[str, str], object],
         epoch: int | None = None,
     ) -> None:
         self._tr = transport
         self.keyring = keyring
         self.run_id = keyring.run_id
         self._count = count
-        self._count_takes_key = bool(getattr(count, "takes_key", False))
         self.epoch = time.time_ns() if epoch is None else epoch
         # per sender, its next sequence numbers: a robot's direct handler (zenoh's
         # thread) and the loop may both seal for it
@@ -411,13 +409,6 @@ class SecureTransport:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._tr, name)
-
-    def _drop(self, reason: str, key_expr: str) -> None:
-        # count(reason) as documented; a callback from counting() is also told the key
-        if self._count_takes_key:
-            self._count(reason, key_expr)
-        else:
-            self._count(reason)
 
     def _key(self, principal: str) -> bytes | None:
         if principal not in self._keys:
@@ -467,14 +458,14 @@ class SecureTransport:
             # No envelope at all (or its magic is wrong) is a bad MAC; a well-formed one
             # from another principal than the key's sender is a wrong sender.
             bad = len(envelope) < HEADER_BYTES or envelope[:3] != MAGIC
-            self._drop("bad_mac" if bad else "wrong_sender", key_expr)
+            self._count("bad_mac" if bad else "wrong_sender", key_expr)
             return None
         header = envelope[: _HEADER.size]
         payload = envelope[HEADER_BYTES:]
         if mac is None or not hmac.compare_digest(
             envelope[_HEADER.size : HEADER_BYTES], mac.tag(header, payload)
         ):
-            self._drop("bad_mac", key_expr)
+            self._count("bad_mac", key_expr)
             return None
         stamp = _COUNTERS.unpack_from(envelope, _START.size)  # (epoch, seq)
         if sender == "operator":
@@ -485,7 +476,7 @@ class SecureTransport:
             if fresh:
                 self._last[sender] = stamp
         if not fresh:
-            self._drop("replayed", key_expr)
+            self._count("replayed", key_expr)
             return None
         return payload
 

@@ -7,6 +7,7 @@ import logging
 import os
 import re
 import stat
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -50,10 +51,19 @@ class Wire:
             h(key, payload)
 
 
+def _into(drops: list[str]) -> Callable[[str, str], None]:
+    """A drop callback that keeps the reasons."""
+    return lambda reason, _key_expr: drops.append(reason)
+
+
+def _never(reason: str, key_expr: str) -> None:
+    pytest.fail(f"dropped on {key_expr}: {reason}")
+
+
 def _pair(receiver: Keyring, sender: Keyring) -> tuple[SecureTransport, SecureTransport, list]:
     drops: list[str] = []
-    rx = SecureTransport(Wire(), receiver, drops.append)
-    tx = SecureTransport(Wire(), sender, drops.append)
+    rx = SecureTransport(Wire(), receiver, _into(drops))
+    tx = SecureTransport(Wire(), sender, _into(drops))
     return rx, tx, drops
 
 
@@ -69,13 +79,13 @@ def test_the_tag_is_hmac_sha256_over_the_documented_bytes(size: int) -> None:
     world = Keyring(RUN, KEY)
     payload = bytes(i % 251 for i in range(size))
     key = k("rx/7")
-    envelope = SecureTransport(Wire(), world, lambda _r: None).seal(key, payload)
+    envelope = SecureTransport(Wire(), world, lambda _r, _k: None).seal(key, payload)
     header, tag = envelope[: HEADER_BYTES - 16], envelope[HEADER_BYTES - 16 : HEADER_BYTES]
     signed = RUN.encode() + b"\0" + key.encode() + b"\0" + header + payload
     assert tag == hmac.digest(derive_key(KEY, "robot/7"), signed, "sha256")[:16]
     assert envelope[HEADER_BYTES:] == payload
     robot = Keyring.for_robots(RUN, KEY, [7])
-    assert SecureTransport(Wire(), robot, pytest.fail).open(key, envelope) == payload
+    assert SecureTransport(Wire(), robot, _never).open(key, envelope) == payload
 
 
 def test_who_may_send_what() -> None:
@@ -108,6 +118,13 @@ def test_world_and_robot_round_trip_and_no_robot_speaks_for_another() -> None:
     assert drops2 == ["bad_mac"] and drops == []
 
 
+def test_a_drop_is_counted_with_the_key_it_came_on() -> None:
+    seen: list[tuple[str, str]] = []
+    rx = SecureTransport(Wire(), Keyring(RUN, KEY), lambda *drop: seen.append(drop))
+    assert rx.open(k("cmd/3"), b"\x81\xa1v\x02") is None
+    assert seen == [("bad_mac", k("cmd/3"))]
+
+
 def test_every_drop_reason() -> None:
     world = Keyring(RUN, KEY)
     agent3 = Keyring.for_robots(RUN, KEY, [3])
@@ -138,7 +155,7 @@ def test_every_drop_reason() -> None:
     assert drops[-1] == "replayed"
     # wrong sender: robot 3's own, valid envelope published on robot 4's key
     agent34 = Keyring.for_robots(RUN, KEY, [3, 4])
-    forger = SecureTransport(Wire(), agent34, drops.append)
+    forger = SecureTransport(Wire(), agent34, _into(drops))
     env4 = forger.seal(k("tx/4"), b"x")
     as_world = bytearray(env4)
     as_world[3] = 1  # the header claims the world sent it
@@ -149,7 +166,7 @@ def test_every_drop_reason() -> None:
     assert w_rx.open(k("ctl/whatever"), env) is None
     assert drops[-1] == "wrong_sender"
     # a different swarm key
-    stranger = SecureTransport(Wire(), Keyring(RUN, new_swarm_key()), drops.append)
+    stranger = SecureTransport(Wire(), Keyring(RUN, new_swarm_key()), _into(drops))
     assert w_rx.open(k("cmd/3"), stranger.seal(k("cmd/3"), b"x")) is None
     assert drops[-1] == "bad_mac"
 
@@ -158,11 +175,11 @@ def test_a_restarted_sender_starts_a_new_epoch_and_is_accepted() -> None:
     world = Keyring(RUN, KEY)
     agent = Keyring.for_robots(RUN, KEY, [3])
     drops: list[str] = []
-    w_rx = SecureTransport(Wire(), world, drops.append)
-    first = SecureTransport(Wire(), agent, drops.append, epoch=1000)
+    w_rx = SecureTransport(Wire(), world, _into(drops))
+    first = SecureTransport(Wire(), agent, _into(drops), epoch=1000)
     for _ in range(5):
         assert w_rx.open(k("tx/3"), first.seal(k("tx/3"), b"a")) == b"a"
-    again = SecureTransport(Wire(), agent, drops.append, epoch=2000)  # sequence from 1
+    again = SecureTransport(Wire(), agent, _into(drops), epoch=2000)  # sequence from 1
     assert w_rx.open(k("tx/3"), again.seal(k("tx/3"), b"b")) == b"b"
     assert drops == []
 
@@ -171,9 +188,9 @@ def test_two_operators_at_once_are_each_accepted_and_never_replayed() -> None:
     # Two `swarm inject` processes: the one started first (the older epoch) published
     # after the other and the world dropped its injection as replayed.
     drops: list[str] = []
-    w_rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
-    first = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append, epoch=1000)
-    second = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append, epoch=2000)
+    w_rx = SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops))
+    first = SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops), epoch=1000)
+    second = SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops), epoch=2000)
     key = k("ctl/inject")
     b1, a1, a2 = second.seal(key, b"b1"), first.seal(key, b"a1"), first.seal(key, b"a2")
     assert [w_rx.open(key, e) for e in (b1, a1, a2)] == [b"b1", b"a1", b"a2"]
@@ -183,12 +200,12 @@ def test_two_operators_at_once_are_each_accepted_and_never_replayed() -> None:
     from protocol.auth import MAX_EPOCHS
 
     later = [
-        SecureTransport(Wire(), Keyring(RUN, KEY), drops.append, epoch=3000 + n)
+        SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops), epoch=3000 + n)
         for n in range(MAX_EPOCHS)
     ]
     assert all(w_rx.open(key, op.seal(key, b"x")) == b"x" for op in later)
     drops.clear()
-    late = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append, epoch=1500)
+    late = SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops), epoch=1500)
     assert w_rx.open(key, first.seal(key, b"a3")) is None  # forgotten: refused
     assert w_rx.open(key, late.seal(key, b"l1")) is None  # older than one forgotten
     assert w_rx.open(key, later[0].seal(key, b"y")) == b"y"  # still remembered
@@ -199,10 +216,10 @@ def test_a_revived_old_agent_is_refused_after_its_restart() -> None:
     # Robots keep one (epoch, seq): a stopped agent that wakes after its restart (the
     # SIGCONT case of the launcher's hung agents) cannot speak next to the new one.
     drops: list[str] = []
-    w_rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
+    w_rx = SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops))
     agent = Keyring.for_robots(RUN, KEY, [3])
-    old = SecureTransport(Wire(), agent, drops.append, epoch=1000)
-    new = SecureTransport(Wire(), agent, drops.append, epoch=2000)
+    old = SecureTransport(Wire(), agent, _into(drops), epoch=1000)
+    new = SecureTransport(Wire(), agent, _into(drops), epoch=2000)
     assert w_rx.open(k("cmd/3"), old.seal(k("cmd/3"), b"o")) == b"o"
     assert w_rx.open(k("cmd/3"), new.seal(k("cmd/3"), b"n")) == b"n"
     assert w_rx.open(k("cmd/3"), old.seal(k("cmd/3"), b"o2")) is None
@@ -243,10 +260,10 @@ def test_threads_sealing_for_one_robot_never_share_a_sequence_number() -> None:
 def test_subscribe_opens_and_publish_seals() -> None:
     wire = Wire()
     drops: list[str] = []
-    world = SecureTransport(wire, Keyring(RUN, KEY), drops.append)
+    world = SecureTransport(wire, Keyring(RUN, KEY), _into(drops))
     got: list[tuple[str, bytes]] = []
     world.subscribe(k("tx/*"), lambda key, p: got.append((key, p)))
-    agent = SecureTransport(Wire(), Keyring.for_robots(RUN, KEY, [2]), drops.append)
+    agent = SecureTransport(Wire(), Keyring.for_robots(RUN, KEY, [2]), _into(drops))
     agent.publish(k("tx/2"), b"beacon")
     (key, env) = agent._tr.sent[0]
     wire.deliver(key, env)
@@ -282,7 +299,7 @@ def test_a_counted_drop_is_logged_with_its_key(caplog: pytest.LogCaptureFixture)
 @given(st.binary(max_size=200))
 def test_arbitrary_bytes_never_pass_and_never_raise(data: bytes) -> None:
     drops: list[str] = []
-    rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
+    rx = SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops))
     assert rx.open(k("tx/1"), data) is None
     assert len(drops) == 1 and drops[0] in {"bad_mac", "wrong_sender"}
 
@@ -309,7 +326,7 @@ def test_a_robot_no_swarm_has_is_nobodys_key_and_never_raises(rest: str) -> None
     # nothing counted). Ids from MAX_ROBOTS on are no robot's: nobody may publish there.
     assert expected_sender(RUN, k(rest)) is None and mac_principal(RUN, k(rest)) is None
     drops: list[str] = []
-    rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
+    rx = SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops))
     assert rx.open(k(rest), b"LS1" + bytes(HEADER_BYTES)) is None
     with pytest.raises(AuthError):
         rx.seal(k(rest), b"x")
@@ -320,12 +337,12 @@ def test_made_up_keys_do_not_fill_the_route_table() -> None:
     # Every key expression the world heard of was remembered (up to MAX_ROUTES): a
     # flood of made-up keys grew it and, once full, left the run's own keys uncached.
     drops: list[str] = []
-    rx = SecureTransport(Wire(), Keyring(RUN, KEY), drops.append)
+    rx = SecureTransport(Wire(), Keyring(RUN, KEY), _into(drops))
     for n in range(2000):
         rx.open(k(f"tx/x{n}"), b"junk")
         rx.open(k(f"ctl/{n}"), b"junk")
     assert len(drops) == 4000 and len(rx._routes) == 0
-    agent = SecureTransport(Wire(), Keyring.for_robots(RUN, KEY, [7]), drops.append)
+    agent = SecureTransport(Wire(), Keyring.for_robots(RUN, KEY, [7]), _into(drops))
     assert rx.open(k("tx/7"), agent.seal(k("tx/7"), b"b")) == b"b"
     assert list(rx._routes) == [k("tx/7")]
 

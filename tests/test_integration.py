@@ -416,7 +416,7 @@ def test_restart_policy_reforks_a_crashed_agent(tmp_path: Path) -> None:
     exits: queue.Queue[AgentExit] = queue.Queue()
     with EmbeddedRouter() as router, SyncTransport.open([router.endpoint]) as raw:
         # An observer holding the swarm key verifies what the launcher publishes.
-        tr = SecureTransport(raw, Keyring(run_id, swarm_key), lambda reason: None)
+        tr = SecureTransport(raw, Keyring(run_id, swarm_key), lambda _reason, _key: None)
         tr.subscribe(
             keys.ctl(run_id, "agent_exit"),
             lambda _key, payload: exits.put(decode(payload, AgentExit)),
