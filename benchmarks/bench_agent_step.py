@@ -68,49 +68,77 @@ class _Sink:
         self.last = payload
 
 
-def replay(cfg, inputs) -> tuple[dict[str, list[float]], np.ndarray]:  # type: ignore[no-untyped-def]
-    """Per-phase mean µs per robot-tick (one entry per robot) and every command."""
-    compiled = compiled_controller(cfg)
-    swarm_key = new_swarm_key()
-    world_side = SecureTransport(_Sink(), Keyring(RUN, swarm_key=swarm_key), lambda r: None)
-    per_phase: dict[str, list[float]] = {p: [] for p in PHASES}
-    commands = []
-    clock = time.perf_counter
-    for i, ticks in sorted(inputs.items()):
-        agent = make_agent(cfg, i, compiled)
-        agent.warm_up()
-        mine = SecureTransport(_Sink(), Keyring.for_robots(RUN, swarm_key, [i]), lambda r: None)
+class _Robot:
+    """One robot's replay: its agent, its transport and its sealed inputs."""
+
+    def __init__(self, cfg, i: int, ticks, compiled, world_side, swarm_key) -> None:  # type: ignore[no-untyped-def]
+        self.id = i
+        self.agent = make_agent(cfg, i, compiled)
+        self.agent.warm_up()
+        self.tr = SecureTransport(
+            _Sink(), Keyring.for_robots(RUN, swarm_key, [i]), lambda _r, _k: None
+        )
         state_key, rx_key = keys.state(RUN, i), keys.rx(RUN, i)
-        tx_key, cmd_key = keys.tx(RUN, i), keys.cmd(RUN, i)
-        sealed = [
+        self.keys = (state_key, rx_key, keys.tx(RUN, i), keys.cmd(RUN, i))
+        self.sealed = [
             (k, t, world_side.seal(state_key, s), world_side.seal(rx_key, r) if r else None)
             for k, t, s, r in ticks
         ]
-        spent = dict.fromkeys(PHASES, 0.0)
-        for k, t, s_env, r_env in sealed:
-            t0 = clock()
-            s_bytes = mine.open(state_key, s_env)
-            r_bytes = mine.open(rx_key, r_env) if r_env is not None else None
-            t1 = clock()
-            st = decode(s_bytes, State)
-            rx = decode(r_bytes, RxBatch) if r_bytes is not None else None
-            t2 = clock()
-            beacon, cmd = agent.step_sim(k, t, st, rx)
-            t3 = clock()
-            out = [encode(cmd)] if beacon is None else [encode(beacon), encode(cmd)]
-            t4 = clock()
-            for key, payload in zip(
-                (cmd_key,) if beacon is None else (tx_key, cmd_key), out, strict=True
-            ):
-                mine.seal(key, payload)
-            t5 = clock()
-            for phase, dt in zip(
-                PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True
-            ):
-                spent[phase] += dt
-            commands.append((i, k, *cmd.u, cmd.tx_radius, cmd.net_change, cmd.gain))
-        for phase in PHASES:
-            per_phase[phase].append(1e6 * spent[phase] / len(ticks))
+        self.spent = dict.fromkeys(PHASES, 0.0)
+
+    def tick(self, n: int) -> tuple[float, ...]:
+        """The robot's n-th tick as its agent process handles it; its command."""
+        clock, mine = time.perf_counter, self.tr
+        state_key, rx_key, tx_key, cmd_key = self.keys
+        k, t, s_env, r_env = self.sealed[n]
+        t0 = clock()
+        s_bytes = mine.open(state_key, s_env)
+        r_bytes = mine.open(rx_key, r_env) if r_env is not None else None
+        t1 = clock()
+        st = decode(s_bytes, State)
+        rx = decode(r_bytes, RxBatch) if r_bytes is not None else None
+        t2 = clock()
+        beacon, cmd = self.agent.step_sim(k, t, st, rx)
+        t3 = clock()
+        out = [encode(cmd)] if beacon is None else [encode(beacon), encode(cmd)]
+        t4 = clock()
+        for key, payload in zip(
+            (cmd_key,) if beacon is None else (tx_key, cmd_key), out, strict=True
+        ):
+            mine.seal(key, payload)
+        t5 = clock()
+        for phase, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+            self.spent[phase] += dt
+        return (self.id, k, *cmd.u, cmd.tx_radius, cmd.net_change, cmd.gain)
+
+
+def replay(cfg, inputs, cold_mb: float = 0.0) -> tuple[dict[str, list[float]], np.ndarray]:  # type: ignore[no-untyped-def]
+    """Per-phase mean µs per robot-tick (one entry per robot) and every command.
+
+    ``cold_mb`` = 0: each robot's ticks back to back (its data stays in the caches).
+    > 0: tick by tick over all robots, as the swarm runs them, writing ``cold_mb`` MB
+    between two robot-ticks (not timed), as the other processes of a swarm do to the
+    caches of a core between two ticks of one agent."""
+    compiled = compiled_controller(cfg)
+    swarm_key = new_swarm_key()
+    world_side = SecureTransport(_Sink(), Keyring(RUN, swarm_key=swarm_key), lambda _r, _k: None)
+    robots = [
+        _Robot(cfg, i, ticks, compiled, world_side, swarm_key)
+        for i, ticks in sorted(inputs.items())
+    ]
+    commands = []
+    if cold_mb > 0:
+        junk = np.zeros(max(1, int(cold_mb * 2**20) // 8))
+        for n in range(max(len(r.sealed) for r in robots)):
+            for r in robots:
+                if n < len(r.sealed):
+                    junk[::8] += 1.0  # every 64-byte line
+                    commands.append(r.tick(n))
+        commands.sort(key=lambda c: (c[0], c[1]))  # robot by robot, as the other order
+    else:
+        for r in robots:
+            commands += [r.tick(n) for n in range(len(r.sealed))]
+    per_phase = {p: [1e6 * r.spent[p] / len(r.sealed) for r in robots] for p in PHASES}
     return per_phase, np.array(commands, dtype=float)
 
 
@@ -123,6 +151,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--save", type=Path)
     ap.add_argument("--compare", type=Path)
+    ap.add_argument(
+        "--cold",
+        type=float,
+        default=0.0,
+        metavar="MB",
+        help="replay tick by tick, writing MB of memory between robot-ticks (cold caches)",
+    )
     args = ap.parse_args()
     cfg = resolve(
         with_overrides(
@@ -135,13 +170,14 @@ def main() -> None:
         )
     )
     inputs = record(cfg)
-    per_phase, commands = replay(cfg, inputs)
+    per_phase, commands = replay(cfg, inputs, args.cold)
     med = {p: statistics.median(v) for p, v in per_phase.items()}
     total = sum(med.values())
     ticks = sum(len(v) for v in inputs.values())
     print(
         f"{args.scenario}: {cfg.world.robots} robots, {ticks} robot-ticks, "
         f"ΔT_c = {args.control_period} s"
+        + (f", caches cold ({args.cold:g} MB written between robot-ticks)" if args.cold else "")
     )
     print("| phase | µs per robot-tick (median over robots) | share |")
     print("| --- | --- | --- |")

@@ -45,6 +45,15 @@ def test_agent_step_replay_matches_its_own_commands(agent_commands: Path) -> Non
     assert f"largest difference from {agent_commands}: 0" in done.stdout
 
 
+def test_agent_step_replayed_tick_by_tick_with_cold_caches_gives_the_same_commands(
+    agent_commands: Path,
+) -> None:
+    done = _bench("bench_agent_step.py", "--cold", "1", "--compare", agent_commands)
+    assert done.returncode == 0, done.stderr
+    assert "caches cold (1 MB written between robot-ticks)" in done.stdout
+    assert f"largest difference from {agent_commands}: 0" in done.stdout
+
+
 def test_agent_step_compare_fails_on_a_changed_command(
     agent_commands: Path, tmp_path: Path
 ) -> None:
