@@ -100,6 +100,13 @@ def add_study_parser(
     )
     g.add_argument("--retries", type=int, help="dask: retries of a case whose task fails (2)")
     g.add_argument(
+        "--case-timeout",
+        type=float,
+        metavar="S",
+        help="interrupt a case still running after S s and record it as timed out "
+        "(rerun on resume; default: no limit)",
+    )
+    g.add_argument(
         "--case-figures", action="store_true", default=None, help="draw each case's run figures"
     )
     g.add_argument("--replot", action="store_true", help="redraw the plots even if unchanged")
@@ -182,6 +189,7 @@ def spec_from_args(args: argparse.Namespace, out: Path | None = None) -> StudySp
         scheduler=pick(args.scheduler, base.scheduler),
         retries=pick(args.retries, base.retries),
         case_figures=pick(args.case_figures, base.case_figures),
+        case_timeout_s=pick(args.case_timeout, base.case_timeout_s),
     )
 
 
@@ -326,11 +334,9 @@ def _execute(plan: Plan, todo: list, out: Path, quiet: bool, kept: int) -> None:
             progress.case_done(status == "ok", f"case {case.index} {case.label}{detail}")
 
         if spec.executor == "dask":
-            study_exec.run_dask(
-                todo, out, spec.scheduler, spec.retries, spec.case_figures, done, spec.jobs
-            )
+            study_exec.run_dask(todo, out, spec, done)
         else:
-            study_exec.run_local(todo, out, spec.jobs or 1, spec.case_figures, done)
+            study_exec.run_local(todo, out, spec, done)
 
 
 #: resolving the cases says how far it is after this long, and then as often (s)

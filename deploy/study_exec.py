@@ -32,6 +32,7 @@ import contextlib
 import fcntl
 import json
 import logging
+import math
 import os
 import re
 import shutil
@@ -48,7 +49,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from deploy.sweep import Case, StudyError, value_text
+from deploy.sweep import Case, StudyError, StudySpec, value_text
 
 __all__ = [
     "CASES",
@@ -75,6 +76,11 @@ _SECRETS = ("swarm.key", "keys", "users")
 #: how long a case gets to stop after SIGINT before it is killed (s)
 _STOP_GRACE_S = 15.0
 _POLL_S = 0.5
+
+
+def timed_out(limit_s: float) -> str:
+    """The error of an attempt stopped for running longer than ``limit_s`` (s)."""
+    return f"timed out: still running after {limit_s:g} s (--case-timeout), interrupted"
 
 
 @dataclass(frozen=True)
@@ -255,9 +261,20 @@ def _signal_group(pid: int, sig: int) -> None:
 OnDone = Callable[[Case, str], None]
 
 
-async def _run_one_local(cmd: list[str], log: Path) -> int:
-    """Run ``cmd`` in its own process group; on cancellation stop it (SIGINT, then
-    SIGKILL after a grace period) before re-raising."""
+async def _stop(proc: asyncio.subprocess.Process) -> None:
+    """SIGINT to ``proc``'s group, then SIGKILL after a grace period; until it exits."""
+    _signal_group(proc.pid, signal.SIGINT)
+    try:
+        await asyncio.wait_for(asyncio.shield(proc.wait()), _STOP_GRACE_S)
+    except TimeoutError:
+        _signal_group(proc.pid, signal.SIGKILL)
+        await proc.wait()
+
+
+async def _run_one_local(cmd: list[str], log: Path, limit_s: float | None) -> tuple[int, bool]:
+    """Run ``cmd`` in its own process group; its exit status, and whether it was
+    stopped for running longer than ``limit_s`` (s; None: no limit). Stopped (SIGINT,
+    then SIGKILL after a grace period) on cancellation too, before re-raising."""
     with open(log, "wb") as fh:
         proc = await asyncio.create_subprocess_exec(
             *cmd,
@@ -268,20 +285,20 @@ async def _run_one_local(cmd: list[str], log: Path) -> int:
             preexec_fn=_die_with_parent,
         )
         try:
-            return await proc.wait()
-        except asyncio.CancelledError:
-            _signal_group(proc.pid, signal.SIGINT)
             try:
-                await asyncio.wait_for(asyncio.shield(proc.wait()), _STOP_GRACE_S)
+                return await asyncio.wait_for(asyncio.shield(proc.wait()), limit_s), False
             except TimeoutError:
-                _signal_group(proc.pid, signal.SIGKILL)
-                await proc.wait()
+                await _stop(proc)
+                return await proc.wait(), True
+        except asyncio.CancelledError:
+            await _stop(proc)
             raise
 
 
-async def _local(cases: Sequence[Case], out: Path, jobs: int, figures: bool, done: OnDone) -> None:
-    sem = asyncio.Semaphore(max(1, jobs))
+async def _local(cases: Sequence[Case], out: Path, spec: StudySpec, done: OnDone) -> None:
+    sem = asyncio.Semaphore(spec.jobs or 1)
     host = socket.gethostname()
+    limit_s, figures = spec.case_timeout_s, spec.case_figures
 
     async def one(case: Case) -> None:
         async with sem:
@@ -290,11 +307,12 @@ async def _local(cases: Sequence[Case], out: Path, jobs: int, figures: bool, don
             t0 = time.perf_counter()
             try:
                 cmd = run_command(partial, case.config.backend, figures)
-                rc = await _run_one_local(cmd, partial / LOG)
+                rc, late = await _run_one_local(cmd, partial / LOG, limit_s)
             except BaseException:
                 shutil.rmtree(partial, ignore_errors=True)
                 raise
-            outcome = Outcome(rc, time.perf_counter() - t0, host, "local")
+            error = timed_out(limit_s) if late and limit_s is not None else ""
+            outcome = Outcome(rc, time.perf_counter() - t0, host, "local", error)
             done(case, _commit(out, case, partial, outcome))
 
     async with asyncio.TaskGroup() as group:
@@ -302,10 +320,11 @@ async def _local(cases: Sequence[Case], out: Path, jobs: int, figures: bool, don
             group.create_task(one(case))
 
 
-def run_local(cases: Sequence[Case], out: Path, jobs: int, figures: bool, done: OnDone) -> None:
-    """Run ``cases`` here, ``jobs`` at a time; Ctrl-C stops the running ones (their
-    attempts are dropped) and raises KeyboardInterrupt."""
-    asyncio.run(_local(cases, out, jobs, figures, done))
+def run_local(cases: Sequence[Case], out: Path, spec: StudySpec, done: OnDone) -> None:
+    """Run ``cases`` here, ``spec.jobs`` at a time (default 1), each stopped after
+    ``spec.case_timeout_s``; Ctrl-C stops the running ones (their attempts are dropped)
+    and raises KeyboardInterrupt."""
+    asyncio.run(_local(cases, out, spec, done))
 
 
 # --------------------------------------------------------------------------- dask
@@ -362,7 +381,13 @@ def _abandoned() -> Callable[[], bool]:
     return check
 
 
-def _run_blocking(cmd: list[str], log: Path, stop: Callable[[], bool]) -> int:
+def _run_blocking(
+    cmd: list[str], log: Path, stop: Callable[[], bool], limit_s: float | None = None
+) -> tuple[int, bool]:
+    """Run ``cmd`` in its own process group until it exits, ``stop()`` says so or it
+    has run ``limit_s`` (s); its exit status, and whether the limit stopped it."""
+    deadline = math.inf if limit_s is None else time.monotonic() + limit_s
+    late = False
     with open(log, "wb") as fh:
         proc = subprocess.Popen(
             cmd,
@@ -375,27 +400,31 @@ def _run_blocking(cmd: list[str], log: Path, stop: Callable[[], bool]) -> int:
         try:
             while True:
                 try:
-                    return proc.wait(timeout=_POLL_S)
+                    return proc.wait(timeout=_POLL_S), False
                 except subprocess.TimeoutExpired:
-                    if stop():
+                    late = time.monotonic() >= deadline
+                    if late or stop():
                         break
             _signal_group(proc.pid, signal.SIGINT)
             try:
-                return proc.wait(timeout=_STOP_GRACE_S)
+                return proc.wait(timeout=_STOP_GRACE_S), late
             except subprocess.TimeoutExpired:
                 _signal_group(proc.pid, signal.SIGKILL)
-                return proc.wait()
+                return proc.wait(), late
         finally:
             if proc.poll() is None:  # an exception in this thread: leave nothing behind
                 _signal_group(proc.pid, signal.SIGKILL)
                 proc.wait()
 
 
-def run_case_on_worker(config_json: str, figures: bool, stop: str | None = None) -> dict:
+def run_case_on_worker(
+    config_json: str, figures: bool, stop: str | None = None, limit_s: float | None = None
+) -> dict:
     """One case on a Dask worker: ``swarm run`` of this resolved config in a temporary
-    directory. Returns ``returncode``, ``wall_s``, ``host`` and ``files`` (the run
-    directory, relative path -> bytes, secrets left out). ``stop``: the name of the
-    study's stop event (set on Ctrl-C: the run is interrupted)."""
+    directory. Returns ``returncode``, ``wall_s``, ``host``, ``files`` (the run
+    directory, relative path -> bytes, secrets left out) and ``error`` (why it was
+    stopped, if it was). ``stop``: the name of the study's stop event (set on Ctrl-C:
+    the run is interrupted); ``limit_s``: the run is interrupted after that long (s)."""
     backend = json.loads(config_json).get("backend", "zenoh")
     with tempfile.TemporaryDirectory(prefix="swarm-case-") as tmp:
         run_dir = Path(tmp) / "run"
@@ -403,12 +432,14 @@ def run_case_on_worker(config_json: str, figures: bool, stop: str | None = None)
         (run_dir / "config.json").write_text(config_json)
         t0 = time.perf_counter()
         requested, abandoned = _stop_requested(stop), _abandoned()
-        rc = _run_blocking(
+        rc, late = _run_blocking(
             run_command(run_dir, backend, figures),
             run_dir / LOG,
             lambda: requested() or abandoned(),
+            limit_s,
         )
         return {
+            "error": timed_out(limit_s) if late and limit_s is not None else "",
             "returncode": rc,
             "wall_s": time.perf_counter() - t0,
             "host": socket.gethostname(),
@@ -500,15 +531,12 @@ def _quiet_dask_logs() -> Iterator[None]:
 def run_dask(
     cases: Sequence[Case],
     out: Path,
-    scheduler: str | None,
-    retries: int,
-    figures: bool,
+    spec: StudySpec,
     done: OnDone,
-    workers: int | None = None,
     say: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True),
 ) -> None:
-    """Send every case to the Dask cluster at ``scheduler`` (None: a local cluster of
-    :func:`_local_cluster` with ``workers`` workers, default one per core, for this
+    """Send every case to the Dask cluster at ``spec.scheduler`` (None: a local cluster
+    of :func:`_local_cluster` with ``spec.jobs`` workers, default one per core, for this
     call only) and write each result into the study
     directory as it comes back. Ctrl-C sets the study's stop event (the workers
     interrupt their runs), cancels what has not started and raises KeyboardInterrupt."""
@@ -518,6 +546,7 @@ def run_dask(
         raise StudyError(
             "--executor dask needs dask.distributed: pip install 'lmst-swarm[cluster]'"
         ) from exc
+    scheduler, workers = spec.scheduler, spec.jobs
     with contextlib.ExitStack() as stack:
         stack.enter_context(_quiet_dask_logs())
         if scheduler is None:
@@ -532,11 +561,11 @@ def run_dask(
         except (OSError, ValueError) as exc:  # ValueError: not an address ("missing port")
             raise StudyError(f"--scheduler {scheduler}: cannot connect ({exc})") from exc
         stack.callback(client.close)
-        _submit_and_collect(client, cases, out, retries, figures, done)
+        _submit_and_collect(client, cases, out, spec, done)
 
 
 def _submit_and_collect(
-    client: Any, cases: Sequence[Case], out: Path, retries: int, figures: bool, done: OnDone
+    client: Any, cases: Sequence[Case], out: Path, spec: StudySpec, done: OnDone
 ) -> None:
     from distributed import Event, as_completed
 
@@ -548,10 +577,11 @@ def _submit_and_collect(
             future = client.submit(
                 run_case_on_worker,
                 case.config.to_json(),
-                figures,
+                spec.case_figures,
                 stop.name,
+                spec.case_timeout_s,
                 key=f"swarm-case-{case.id}-{token}",
-                retries=retries,
+                retries=spec.retries,
                 pure=False,
             )
             futures[future] = case
@@ -569,7 +599,9 @@ def _store_dask_result(out: Path, case: Case, future: Any) -> str:
     try:
         result = future.result()
         _write_files(partial, result["files"])
-        outcome = Outcome(result["returncode"], result["wall_s"], result["host"], "dask")
+        outcome = Outcome(
+            result["returncode"], result["wall_s"], result["host"], "dask", result.get("error", "")
+        )
     except Exception as exc:  # the task's error after its retries, KilledWorker, the
         # scheduler lost, a result that is not a run directory's: recorded, the study goes on
         partial = _partial(out, case)  # afresh: no half of a result's files

@@ -348,7 +348,9 @@ class StudySpec:
     product in this order; ``seeds``: a count (0..n-1, or from a fixed seed S: S..S+n-1)
     or a list, swept last unless a seed key is swept; ``metrics``: what to plot
     (default: the metrics flagged *plot* in world/metric_table.py); ``x``/``group``:
-    the plots' axis and grouping (default: the first swept key, the others).
+    the plots' axis and grouping (default: the first swept key, the others);
+    ``case_timeout_s``: a case still running this long (s) is interrupted and recorded
+    as timed out (None: no limit).
     """
 
     scenario: str | None = None
@@ -363,6 +365,7 @@ class StudySpec:
     scheduler: str | None = None
     retries: int = 2
     case_figures: bool = False
+    case_timeout_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.executor not in EXECUTORS:
@@ -373,6 +376,14 @@ class StudySpec:
             raise StudyError(
                 f"scheduler: expected an address tcp://HOST:PORT, got {self.scheduler!r}"
             )
+        timeout = self.case_timeout_s
+        if timeout is not None and (
+            isinstance(timeout, bool)
+            or not isinstance(timeout, int | float)
+            or not math.isfinite(timeout)
+            or timeout <= 0
+        ):
+            raise StudyError(f"case_timeout_s: expected seconds > 0, got {timeout!r}")
         if not isinstance(self.case_figures, bool):
             raise StudyError(f"case_figures: expected true or false, got {self.case_figures!r}")
         if self.x is not None and not isinstance(self.x, str):
@@ -385,6 +396,7 @@ class StudySpec:
                 raise StudyError(f"{name}: must be an integer >= 0, got {value!r}")
         if self.jobs is not None and self.jobs < 1:
             raise StudyError(f"jobs: must be >= 1, got {self.jobs}")
+        _distinct("metrics", self.metrics, "each is a plot")
         unknown = [m for m in self.metrics if m not in STUDY_COLUMNS]
         if unknown:
             raise StudyError(
@@ -410,14 +422,15 @@ class StudySpec:
         return self.metrics or STUDY_PLOTS
 
 
-def _distinct(where: str, values: Sequence[Any]) -> None:
+def _distinct(where: str, values: Sequence[Any], each: str = "each value is a case") -> None:
     """A StudyError naming the first value given twice in ``values`` (``1`` and ``1.0``
-    alike): a repeated value would be one run counted as several cases."""
+    alike): a repeated value would be one run counted as several cases (``each``: what
+    one value makes, for the message)."""
     seen: set[str] = set()
     for value in values:
         text = json.dumps(_canonical(value), sort_keys=True)
         if text in seen:
-            raise StudyError(f"{where}: {value_text(value)} is given twice (each value is a case)")
+            raise StudyError(f"{where}: {value_text(value)} is given twice ({each})")
         seen.add(text)
 
 
@@ -432,6 +445,7 @@ _FILE_KEYS = {
     "scheduler",
     "retries",
     "case_figures",
+    "case_timeout_s",
     "set",
     "sweep",
 }
@@ -516,6 +530,7 @@ def load_study_file(path: Path | str) -> StudySpec:
             scheduler=doc.get("scheduler"),
             retries=doc.get("retries", 2),
             case_figures=doc.get("case_figures", False),
+            case_timeout_s=doc.get("case_timeout_s"),
         )
     except StudyError as exc:
         raise StudyError(f"study file {p}: {exc}") from exc
@@ -806,6 +821,8 @@ def spec_to_toml(spec: StudySpec) -> str:
     ]
     if spec.jobs is not None:
         lines.append(f"jobs = {spec.jobs}")
+    if spec.case_timeout_s is not None:
+        lines.append(f"case_timeout_s = {_toml(spec.case_timeout_s)}")
     if spec.scheduler:
         lines.append(f"scheduler = {_toml(spec.scheduler)}")
     lines += ["", "[set]"]

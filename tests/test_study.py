@@ -254,6 +254,7 @@ def test_the_study_file_reads_and_writes_back(tmp_path: Path) -> None:
         ("[sweep]\n'world.nope' = [1]\n", r"world.nope: no such key in \[world\]"),
         ("[set]\nduration = 'long'\n", "duration: expected a number"),
         ("metrics = ['speed']\n", "metrics: 'speed' is not a study column"),
+        ("metrics = ['collisions', 'collisions']\n", "metrics: collisions is given twice"),
         ("executor = 'dask'\nscheduler = 3\n", "scheduler: expected an address"),
         ("jobs = 0\n", "jobs: must be >= 1"),
         ("seeds = 0\n", "seeds: must be >= 1"),

@@ -370,7 +370,7 @@ def test_a_local_cluster_that_cannot_start_is_a_study_error(
 
     monkeypatch.setattr(distributed, "LocalCluster", refuse)
     with pytest.raises(StudyError, match=r"cannot start a local cluster \(no port free\)"):
-        study_exec.run_dask([], tmp_path, None, 0, False, lambda *_: None)
+        study_exec.run_dask([], tmp_path, StudySpec(executor="dask"), lambda *_: None)
 
 
 def test_a_fixed_seed_with_a_list_of_seeds_is_an_error_not_ignored() -> None:
@@ -394,3 +394,35 @@ def test_a_study_or_scenario_file_that_is_not_text_is_named(tmp_path: Path) -> N
     assert (
         res.stderr.strip() == f"swarm study: study file {binary}: not a TOML file (not UTF-8 text)"
     )
+
+
+def test_a_case_timeout_must_be_seconds_above_zero() -> None:
+    for bad in (0, -1.0, float("inf"), float("nan"), True, "10"):
+        with pytest.raises(StudyError, match="case_timeout_s: expected seconds > 0"):
+            StudySpec(case_timeout_s=bad)  # type: ignore[arg-type]
+    assert StudySpec(case_timeout_s=2).case_timeout_s == 2
+
+
+@pytest.mark.integration
+def test_a_case_over_its_time_limit_is_interrupted_and_recorded(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    # A 600 s run (a minute or more here) against a limit of 3 s.
+    argv = ["study", "--scenario", "crossing", "--backend", "inproc", "--duration", "600"]
+    argv += ["--seeds", "1", "--case-timeout", "3", "--out", str(out), "--quiet"]
+    res = run_cli(argv, timeout=120)
+    assert res.returncode == 1, res.stderr
+    (row,) = _rows(out / "cases.csv")
+    manifest = json.loads((out / row["run_dir"] / study_exec.MANIFEST).read_text())
+    assert manifest["status"].startswith("exit "), manifest
+    assert "timed out: still running after 3 s (--case-timeout)" in manifest["reason"]
+    assert manifest["wall_s"] < 3 + 15 + 10  # the limit, the grace period, the exit
+    assert "case_timeout_s = 3.0" in (out / "study.toml").read_text()  # resumed the same
+
+
+@pytest.mark.integration
+def test_a_dask_task_stops_a_case_over_its_time_limit() -> None:
+    plan = plan_study(StudySpec(scenario="crossing", fixed={"duration": 600, "backend": "inproc"}))
+    result = study_exec.run_case_on_worker(plan.cases[0].config.to_json(), False, None, 2.0)
+    assert result["returncode"] != 0
+    assert result["error"].startswith("timed out: still running after 2 s"), result["error"]
+    assert result["wall_s"] < 2 + 15 + 10
