@@ -520,14 +520,18 @@ def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """Rebuild RUN_DIR's outputs; 0, 1 if the recording is unreadable, 2 if RUN_DIR is
-    not a directory (a user error)."""
+    """Rebuild RUN_DIR's outputs; 0, 2 for a user error (RUN_DIR is not a directory, or
+    its recording cannot be read or is not a recording: the CLI's convention for a file
+    that is not what it should be), 1 if the outputs cannot be written."""
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         print(f"swarm report: {run_dir}: no such run directory", file=sys.stderr)
         return 2
     try:
         metrics = rebuild(run_dir, figures=not args.no_figures)
+    except RecordingError as exc:
+        print(f"swarm report: {exc}", file=sys.stderr)
+        return 2
     except (ValueError, OSError) as exc:
         print(f"swarm report: {exc}", file=sys.stderr)
         return 1

@@ -236,7 +236,12 @@ def test_swarm_report_cli(run: Run, tmp_path: Path, capsys: pytest.CaptureFixtur
     bad.mkdir()
     (bad / RECORDING_NAME).write_bytes(b"not an mcap file at all")
     args = parser.parse_args(["report", str(bad), "--no-figures"])
-    assert args.func(args) == 1
+    assert args.func(args) == 2  # a user error: not a recording
+    assert "not a readable recording" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    args = parser.parse_args(["report", str(empty), "--no-figures"])
+    assert args.func(args) == 2  # no recording at all
     args = parser.parse_args(["report", str(tmp_path / "missing")])
     assert args.func(args) == 2  # a user error: no such run directory
     assert "swarm report" in capsys.readouterr().err
