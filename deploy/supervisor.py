@@ -150,6 +150,8 @@ class Supervisor:
         self._timers: list[Any] = []
         #: robots the world failed while their agent process ran on (ctl/agent_lost)
         self._lost_by_world: set[int] = set()
+        #: agent processes ended on the world's word, and the world's reason
+        self._ended_for_world: dict[str, str] = {}
         self._watchers: set[asyncio.Future[int]] = set()
         self._starting: set[asyncio.Future[Child]] = set()
 
@@ -288,6 +290,7 @@ class Supervisor:
             if running and robot in ids and set(ids) <= self._lost_by_world:
                 msg = "%s: the world failed robot(s) %s (%s): ending the process"
                 log.warning(msg, child.name, compact_ids(ids), reason)
+                self._ended_for_world[child.name] = reason
                 signal_child(child, signal.SIGKILL)
 
     def _agent_exited(self, agent: Child) -> None:
@@ -310,7 +313,13 @@ class Supervisor:
         delay = self.budget.take(agent.spec.name) if policy == "restart" else None
         self._publish(agent, restarting=delay is not None)
         if policy == "fail":
-            self._fail(agent)
+            if agent.name in self._ended_for_world:
+                # Ended because the world failed its robots, which under `fail` ends
+                # the run with the world's own reason: the world's exit, not this
+                # one, is the cause (whichever comes first), unless it does not come.
+                self._timers.append(self._call_later(self._grace, self._fail, agent))
+            else:
+                self._fail(agent)
             return
         self.lost.append(agent)
         robots = compact_ids(agent.spec.ids)
@@ -357,13 +366,22 @@ class Supervisor:
 
     def _failure_of(self, child: Child) -> RunFailed:
         """Why ``child`` ending fails the run: a failed world's own one-line reason when
-        it gave one (its ``done`` can be lost with the router), else its log's tail."""
+        it gave one (its ``done`` can be lost with the router), the world's verdict on
+        an agent process ended on its word, else its log's tail."""
         if child.role == "world" and child.returncode != 0:
             reason = self._world_reason()
             if reason:
                 return RunFailed(
                     f"world: {reason} (see {child.log_path})", role="world", name=child.name
                 )
+        verdict = self._ended_for_world.get(child.name)
+        if verdict is not None:
+            return RunFailed(
+                f"{child.name} was ended after the world failed its robot(s) ({verdict}); "
+                f"see {child.log_path}",
+                role=child.role,
+                name=child.name,
+            )
         return exited_early(child)
 
 

@@ -476,6 +476,45 @@ async def test_an_agent_failing_at_shutdown_with_the_router_up_is_a_failure(
 
 
 @pytest.mark.asyncio
+async def test_under_fail_a_process_ended_on_the_worlds_word_leaves_the_cause_to_the_world(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The world fails a robot (a missed deadline) and, under `fail`, ends the run with
+    its own reason; the process it had ended may exit first: the world's exit is still
+    the cause. If the world does not end within the grace period, the agent is, with
+    the world's verdict."""
+    import signal
+
+    import deploy.supervisor as supervisor
+
+    signalled: list[tuple[str, int]] = []
+    monkeypatch.setattr(supervisor, "signal_child", lambda c, sig: signalled.append((c.name, sig)))
+    run = Run(tmp_path, "fail")
+    await run.start(2)
+    run.sup.agent_lost(1, "missed its deadline")
+    assert signalled == [("agent-1", signal.SIGKILL)]
+    await run.exit("agent-1", -9)  # its SIGKILL lands before the world's exit
+    assert not run.sup.ended.is_set()
+    assert run.published == [AgentExit(ids=(1,), status=-9, restarting=False)]
+    await run.exit("world", 1)
+    failure = run.sup.failure
+    assert failure is not None and (failure.role, failure.name) == ("world", "world")
+
+    quiet = Run(tmp_path, "fail")  # a world that does not end the run
+    await quiet.start(2)
+    quiet.sup.agent_lost(0, "missed its deadline")
+    await quiet.exit("agent-0", -9)
+    await quiet.advance(1.0)
+    assert not quiet.sup.ended.is_set()
+    await quiet.advance(1.0)  # the grace period, 2 s
+    failure = quiet.sup.failure
+    assert failure is not None and (failure.role, failure.name) == ("agent", "agent-0")
+    assert "agent-0 was ended after the world failed its robot(s) (missed its deadline)" in str(
+        failure
+    )
+
+
+@pytest.mark.asyncio
 async def test_a_process_the_world_lost_is_ended_once_all_its_robots_are(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
