@@ -78,8 +78,11 @@ _STOP_GRACE_S = 15.0
 _POLL_S = 0.5
 
 
-def timed_out(limit_s: float) -> str:
-    """The error of an attempt stopped for running longer than ``limit_s`` (s)."""
+def _timeout_error(limit_s: float | None, late: bool) -> str:
+    """The error of an attempt that ``late`` says was stopped for running longer than
+    ``limit_s`` (s); empty for one that was not."""
+    if not late or limit_s is None:
+        return ""
     return f"timed out: still running after {limit_s:g} s (--case-timeout), interrupted"
 
 
@@ -311,7 +314,7 @@ async def _local(cases: Sequence[Case], out: Path, spec: StudySpec, done: OnDone
             except BaseException:
                 shutil.rmtree(partial, ignore_errors=True)
                 raise
-            error = timed_out(limit_s) if late and limit_s is not None else ""
+            error = _timeout_error(limit_s, late)
             outcome = Outcome(rc, time.perf_counter() - t0, host, "local", error)
             done(case, _commit(out, case, partial, outcome))
 
@@ -439,7 +442,7 @@ def run_case_on_worker(
             limit_s,
         )
         return {
-            "error": timed_out(limit_s) if late and limit_s is not None else "",
+            "error": _timeout_error(limit_s, late),
             "returncode": rc,
             "wall_s": time.perf_counter() - t0,
             "host": socket.gethostname(),

@@ -388,14 +388,9 @@ class StudySpec:
             raise StudyError(f"case_figures: expected true or false, got {self.case_figures!r}")
         if self.x is not None and not isinstance(self.x, str):
             raise StudyError(f"x: expected the name of a swept key, got {self.x!r}")
-        for name in ("jobs", "retries"):
-            value = getattr(self, name)
-            if value is None and name == "jobs":
-                continue
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise StudyError(f"{name}: must be an integer >= 0, got {value!r}")
-        if self.jobs is not None and self.jobs < 1:
-            raise StudyError(f"jobs: must be >= 1, got {self.jobs}")
+        if self.jobs is not None:  # not given: the executor's default
+            _count_at_least("jobs", self.jobs, 1)
+        _count_at_least("retries", self.retries, 0)
         _distinct("metrics", self.metrics, "each is a plot")
         unknown = [m for m in self.metrics if m not in STUDY_COLUMNS]
         if unknown:
@@ -420,6 +415,12 @@ class StudySpec:
     @property
     def plot_metrics(self) -> tuple[str, ...]:
         return self.metrics or STUDY_PLOTS
+
+
+def _count_at_least(name: str, value: object, least: int) -> None:
+    """A StudyError unless ``value`` is an integer >= ``least``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < least:
+        raise StudyError(f"{name}: must be >= {least} (an integer), got {value!r}")
 
 
 def _distinct(where: str, values: Sequence[Any], each: str = "each value is a case") -> None:
