@@ -194,15 +194,23 @@ class Supervisor:
         shutdown (it would wait for a world that is gone): after the grace it is
         ended, and that is no failure. With ``router_up`` False no agent can hear the
         shutdown (it would wait out its outage timeout): every agent still running is
-        ended now, and that is no failure either.
+        ended now (SIGTERM, SIGKILL after the grace period: a session cut off from its
+        router may not close in time), and that is no failure either.
         """
         if not router_up:
-            for child in self.children:
-                if child.role == "agent" and child.returncode is None:
-                    msg = "%s cannot hear the shutdown (the router is gone): ending it"
-                    log.warning(msg, child.name)
-                    self.unreachable.append(child)
-                    signal_child(child, signal.SIGTERM)
+            cut_off = [c for c in self.children if c.role == "agent" and c.returncode is None]
+            for child in cut_off:
+                msg = "%s cannot hear the shutdown (the router is gone): ending it"
+                log.warning(msg, child.name)
+                self.unreachable.append(child)
+                signal_child(child, signal.SIGTERM)
+            await _wait_for_exits(cut_off, self._grace)
+            for child in cut_off:
+                if child.returncode is None:
+                    log.warning(
+                        "%s did not exit %g s after SIGTERM: killing it", child.name, self._grace
+                    )
+                    signal_child(child, signal.SIGKILL)
         await _wait_for_exits(self.restarted, self._grace)
         for child in self.restarted:
             if child.returncode is None:

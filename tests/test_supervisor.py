@@ -459,6 +459,39 @@ async def test_agents_behind_a_lost_router_are_ended_at_the_end_without_failing(
 
 
 @pytest.mark.asyncio
+async def test_an_agent_behind_a_lost_router_that_ignores_sigterm_is_killed_after_the_grace(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A session cut off from its router may not close: the launcher does not wait its
+    whole exit timeout for it (a run took 15 s more in CI), it kills it after the grace."""
+    import signal
+
+    import deploy.supervisor as supervisor
+
+    signalled: list[tuple[str, int]] = []
+    monkeypatch.setattr(supervisor, "signal_child", lambda c, sig: signalled.append((c.name, sig)))
+    run = Run(tmp_path, "continue", grace=0.05)
+    await run.start(n=2)
+    run.outputs_written = True
+    await run.exit("world", 0)
+    run.sup.finish()
+    waiting = asyncio.ensure_future(run.sup.wait_exits(timeout=30.0, router_up=False))
+    await _settle()
+    run.child("agent-0").exit(-15)  # this one ends on SIGTERM; agent-1 does not
+    killed = ("agent-1", signal.SIGKILL)
+
+    async def killed_after_the_grace() -> None:
+        while killed not in signalled:
+            await asyncio.sleep(0.01)
+
+    await asyncio.wait_for(killed_after_the_grace(), 5.0)
+    assert ("agent-0", signal.SIGKILL) not in signalled
+    run.child("agent-1").exit(-9)  # what the SIGKILL does to it
+    assert await asyncio.wait_for(waiting, 5.0) == []
+    assert run.sup.failed_at_shutdown() == []
+
+
+@pytest.mark.asyncio
 async def test_an_agent_failing_at_shutdown_with_the_router_up_is_a_failure(
     tmp_path: Path,
 ) -> None:
