@@ -645,7 +645,8 @@ def with_overrides(cfg: SwarmConfig, **over: Any) -> SwarmConfig:
             )
         world = replace(world, **world_over)
         if world.robots < cfg.world.robots and cfg.events:
-            _check_events(cfg.events, cfg.world.robots)  # the scenario's own mistakes first
+            # The scenario's own mistakes first.
+            _check_events(cfg.events, cfg.world.robots, cfg.channel)
             cfg = replace(cfg, events=events_within(cfg.events, world.robots, cfg.name))
         if robots:
             # Limits given on the command line apply to explicit robots too.
@@ -789,12 +790,18 @@ def auto_packing(n_robots: int, cores: int | None = None, clock: str = "sim") ->
     return max(1, math.ceil(n_robots / processes))
 
 
-def _check_events(events: Any, n_robots: int) -> None:
-    """ConfigError "[[events]][i] (kind): ..." unless ``events`` are valid for ``n_robots``."""
+def _check_events(events: Any, n_robots: int, channel: Mapping[str, Any]) -> None:
+    """ConfigError "[[events]][i] (kind): ..." unless ``events`` are valid for ``n_robots``
+    robots over the (valid) ``channel`` (a channel change patches the one in force)."""
+    from world.channel import ChannelConfig
     from world.events import parse_events
 
     try:
-        parse_events(list(events), n_robots=n_robots)
+        base = ChannelConfig.from_dict(channel)
+    except ValueError:
+        base = None  # [channel] has its own error (check_channel_and_events checks it first)
+    try:
+        parse_events(list(events), n_robots=n_robots, channel=base)
     except ValueError as exc:
         # parse_events says "events[i] (kind): ..." or "events: ...": the scenario's [[events]]
         raise ConfigError(f"[[events]]{str(exc).removeprefix('events')}") from exc
@@ -853,17 +860,18 @@ def check_channel_and_events(cfg: SwarmConfig) -> None:
         ChannelConfig.from_dict(cfg.channel)
     except ValueError as exc:
         raise ConfigError(f"[channel]: {exc}") from exc
-    _check_events(cfg.events, cfg.world.robots)
+    _check_events(cfg.events, cfg.world.robots, cfg.channel)
 
 
 def warn_late_events(cfg: SwarmConfig) -> list[int]:
     """Log a warning naming the events of ``cfg`` (valid) that start after the end of the
     run, which never happen; return their indices. The run goes on."""
-    from world.events import event_from_dict
+    from world.channel import ChannelConfig
+    from world.events import resolve_events
 
     late = []
-    for i, table in enumerate(cfg.events):
-        event = event_from_dict(table)
+    events = resolve_events(cfg.events, channel=ChannelConfig.from_dict(cfg.channel))
+    for i, event in enumerate(events):
         if event.time > cfg.world.duration:
             late.append(i)
             _LOG.warning(

@@ -406,10 +406,12 @@ def event_intervals(
     *,
     n_robots: int | None = None,
     merge_within_s: float = 1.0,
+    channel: Mapping[str, Any] | None = None,
 ) -> list[EventInterval]:
     """The events of a run as intervals on its time axis, sorted by start.
 
-    ``config_events``: the scenario's ``[[events]]`` tables (config.json's ``events``);
+    ``config_events``: the scenario's ``[[events]]`` tables (config.json's ``events``),
+    their channel changes patches over ``channel`` (config.json's, None: the default);
     ``log``: the lines of events.jsonl (:func:`read_event_log`); ``t_end`` (s): the end
     of the run, where events still in force end and after which none starts. Blackouts
     and partitions last [t_start, t_end); a kill lasts until the robot's restart; a
@@ -422,21 +424,17 @@ def event_intervals(
     nothing: the schedule already has them. ValueError for an event table or an
     injection that is not valid (world/events.py, world/inject.py).
     """
-    from world.events import event_from_dict
-    from world.inject import injection_to_event
+    from world.channel import ChannelConfig
+    from world.events import resolve_events
 
-    timed: list[tuple[Any, bool]] = []
-    for i, table in enumerate(config_events):
-        try:
-            timed.append((event_from_dict(table), False))
-        except ValueError as exc:
-            raise ValueError(f"events[{i}]: {exc}") from exc
+    base = ChannelConfig.from_dict(channel) if channel is not None else None
+    timed: list[tuple[Any, bool]] = [(e, False) for e in resolve_events(config_events, None, base)]
     n = n_robots if n_robots is not None else 1 << 30
     for line in log:
         if line.get("kind") == "inject":
             t_effect = float(line.get("t_effect", line["t"]))
             try:
-                timed.append((injection_to_event(line.get("event", {}), t_effect, n), True))
+                timed.append((_injected_event(line, t_effect, n, base), True))
             except ValueError as exc:
                 raise ValueError(f"events.jsonl: injection at t = {t_effect:g} s: {exc}") from exc
     out = _schedule_intervals(timed, t_end)
@@ -445,6 +443,20 @@ def event_intervals(
         (iv for iv in out if iv.start <= t_end),
         key=lambda iv: (iv.start, iv.end, iv.kind, iv.label),
     )
+
+
+def _injected_event(line: Mapping[str, Any], t_effect: float, n: int, base: Any) -> Any:
+    """The event of an ``inject`` line: a channel injection with the complete channel the
+    world applied (its ``channel``; a line written before it was logged is read as a patch
+    over the run's channel), any other one from its document."""
+    from world.events import ChannelChange
+    from world.inject import injection_to_event
+
+    doc = line.get("event", {})
+    if isinstance(doc, Mapping) and "channel" in line:
+        injection_to_event(doc, t_effect, n, channel=base)  # the document must be valid too
+        return ChannelChange(t=t_effect, channel=line["channel"])
+    return injection_to_event(doc, t_effect, n, channel=base)
 
 
 def _schedule_intervals(timed: list[tuple[Any, bool]], t_end: float) -> list[EventInterval]:
@@ -566,17 +578,22 @@ def _load_events(run_dir: Path, t: np.ndarray, n_robots: int) -> tuple[EventInte
     events = config.get("events", [])
     if not isinstance(events, list):
         raise ValueError(f"{path}: 'events' must be a list of tables")
+    channel = config.get("channel")
+    if channel is not None and not isinstance(channel, Mapping):
+        raise ValueError(f"{path}: 'channel' must be a table")
     dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1.0
     lines = _lenient_event_log(run_dir / "events.jsonl")
     t0, t1 = float(t[0]), float(t[-1])
 
     def intervals(log: Sequence[Mapping[str, Any]]) -> list[EventInterval]:
-        return event_intervals(events, log, t1, n_robots=n_robots, merge_within_s=2.0 * dt)
+        return event_intervals(
+            events, log, t1, n_robots=n_robots, merge_within_s=2.0 * dt, channel=channel
+        )
 
     try:
         found = intervals(lines)
     except (ValueError, TypeError, KeyError):  # a line with a bad field (or the config's)
-        found = intervals([line for line in lines if _drawable(line, t1, n_robots)])
+        found = intervals([line for line in lines if _drawable(line, t1, n_robots, channel)])
     out = []
     for iv in found:
         if iv.end < t0:
@@ -585,11 +602,13 @@ def _load_events(run_dir: Path, t: np.ndarray, n_robots: int) -> tuple[EventInte
     return tuple(out)
 
 
-def _drawable(line: Mapping[str, Any], t_end: float, n_robots: int) -> bool:
+def _drawable(
+    line: Mapping[str, Any], t_end: float, n_robots: int, channel: Mapping[str, Any] | None
+) -> bool:
     """Whether an events.jsonl line makes an interval (warned about and False if one of
     its fields is wrong: an injection that is not valid, a robot that is no number)."""
     try:
-        event_intervals([], [line], t_end, n_robots=n_robots)
+        event_intervals([], [line], t_end, n_robots=n_robots, channel=channel)
     except (ValueError, TypeError, KeyError) as exc:
         log.warning(
             "events.jsonl: %s line at t = %s not shaded (%s)", line.get("kind"), line.get("t"), exc

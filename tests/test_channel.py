@@ -105,12 +105,17 @@ def test_gilbert_elliott_links_are_independent() -> None:
     assert np.mean(a) == pytest.approx(1 / 3, rel=0.15)
 
 
-def test_set_config_resets_gilbert_elliott_states() -> None:
+def test_set_config_resets_gilbert_elliott_states_when_the_loss_model_changes() -> None:
     stuck_bad = GilbertElliott(p_gb=1.0, p_bg=0.0, loss_good=0.0, loss_bad=1.0)
     ch = _channel(stuck_bad)
     pos = np.array([[0.0, 0.0], [1.0, 0.0]])
     seq = _loss_sequence(ch, 5, pos)
     assert seq.tolist() == [False, True, True, True, True]  # starts good, then bad forever
+    # A change of the delay alone: the links stay in the state they are in.
+    ch.set_config(ChannelConfig(loss=stuck_bad, delay=DelayModel(fixed_s=0.1)))
+    assert _loss_sequence(ch, 2, pos).tolist() == [True, True]
+    # Other chain parameters, then these again: each change of model starts every link good.
+    ch.set_config(ChannelConfig(loss=GilbertElliott(p_gb=0.5, p_bg=0.5)))
     ch.set_config(ChannelConfig(loss=stuck_bad))
     assert _loss_sequence(ch, 2, pos).tolist() == [False, True]
     assert ch.config.loss == stuck_bad

@@ -119,6 +119,25 @@ def test_an_event_after_the_end_of_the_run_is_a_warning(caplog: pytest.LogCaptur
     assert "[[events]][0] (kill) at t = 500 s is after the end of the run" in caplog.text
 
 
+def test_a_scenario_channel_change_keeps_the_delay_given_on_the_command_line() -> None:
+    """lossy's change to 1 % Bernoulli loss names only the loss model: the delay and the
+    jitter in force (the scenario's, or --delay / --jitter, or a study's sweep) go on."""
+    from world.core import setup_from_config
+    from world.events import ChannelChange
+
+    def change(cfg: object) -> dict[str, object]:
+        (event,) = [e for e in setup_from_config(cfg).events.events if isinstance(e, ChannelChange)]
+        return event.channel
+
+    lossy = resolve(load_scenario("lossy"))
+    assert change(lossy) == {"loss": "bernoulli", "p": 0.01, "delay_s": 0.05, "jitter_s": 0.05}
+    slow = resolve(with_overrides(load_scenario("lossy"), delay=0.2, jitter=0.0))
+    assert change(slow) == {"loss": "bernoulli", "p": 0.01, "delay_s": 0.2, "jitter_s": 0.0}
+    # config.json keeps the scenario's table, the patch; a run from it resolves the same.
+    assert slow.events[-1]["channel"] == {"loss": "bernoulli", "p": 0.01}
+    assert change(config_from_json(slow.to_json())) == change(slow)
+
+
 # --------------------------------------------------------------- 2. delay bounds
 
 

@@ -218,3 +218,38 @@ def test_every_robot_id_an_event_names_is_checked_against_n_robots(
 def test_an_event_type_that_is_not_a_string_is_an_unknown_type() -> None:
     with pytest.raises(ValueError, match=r"events\[0\] .*unknown event type \[1\]"):
         parse_events([{"type": [1], "t": 1.0}])
+
+
+def test_channel_changes_patch_the_channel_in_force_in_time_order() -> None:
+    """A scenario's channel change names what changes (world.channel.merge_channel): a
+    loss model alone keeps the run's delay and jitter, a parameter alone keeps the model,
+    and each change patches the one before it in time, not in table order."""
+    run = ChannelConfig.from_dict({"loss": "gilbert_elliott", "p_gb": 0.05, "p_bg": 0.3,
+                                   "delay_s": 0.05, "jitter_s": 0.02})  # fmt: skip
+    tables = [
+        {"type": "channel_change", "t": 20.0, "channel": {"p": 0.02}},
+        {"type": "channel_change", "t": 10.0, "channel": {"loss": "bernoulli", "p": 0.01}},
+        {"type": "channel_change", "t": 30.0, "channel": {"jitter_s": 0.0}},
+        {"type": "kill", "t": 15.0, "robot": 1},
+    ]
+    sched = parse_events(tables, n_robots=3, channel=run)
+    changes = [e for e in sched.events if isinstance(e, ChannelChange)]
+    assert [c.t for c in changes] == [10.0, 20.0, 30.0]
+    assert [c.channel for c in changes] == [
+        {"loss": "bernoulli", "p": 0.01, "delay_s": 0.05, "jitter_s": 0.02},
+        {"loss": "bernoulli", "p": 0.02, "delay_s": 0.05, "jitter_s": 0.02},
+        {"loss": "bernoulli", "p": 0.02, "delay_s": 0.05, "jitter_s": 0.0},
+    ]
+    # Over the default channel (no loss) "p" alone names no model's parameter.
+    with pytest.raises(ValueError, match=r"events\[0\] \(channel_change\): channel\.p: unknown"):
+        parse_events(tables[:1], n_robots=3)
+    # Without the bernoulli change before it, it patches the run's Gilbert-Elliott model.
+    with pytest.raises(ValueError, match=r"events\[0\] \(channel_change\): channel\.p: unknown"):
+        parse_events([tables[0], tables[2]], n_robots=3, channel=run)
+    # Ties in time: table order, as the schedule takes them.
+    tied = [
+        {"type": "channel_change", "t": 5.0, "channel": {"loss": "bernoulli", "p": 0.5}},
+        {"type": "channel_change", "t": 5.0, "channel": {"p": 0.25}},
+    ]
+    last = parse_events(tied, channel=run).events[-1]
+    assert isinstance(last, ChannelChange) and last.channel["p"] == 0.25

@@ -638,6 +638,15 @@ def test_every_kind_of_injection_acts_and_a_bad_one_changes_nothing(tmp_path: Pa
     assert rng[k >= k_chan].sum() > 0 and dlv[k >= k_chan].sum() == 0
     kinds = [e["kind"] for e in run.events()]
     assert kinds.count("inject") == 5
+    # The channel injection's line carries the complete channel the world applied.
+    (line,) = [e for e in run.events() if e["kind"] == "inject" and "channel" in e]
+    delay = json.loads((run.out / "config.json").read_text())["channel"]
+    assert line["channel"] == {
+        "loss": "bernoulli",
+        "p": 1.0,
+        "delay_s": delay.get("delay_s", 0.0),
+        "jitter_s": delay.get("jitter_s", 0.0),
+    }
 
 
 def _outage_for_good(

@@ -683,11 +683,33 @@ def test_event_intervals_from_the_schedule_injections_and_faults() -> None:
 def test_event_intervals_of_a_quiet_run_and_bad_tables() -> None:
     assert figures.event_intervals([], [{"t": 0.0, "kind": "end", "ok": True}], 10.0) == []
     bad = {"type": "blackout", "t_start": 3.0, "t_end": 2.0, "robots": [0]}
-    with pytest.raises(ValueError, match=r"events\[0\]: t_end"):
+    with pytest.raises(ValueError, match=r"events\[0\] \(blackout\): t_end"):
         figures.event_intervals([bad], [], 10.0)
     wrong = {"t": 1.0, "kind": "inject", "t_effect": 1.0, "event": {"type": "warp"}}
     with pytest.raises(ValueError, match="injection at t = 1 s"):
         figures.event_intervals([], [wrong], 10.0)
+
+
+def test_channel_changes_are_labelled_with_the_channel_they_leave_in_force() -> None:
+    """A scenario's channel change and a channel injection are patches (leaving "loss" out
+    keeps the model): the scenario's over config.json's channel, the injection with the
+    complete channel the world logged (or, in a log without it, over the run's channel)."""
+    run = {"loss": "bernoulli", "p": 0.1, "delay_s": 0.05, "jitter_s": 0.0}
+    config = [{"type": "channel_change", "t": 2.0, "channel": {"p": 0.2}}]
+    patch = {"type": "channel", "channel": {"p": 0.3}}
+    applied = {"loss": "bernoulli", "p": 0.3, "delay_s": 0.05, "jitter_s": 0.0}
+    log = [
+        {"t": 3.9, "kind": "inject", "t_effect": 4.0, "event": patch, "channel": applied},
+        {"t": 5.9, "kind": "inject", "t_effect": 6.0, "event": patch},
+    ]
+    got = figures.event_intervals(config, log, 10.0, n_robots=3, channel=run)
+    assert [(iv.start, iv.label) for iv in got] == [
+        (2.0, "channel → bernoulli p=0.2"),
+        (4.0, "injected channel → bernoulli p=0.3"),
+        (6.0, "injected channel → bernoulli p=0.3"),
+    ]
+    with pytest.raises(ValueError, match=r"events\[0\] \(channel_change\): channel\.p"):
+        figures.event_intervals(config, [], 10.0)  # over no loss, "p" is nobody's
 
 
 def test_read_event_log(tmp_path: Path) -> None:

@@ -32,6 +32,7 @@ __all__ = [
     "LinkFilter",
     "LossModel",
     "NoLoss",
+    "merge_channel",
 ]
 
 #: Per-link N×N int64 counters are kept up to this many robots (3 × 8 × N² bytes: 96 MB at
@@ -245,6 +246,32 @@ class ChannelConfig:
         }
 
 
+def merge_channel(current: ChannelConfig | None, patch: object) -> dict[str, Any]:
+    """The complete channel dict of `patch` over `current` (None: the default channel).
+
+    A patch names what changes; keys it leaves out keep their values in `current`.
+    Naming a loss model ("loss") replaces the whole loss model, its parameters taken from
+    the patch with the model's defaults; leaving "loss" out changes only the parameters
+    given (``{"p": 0.3}`` on a Bernoulli channel, ``{"delay_s": 0.1}`` on any). The delay
+    and jitter are kept unless the patch gives them. Scenario channel changes and live
+    injections both mean this (docs/world.md, "Channel changes").
+
+    ValueError "channel.<field>: ..." if the patch is not a table or the result is not a
+    valid channel (:meth:`ChannelConfig.from_dict`).
+    """
+    if isinstance(patch, ChannelConfig):
+        patch = patch.to_dict()
+    if not isinstance(patch, Mapping):
+        raise ValueError(f"channel: expected a table, got {type(patch).__name__}")
+    base = (current if current is not None else ChannelConfig()).to_dict()
+    if "loss" in patch:
+        base = {k: v for k, v in base.items() if k in _DELAY_KEYS}
+    try:
+        return ChannelConfig.from_dict({**base, **patch}).to_dict()
+    except ValueError as exc:
+        raise ValueError(f"channel.{exc}") from exc
+
+
 class Channel:
     """The world-side radio: decides which robots hear a beacon, and when.
 
@@ -286,11 +313,13 @@ class Channel:
         return self._config
 
     def set_config(self, config: ChannelConfig) -> None:
-        """Switch loss/delay model (a ChannelChange event). Gilbert–Elliott states reset to good."""
+        """Switch loss/delay model (a ChannelChange event). Gilbert–Elliott states reset to
+        good when the loss model changes; a change of the delay alone keeps them."""
         if not isinstance(config, ChannelConfig):
             raise ValueError(f"config: expected a ChannelConfig, got {type(config).__name__}")
+        same_loss = config.loss == self._config.loss
         self._config = config
-        if self._ge_bad is not None:
+        if self._ge_bad is not None and not same_loss:
             self._ge_bad[:] = False
 
     # -- counters ------------------------------------------------------------------------

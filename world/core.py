@@ -525,6 +525,7 @@ def setup_from_config(cfg: Any) -> WorldSetup:
     robots = cfg.robots
     n = len(robots)
     m = len(cfg.obstacles)
+    channel = ChannelConfig.from_dict(cfg.channel)
     return WorldSetup(
         pos=np.array([r.pos for r in robots], dtype=float).reshape(n, 2),
         vel=np.array([r.vel for r in robots], dtype=float).reshape(n, 2),
@@ -538,8 +539,8 @@ def setup_from_config(cfg: Any) -> WorldSetup:
         obstacle_radius=np.array([o.radius for o in cfg.obstacles], dtype=float),
         dt=cfg.world.control_period,
         ticks=cfg.world.ticks,
-        channel=ChannelConfig.from_dict(cfg.channel),
-        events=parse_events(list(cfg.events)),
+        channel=channel,
+        events=parse_events(list(cfg.events), channel=channel),
         seed=cfg.world.seed,
         # Every robot has beaconed once after ΔT; its beacon arrives a tick later.
         discovery_s=cfg.world.beacon_period + cfg.world.control_period,

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from world.channel import ChannelConfig
+from world.channel import ChannelConfig, merge_channel
 
 __all__ = [
     "Blackout",
@@ -27,6 +27,7 @@ __all__ = [
     "Partition",
     "Restart",
     "parse_events",
+    "resolve_events",
 ]
 
 
@@ -193,6 +194,8 @@ class ChannelChange:
 
     The dict is validated here and stored in its complete normalised form
     (ChannelConfig.to_dict()), so ChannelConfig.from_dict(event.channel) always works.
+    A scenario's table gives a patch over the channel in force at t
+    (:func:`~world.channel.merge_channel`); :func:`resolve_events` completes it.
     """
 
     t: float
@@ -228,8 +231,12 @@ _EVENT_TYPES: dict[str, type[Event]] = {
 }
 
 
-def event_from_dict(d: Mapping[str, Any]) -> Event:
-    """One event from its table, {"type": ..., fields...}; ValueError names the field."""
+def event_from_dict(d: Mapping[str, Any], channel: ChannelConfig | None = None) -> Event:
+    """One event from its table, {"type": ..., fields...}; ValueError names the field.
+
+    A channel change's table is a patch over `channel`, the channel in force at its time
+    (None: the default channel); the event holds the complete channel.
+    """
     if not isinstance(d, Mapping):
         raise ValueError(f"expected a table, got {type(d).__name__}")
     kind = d.get("type")
@@ -243,7 +250,10 @@ def event_from_dict(d: Mapping[str, Any]) -> Event:
     for f in fields(cls):
         if f.default is MISSING and f.name not in d:
             raise ValueError(f"{f.name}: required for a {kind} event")
-    return cls(**{k: v for k, v in d.items() if k != "type"})
+    args = {k: v for k, v in d.items() if k != "type"}
+    if cls is ChannelChange:
+        args["channel"] = merge_channel(channel, args["channel"])
+    return cls(**args)
 
 
 def event_to_dict(event: Event) -> dict[str, Any]:
@@ -427,30 +437,67 @@ def _robots_of(event: Event) -> tuple[int, ...]:
     return ()
 
 
-def parse_events(tables: Sequence[Mapping[str, Any]], n_robots: int | None = None) -> EventSchedule:
-    """EventSchedule from a list of event tables; ValueError says "events[i] (type): field: ...".
-
-    With `n_robots`, every robot id an event names (kill, restart, a blackout's robots, a
-    partition's groups) must be below it: "events[2] (partition): names robot 100, but
-    the run has 4 robots (0-3)".
-    """
-    if isinstance(tables, Mapping | str | bytes):
-        raise ValueError("events: expected a list of tables")
-    events: list[Event] = []
-    for i, table in enumerate(tables):
-        kind = table.get("type", "?") if isinstance(table, Mapping) else "?"
-        try:
-            event = event_from_dict(table)
-        except ValueError as exc:
-            raise ValueError(f"events[{i}] ({kind}): {exc}") from exc
-        beyond = [r for r in _robots_of(event) if n_robots is not None and r >= n_robots]
-        if beyond and n_robots is not None:
-            raise ValueError(
-                f"events[{i}] ({kind}): names robot {beyond[0]}, but the run has "
-                f"{n_robots} robots (0-{n_robots - 1})"
-            )
-        events.append(event)
+def parse_events(
+    tables: Sequence[Mapping[str, Any]],
+    n_robots: int | None = None,
+    channel: ChannelConfig | None = None,
+) -> EventSchedule:
+    """EventSchedule from a list of event tables (:func:`resolve_events`); ValueError says
+    "events[i] (type): field: ..." or "events: ..." for a schedule that cannot be."""
+    events = resolve_events(tables, n_robots, channel)
     try:
         return EventSchedule(events, n_robots=n_robots)
     except ValueError as exc:
         raise ValueError(f"events: {exc}") from exc
+
+
+def resolve_events(
+    tables: Sequence[Mapping[str, Any]],
+    n_robots: int | None = None,
+    channel: ChannelConfig | None = None,
+) -> list[Event]:
+    """The events of a list of event tables, in table order; ValueError says
+    "events[i] (type): field: ...".
+
+    With `n_robots`, every robot id an event names (kill, restart, a blackout's robots, a
+    partition's groups) must be below it: "events[2] (partition): names robot 100, but
+    the run has 4 robots (0-3)". `channel` is the run's channel (None: the default): the
+    channel changes, taken in time order (ties in table order, as the schedule takes
+    them), each patch the channel the one before left in force.
+    """
+    if isinstance(tables, Mapping | str | bytes):
+        raise ValueError("events: expected a list of tables")
+    events: list[Event | None] = []
+    changes: list[tuple[float, int]] = []  # (t, index) of the channel changes
+    for i, table in enumerate(tables):
+        if _kind(table) == ChannelChange.type and "channel" in table:
+            # Everything but its channel now; the channel once the changes before it are known.
+            t = _event_or_error(i, {**table, "channel": {}}, None).time
+            changes.append((t, i))
+            events.append(None)
+            continue
+        event = _event_or_error(i, table, None)
+        beyond = [r for r in _robots_of(event) if n_robots is not None and r >= n_robots]
+        if beyond and n_robots is not None:
+            raise ValueError(
+                f"events[{i}] ({_kind(table)}): names robot {beyond[0]}, but the run has "
+                f"{n_robots} robots (0-{n_robots - 1})"
+            )
+        events.append(event)
+    in_force = channel
+    for _t, i in sorted(changes):
+        change = _event_or_error(i, tables[i], in_force)
+        in_force = change.config
+        events[i] = change
+    return [e for e in events if e is not None]
+
+
+def _kind(table: object) -> str:
+    return str(table.get("type", "?")) if isinstance(table, Mapping) else "?"
+
+
+def _event_or_error(i: int, table: Mapping[str, Any], channel: ChannelConfig | None) -> Event:
+    try:
+        return event_from_dict(table, channel)
+    except ValueError as exc:
+        raise ValueError(f"events[{i}] ({_kind(table)}): {exc}") from exc

@@ -13,12 +13,10 @@ The world turns it into the timed event of world/events.py that starts at the ti
 it takes effect (:func:`injection_to_event`) and adds it to its schedule
 (:func:`apply_injection`); from then on it is an event like a scenario's own.
 
-A channel injection is a patch over the channel in force, not a replacement: keys it
-leaves out keep their current values. Naming a loss model ("loss") replaces the whole
-loss model (its parameters come from the patch, with the model's defaults); leaving
-"loss" out changes only the parameters given (e.g. {"p": 0.3} on a Bernoulli channel,
-{"delay_s": 0.1} on any). So `swarm inject loss P`, like `swarm run --loss P`, keeps
-the current delay and jitter; write "delay_s" / "jitter_s" to change them.
+A channel injection is a patch over the channel in force, as a scenario's channel change
+is (:func:`world.channel.merge_channel`): keys it leaves out keep their current values.
+So `swarm inject loss P`, like `swarm run --loss P`, keeps the current delay and jitter;
+write "delay_s" / "jitter_s" to change them.
 
 Pure: no zenoh, no asyncio, no clock; the caller passes the time.
 """
@@ -31,7 +29,7 @@ from typing import Any, Final
 
 from protocol.keys import compact_ids as format_ids
 from protocol.keys import parse_ids
-from world.channel import ChannelConfig
+from world.channel import ChannelConfig, merge_channel
 from world.events import (
     Blackout,
     ChannelChange,
@@ -62,9 +60,6 @@ _KEYS: Final[dict[str, frozenset[str]]] = {
 }
 INJECTION_TYPES: Final = tuple(_KEYS)
 _TIME_KEYS: Final = frozenset({"t", "t_start", "t_end"})
-# The delay model's keys: what ChannelConfig.to_dict() gives besides the loss model
-# (the default loss model, "none", has no parameters).
-_DELAY_KEYS: Final = tuple(k for k in ChannelConfig().to_dict() if k != "loss")
 
 
 def injection_to_event(
@@ -156,26 +151,6 @@ def _check_ids(field: str, ids: Sequence[int], n_robots: int) -> None:
         if r >= n_robots:
             where = field if field == "robot" else f"{field}[{k}]"
             raise ValueError(f"{where}: robot id {r} >= n_robots {n_robots}")
-
-
-def merge_channel(current: ChannelConfig | None, patch: object) -> dict[str, Any]:
-    """The complete channel dict of `patch` over `current` (see the module docstring).
-
-    ValueError "channel.<field>: ..." if the patch is not a table or the result is not a
-    valid channel (ChannelConfig.from_dict).
-    """
-    if isinstance(patch, ChannelConfig):
-        patch = patch.to_dict()
-    if not isinstance(patch, Mapping):
-        raise ValueError(f"channel: expected a table, got {type(patch).__name__}")
-    base = (current if current is not None else ChannelConfig()).to_dict()
-    if "loss" in patch:
-        base = {k: v for k, v in base.items() if k in _DELAY_KEYS}
-    merged = {**base, **patch}
-    try:
-        return ChannelConfig.from_dict(merged).to_dict()
-    except ValueError as exc:
-        raise ValueError(f"channel.{exc}") from exc
 
 
 def apply_injection(

@@ -55,6 +55,7 @@ from protocol.messages import (
 )
 from protocol.transport import Transport, TransportError
 from world.core import WorldCore, WorldSetup
+from world.events import ChannelChange
 from world.faults import AgentFailure, FaultPolicy, FaultRecord, exit_reason
 from world.latency import LatencyHistogram
 from world.metric_table import metric
@@ -311,8 +312,16 @@ class WorldRuntime:
         text = describe(event)
         log.info("injection for tick %d (t = %.2f s): %s", k_next, t_next, text)
         if self.events is not None:
+            # A channel patch's complete channel, as applied: what the figures label it with.
+            resolved = {"channel": event.channel} if isinstance(event, ChannelChange) else {}
             self.events.log(
-                core.t, "inject", tick=k_next, t_effect=t_next, event=msg.event, applied=text
+                core.t,
+                "inject",
+                tick=k_next,
+                t_effect=t_next,
+                event=msg.event,
+                applied=text,
+                **resolved,
             )
         self._ack(InjectAck(msg.request, True, text, k_next, t_next))
 
