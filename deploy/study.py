@@ -169,9 +169,17 @@ def spec_from_args(args: argparse.Namespace, out: Path | None = None) -> StudySp
         if key in swept:
             raise StudyError(f"--sweep {key}: given twice")
         swept[key] = values
+    replaced: list[tuple[str, str]] = []
     fixed, sweep = merge_layers(
-        [("set", base.fixed), ("sweep", base.sweep), ("set", flags), ("sweep", swept)]
+        [("set", base.fixed), ("sweep", base.sweep), ("set", flags), ("sweep", swept)],
+        replaced,
     )
+    for earlier, later in replaced:
+        print(
+            f"swarm study: {later} replaces {earlier}: they set the same thing, and the "
+            "later one wins (docs/studies.md)",
+            file=sys.stderr,
+        )
 
     def pick(value: Any, default: Any) -> Any:
         return default if value is None else value

@@ -537,11 +537,15 @@ def load_study_file(path: Path | str) -> StudySpec:
         raise StudyError(f"study file {p}: {exc}") from exc
 
 
-def merge_layers(layers: Iterable[tuple[str, Mapping[str, Any]]]) -> tuple[dict, dict]:
+def merge_layers(
+    layers: Iterable[tuple[str, Mapping[str, Any]]],
+    replaced: list[tuple[str, str]] | None = None,
+) -> tuple[dict, dict]:
     """Fixed settings and sweeps from layers ``("set" | "sweep", {key: value(s)})``,
     lowest first: a layer's key replaces the keys of earlier layers it collides with
     (in place when it is the same key). Two colliding keys in one layer are an error.
-    Returns (fixed, sweep)."""
+    Returns (fixed, sweep); each other key a later one replaced is appended to
+    ``replaced`` as (earlier key, later key)."""
     merged: list[tuple[str, str, Any]] = []
     for kind, layer in layers:
         keys = list(layer)
@@ -554,7 +558,10 @@ def merge_layers(layers: Iterable[tuple[str, Mapping[str, Any]]]) -> tuple[dict,
             pos = next((i for i, e in enumerate(merged) if e[0] == key), None)
             if pos is not None:
                 merged[pos] = entry
-            merged = [e for e in merged if e[0] == key or not collide(e[0], key)]
+            dropped = [e[0] for e in merged if e[0] != key and collide(e[0], key)]
+            if replaced is not None:
+                replaced += [(old, key) for old in dropped]
+            merged = [e for e in merged if e[0] == key or e[0] not in dropped]
             if pos is None:
                 merged.append(entry)
     fixed = {k: v for k, kind, v in merged if kind == "set"}

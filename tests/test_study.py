@@ -107,15 +107,19 @@ def test_which_keys_collide() -> None:
 
 
 def test_later_layers_win_and_keep_the_sweep_order() -> None:
+    replaced: list[tuple[str, str]] = []
     fixed, sweep = merge_layers(
         [
             ("set", {"world.duration": 20, "channel.p": 0.1}),
             ("sweep", {"world.beacon_period": [0.5, 1], "controller": ["safe"]}),
             ("set", {"duration": 5, "loss": 0.2}),  # command-line flags
             ("sweep", {"world.beacon_period": [1, 2], "robots": [5, 10]}),
-        ]
+        ],
+        replaced,
     )
     assert fixed == {"duration": 5, "loss": 0.2}  # world.duration, channel.p replaced
+    # Other keys that were replaced are named (the same key replaced in place is not).
+    assert replaced == [("world.duration", "duration"), ("channel.p", "loss")]
     assert sweep == {"world.beacon_period": [1, 2], "controller": ["safe"], "robots": [5, 10]}
     # A flag fixes what the study file swept.
     fixed, sweep = merge_layers([("sweep", {"loss": [0, 0.1]}), ("set", {"loss": 0.3})])
@@ -274,6 +278,17 @@ def _args(*argv: str):
     from deploy.cli import build_parser
 
     return build_parser().parse_args(["study", *argv])
+
+
+def test_a_flag_a_sweep_replaces_is_named(capsys: pytest.CaptureFixture[str]) -> None:
+    from deploy.study import spec_from_args
+
+    spec = spec_from_args(_args("--loss", "0.1", "--sweep", "channel.p=0,0.3"))
+    assert spec.fixed == {} and spec.sweep == {"channel.p": [0, 0.3]}
+    err = capsys.readouterr().err
+    assert "swarm study: channel.p replaces loss: they set the same thing" in err
+    spec_from_args(_args("--loss", "0.1", "--sweep", "channel.delay_s=0,0.3"))
+    assert capsys.readouterr().err == ""
 
 
 def test_flags_override_the_study_file(tmp_path: Path) -> None:
