@@ -106,6 +106,7 @@ class AgentRunner:
         self.tr.subscribe(keys.state(run, i), self._on_state, latest_only=coalesce, direct=direct)
         self.tr.subscribe(keys.rx(run, i), self._on_rx, direct=direct)
         self.tr.subscribe(keys.ctl(run, f"restart/{i}"), self._on_restart, direct=direct)
+        self.tr.declare_publishers((self._tx_key, self._cmd_key))  # before the first tick
         if not sim:
             self._tasks.append(asyncio.create_task(self._beacon_timer()))
             self._tasks.append(asyncio.create_task(self._control_timer()))

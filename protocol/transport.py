@@ -58,7 +58,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, Final, Self, TypeVar
@@ -597,6 +597,10 @@ class AliveToken:
 # ----------------------------------------------------------------------- session core
 
 
+_BLOCK: Final = zenoh.CongestionControl.BLOCK
+_DATA: Final = zenoh.Priority.DATA
+
+
 class _Session:
     """One zenoh session with cached publishers and every entity it declared."""
 
@@ -609,6 +613,8 @@ class _Session:
         self.max_payload_bytes = max_payload_bytes
         self.drops = _Drops()
         self._publishers: dict[str, zenoh.Publisher] = {}
+        # Keys published once, without a publisher: a key published again gets one.
+        self._put_once: set[str] = set()
         self._subscriptions: list[Subscription] = []
         self._tokens: list[AliveToken] = []
         self._declare_lock = threading.Lock()
@@ -632,24 +638,46 @@ class _Session:
         try:
             return self.session.declare_publisher(
                 key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.DATA,
-                reliability=zenoh.Reliability.RELIABLE,
+                congestion_control=_BLOCK,
+                priority=_DATA,
+                reliability=zenoh.Reliability.RELIABLE,  # a plain put's default too
             )
         except zenoh.ZError as exc:
             raise TransportError(f"cannot publish on {key!r}: {exc}") from exc
 
     def publish(self, key: str, payload: bytes) -> None:
+        """Put ``payload`` on ``key``: reliable, BLOCK, priority DATA, FIFO per session.
+
+        A key's first publication is a plain put; from its second on it goes through a
+        publisher declared for it (:meth:`publisher`). Declaring costs ~25-300 µs, more
+        with every publisher the session holds, and most keys published once (a shutdown
+        per robot, a report, ``done``) would pay it for nothing: ~0.3 s for the 1000
+        shutdowns of a 1000-robot run. Both kinds go down the same lane of the session,
+        so the order of publications holds.
+        """
         self._check_open()
         if not isinstance(payload, bytes | bytearray | memoryview):
             raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
-        publisher = self.publisher(key)
+        data = bytes(payload) if type(payload) is not bytes else payload
+        publisher = self._publishers.get(key)
         try:
-            publisher.put(bytes(payload) if type(payload) is not bytes else payload)
+            if publisher is not None:
+                publisher.put(data)
+            elif key in self._put_once:
+                self.publisher(key).put(data)
+            else:
+                self._put_once.add(key)
+                self.session.put(key, data, congestion_control=_BLOCK, priority=_DATA)
         except zenoh.ZError as exc:
             self._check_open()
             raise TransportError(f"publish on {key!r} failed: {exc}") from exc
         self.stats.published += 1
+
+    def declare_publishers(self, keys: Iterable[str]) -> None:
+        """Declare the publishers of keys that will be published again and again (a
+        tick's states, a robot's beacons), ahead of their first publication."""
+        for key in keys:
+            self.publisher(key)
 
     def subscribe(
         self,
@@ -1029,8 +1057,13 @@ class Transport:
         return str(self._core.session.zid())
 
     def publish(self, key: str, payload: bytes) -> None:
-        """Publish ``payload`` on ``key`` (publisher declared once per key, then cached)."""
+        """Publish ``payload`` on ``key`` (reliable, BLOCK, FIFO per session; a key
+        published again gets a publisher of its own, declared once)."""
         self._core.publish(key, payload)
+
+    def declare_publishers(self, keys: Iterable[str]) -> None:
+        """Declare now the publishers of keys that will be published every tick."""
+        self._core.declare_publishers(keys)
 
     def subscribe(
         self,
@@ -1256,6 +1289,10 @@ class SyncTransport:
     def publish(self, key: str, payload: bytes) -> None:
         """Publish ``payload`` on ``key`` (reliable, BLOCK, FIFO per session)."""
         self._core.publish(key, payload)
+
+    def declare_publishers(self, keys: Iterable[str]) -> None:
+        """Declare now the publishers of keys that will be published every tick."""
+        self._core.declare_publishers(keys)
 
     def subscribe(self, key_expr: str, handler: DataHandler) -> Subscription:
         """Call ``handler(key, payload)`` on a zenoh thread for every sample."""

@@ -188,6 +188,43 @@ async def test_order_is_preserved_across_two_keys(pair: tuple[Transport, Transpo
 
 
 @pytest.mark.asyncio
+async def test_keys_published_once_and_again_keep_their_order(
+    pair: tuple[Transport, Transport],
+) -> None:
+    """A key's first publication is a plain put, its second and later ones go through a
+    publisher declared then; one-off keys (a shutdown per robot) never declare one. The
+    subscriber sees every publication in the order it was made, across all of them."""
+    world, agent = pair
+    seen: list[tuple[str, bytes]] = []
+    total = 3 * 200
+    done = asyncio.Event()
+
+    def on_any(key: str, payload: bytes) -> None:
+        seen.append((key, payload))
+        if len(seen) == total:
+            done.set()
+
+    agent.subscribe(f"swarm/{RUN}/**", on_any)
+    await world.wait_matching(keys.ctl(RUN, "progress"), WAIT_S)  # declares that one
+    sent = []
+    for n in range(200):
+        # a key new every time, a key published again and again, and one declared ahead
+        for key in (keys.ctl(RUN, f"shutdown/{n}"), keys.state(RUN, 7), keys.ctl(RUN, "progress")):
+            payload = f"{key} {n}".encode()
+            world.publish(key, payload)
+            sent.append((key, payload))
+        if n == 0:
+            assert keys.state(RUN, 7) not in world._core._publishers  # one plain put so far
+    await asyncio.wait_for(done.wait(), WAIT_S)
+    assert seen == sent
+    declared = set(world._core._publishers)
+    assert {keys.state(RUN, 7), keys.ctl(RUN, "progress")} <= declared
+    assert not any("/shutdown/" in k for k in declared)
+    world.declare_publishers([keys.rx(RUN, 3)])
+    assert keys.rx(RUN, 3) in world._core._publishers
+
+
+@pytest.mark.asyncio
 async def test_a_burst_costs_one_loop_wakeup(pair: tuple[Transport, Transport]) -> None:
     a, b = pair
     got: list[bytes] = []

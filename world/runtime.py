@@ -487,6 +487,9 @@ class WorldRuntime:
         ok, reason = False, "aborted"
         try:
             self._subscribe(tr)
+            # Declared while the agents start, not in the first tick's publication
+            # (~0.6 s of it at 1000 robots).
+            raw.declare_publishers([*self._rx_keys, *self._state_keys])
             await self._wait_ready(ready_timeout)
             self._t0 = time.perf_counter()
             if self.clock == "sim":
