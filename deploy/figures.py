@@ -453,8 +453,8 @@ def _injected_event(line: Mapping[str, Any], t_effect: float, n: int, base: Any)
     from world.inject import injection_to_event
 
     doc = line.get("event", {})
-    if isinstance(doc, Mapping) and "channel" in line:
-        injection_to_event(doc, t_effect, n, channel=base)  # the document must be valid too
+    if "channel" in line and isinstance(doc, Mapping) and doc.get("type") == "channel":
+        # Not the patch over the run's channel: an injection before it may have changed it.
         return ChannelChange(t=t_effect, channel=line["channel"])
     return injection_to_event(doc, t_effect, n, channel=base)
 

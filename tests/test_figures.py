@@ -698,15 +698,24 @@ def test_channel_changes_are_labelled_with_the_channel_they_leave_in_force() -> 
     config = [{"type": "channel_change", "t": 2.0, "channel": {"p": 0.2}}]
     patch = {"type": "channel", "channel": {"p": 0.3}}
     applied = {"loss": "bernoulli", "p": 0.3, "delay_s": 0.05, "jitter_s": 0.0}
+    # After a switch to Gilbert-Elliott, {p_gb = 0.2} patches that, not the run's channel.
+    ge = {"loss": "gilbert_elliott", "p_gb": 0.1, "p_bg": 0.3}
+    ge_patch = {"type": "channel", "channel": {"p_gb": 0.2}}
+    ge_applied = {**ge, "p_gb": 0.2, "loss_good": 0.0, "loss_bad": 1.0, "delay_s": 0.05,
+                  "jitter_s": 0.0}  # fmt: skip
     log = [
         {"t": 3.9, "kind": "inject", "t_effect": 4.0, "event": patch, "channel": applied},
         {"t": 5.9, "kind": "inject", "t_effect": 6.0, "event": patch},
+        {"t": 6.9, "kind": "inject", "t_effect": 7.0, "event": {"type": "channel", "channel": ge}},
+        {"t": 7.9, "kind": "inject", "t_effect": 8.0, "event": ge_patch, "channel": ge_applied},
     ]
     got = figures.event_intervals(config, log, 10.0, n_robots=3, channel=run)
     assert [(iv.start, iv.label) for iv in got] == [
         (2.0, "channel → bernoulli p=0.2"),
         (4.0, "injected channel → bernoulli p=0.3"),
         (6.0, "injected channel → bernoulli p=0.3"),
+        (7.0, "injected channel → gilbert_elliott p_gb=0.1 p_bg=0.3 loss_good=0 loss_bad=1"),
+        (8.0, "injected channel → gilbert_elliott p_gb=0.2 p_bg=0.3 loss_good=0 loss_bad=1"),
     ]
     with pytest.raises(ValueError, match=r"events\[0\] \(channel_change\): channel\.p"):
         figures.event_intervals(config, [], 10.0)  # over no loss, "p" is nobody's
