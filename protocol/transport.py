@@ -1290,10 +1290,6 @@ class SyncTransport:
         """Publish ``payload`` on ``key`` (reliable, BLOCK, FIFO per session)."""
         self._core.publish(key, payload)
 
-    def declare_publishers(self, keys: Iterable[str]) -> None:
-        """Declare now the publishers of keys that will be published every tick."""
-        self._core.declare_publishers(keys)
-
     def subscribe(self, key_expr: str, handler: DataHandler) -> Subscription:
         """Call ``handler(key, payload)`` on a zenoh thread for every sample."""
         return self._core.subscribe(key_expr, handler, self._deliver)
