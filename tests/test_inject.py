@@ -32,7 +32,7 @@ from deploy.inject import (
 from protocol import keys
 from protocol.messages import Inject, InjectAck, decode, encode
 from protocol.transport import EmbeddedRouter, SyncTransport, free_loopback_port
-from world.channel import Bernoulli, ChannelConfig, DelayModel, GilbertElliott
+from world.channel import Bernoulli, ChannelConfig, DelayModel, GilbertElliott, merge_channel
 from world.events import (
     Blackout,
     ChannelChange,
@@ -46,7 +46,6 @@ from world.inject import (
     describe,
     format_ids,
     injection_to_event,
-    merge_channel,
     parse_ids,
 )
 

@@ -46,7 +46,6 @@ __all__ = [
     "describe",
     "format_ids",
     "injection_to_event",
-    "merge_channel",
     "parse_ids",
 ]
 
