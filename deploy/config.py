@@ -791,15 +791,17 @@ def auto_packing(n_robots: int, cores: int | None = None, clock: str = "sim") ->
 
 
 def _check_events(events: Any, n_robots: int, channel: Mapping[str, Any]) -> None:
-    """ConfigError "[[events]][i] (kind): ..." unless ``events`` are valid for ``n_robots``
-    robots over the (valid) ``channel`` (a channel change patches the one in force)."""
+    """ConfigError "[channel]: ..." unless ``channel`` is valid, then "[[events]][i]
+    (kind): ..." unless ``events`` are valid for ``n_robots`` robots over it (a channel
+    change patches the one in force). The channel comes first on every path, so a
+    scenario with both mistakes is told of the same one whatever its flags."""
     from world.channel import ChannelConfig
     from world.events import parse_events
 
     try:
         base = ChannelConfig.from_dict(channel)
-    except ValueError:
-        base = None  # [channel] has its own error (check_channel_and_events checks it first)
+    except ValueError as exc:
+        raise ConfigError(f"[channel]: {exc}") from exc
     try:
         parse_events(list(events), n_robots=n_robots, channel=base)
     except ValueError as exc:
@@ -848,18 +850,11 @@ def check_channel_and_events(cfg: SwarmConfig) -> None:
     """ConfigError unless ``cfg``'s channel is a valid ChannelConfig, its events are
     valid and name only robots 0..N-1 (N = ``cfg.world.robots``), and its backend can
     run its clock: what :func:`resolve` and :func:`config_from_json` both check."""
-    from world.channel import ChannelConfig
-
     if cfg.backend == "inproc" and cfg.clock != "sim":
         raise ConfigError(
             f"clock {cfg.clock}: the in-process backend runs the sim clock only "
             "(backend zenoh for the wall clock)"
         )
-
-    try:
-        ChannelConfig.from_dict(cfg.channel)
-    except ValueError as exc:
-        raise ConfigError(f"[channel]: {exc}") from exc
     _check_events(cfg.events, cfg.world.robots, cfg.channel)
 
 

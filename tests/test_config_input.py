@@ -138,6 +138,21 @@ def test_a_scenario_channel_change_keeps_the_delay_given_on_the_command_line() -
     assert change(config_from_json(slow.to_json())) == change(slow)
 
 
+def test_a_bad_channel_is_named_before_the_events_that_patch_it() -> None:
+    """An invalid [channel] with a change that patches it: the error names [channel],
+    with the scenario's robot count or a smaller --robots (which checks the events
+    early), not the change, whose patch over a channel that is not there is moot."""
+    text = (
+        "[world]\nrobots = 8\narea = [10.0, 10.0]\nduration = 2.0\n"
+        '[channel]\nloss = "bernoulli"\np = 7.0\n'
+        '[[events]]\ntype = "channel_change"\nt = 1.0\nchannel = {p = 0.02}\n'
+    )
+    with pytest.raises(ConfigError, match=r"^\[channel\]: .*p"):
+        _resolved(text)
+    with pytest.raises(ConfigError, match=r"^\[channel\]: .*p"):
+        resolve(with_overrides(_cfg(text), robots=4))
+
+
 # --------------------------------------------------------------- 2. delay bounds
 
 
