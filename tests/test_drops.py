@@ -252,3 +252,24 @@ def test_a_robot_failed_for_missing_the_deadline_counts_that_miss() -> None:
     core.submit_command(Command(id=0, k=1, u=(0.1, 0.0)))
     core.advance()
     assert core.record.last.deadline_misses == 0
+
+
+def test_a_robot_failed_for_missing_the_deadline_owed_that_tick() -> None:
+    """The tick whose miss fails a robot counts in live_robot_ticks (the world expected
+    its command), so deadline_miss_fraction stays a fraction: robot 1 misses ticks 0, 1
+    and 2 and is failed at 2; robot 0 answers every tick."""
+    core = WorldCore(setup_from_config(_cfg()))
+    n, ticks = core.setup.n, core.setup.ticks
+    for k in range(ticks):
+        core.observe()
+        for i in range(n):
+            if i != 1:
+                core.submit_command(Command(id=i, k=k, u=(0.0, 0.0)))
+        if k == 2:
+            core.fail_robot(1, missed_deadline=True)
+        core.advance()
+    core.finish()
+    out = core.record.summary({"wall_s": 0.0, "bad_messages": {}})
+    assert out["deadline_misses"] == 3
+    assert out["live_robot_ticks"] == (n - 1) * ticks + 3
+    assert out["deadline_miss_fraction"] == 3 / ((n - 1) * ticks + 3)

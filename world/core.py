@@ -311,8 +311,8 @@ class WorldCore:
             misses = len(self.missing())
         else:
             misses = int(np.count_nonzero(self.alive & (self.k - self._last_cmd_k > stale_after)))
-        misses += self._missed_by_failed
-        self._missed_by_failed = 0
+        failed_for_miss, self._missed_by_failed = self._missed_by_failed, 0
+        misses += failed_for_miss
 
         sent = self._transmit(t)
         # Commands: a missing answer holds the last command (counted as a deadline miss).
@@ -341,6 +341,7 @@ class WorldCore:
             beacons_delivered=sent["delivered"],
             beacons_lost=sent["lost"],
             deadline_misses=misses,
+            failed_for_miss=failed_for_miss,
             power_ratio=self._power_ratio(),
             sensed_truncated=self._sensed_truncated,
             commands=_command_stats([cmd for _, cmd in applied]),

@@ -905,8 +905,9 @@ METRICS: tuple[Metric, ...] = (
         label="live robot-ticks",
         fmt="{:d}",
         origin=_A,
-        description="Σ over control steps of the robots live at that step: the number "
-        "of commands the world expected.",
+        description="Σ over control steps of the robots live at that step, and of those "
+        "failed at it for missing its deadline: the number of commands the world "
+        "expected.",
     ),
     Metric(
         name="deadline_miss_fraction",

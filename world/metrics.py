@@ -204,6 +204,7 @@ class MetricsAccumulator:
         self._logical_degree_sum = 0
         self._realised_degree_sum = 0
         self._alive_sum = 0
+        self._owed_sum = 0  # commands expected: live robot-ticks and failed_for_miss
         self._max_logical_degree = 0
 
     # -- per tick ------------------------------------------------------------------------
@@ -221,11 +222,14 @@ class MetricsAccumulator:
         alive: ArrayLike | None = None,
         *,
         tree: cKDTree | None = None,
+        failed_for_miss: int = 0,
     ) -> None:
         """Account for tick k at time t (s): state before the step, u_applied of the step.
 
         logical[i] is LN_i as reported by robot i's agent (ids of its logical neighbours).
         `tree`, if given, is a cKDTree the caller built over `pos` (to share it).
+        `failed_for_miss`: robots failed at this tick for missing its deadline (not in
+        `alive`, but the world expected their command: they count in live_robot_ticks).
         """
         if self._finished:
             raise RuntimeError("metrics: on_tick after finish")
@@ -249,6 +253,7 @@ class MetricsAccumulator:
         self._max_accel = max(self._max_accel, float(_norms(u).max()))
         self._record_spread(t, v, live)
         self._graphs(t, p, live, links, near)
+        self._owed_sum += int(live.sum()) + int(failed_for_miss)
         self._ticks += 1
         self._t_last = t
 
@@ -581,7 +586,7 @@ class MetricsAccumulator:
             "lmst_connected_when_physical": _ratio(
                 self._both_connected, self._phys_connected_after
             ),
-            "live_robot_ticks": self._alive_sum,
+            "live_robot_ticks": self._owed_sum,
             "mean_physical_degree": _ratio(self._phys_degree_sum, self._alive_sum),
             "mean_logical_degree": _ratio(self._logical_degree_sum, logical_alive),
             "mean_logical_degree_realised": _ratio(self._realised_degree_sum, logical_alive),
@@ -604,5 +609,5 @@ class MetricsAccumulator:
             raise ValueError(f"extra: keys {clash} are computed by MetricsAccumulator")
         out = {**self.computed(), **json_ready(dict(extra))}
         # DERIVED_KEYS: ratios of the counters in extra to this accumulator's counts.
-        out["deadline_miss_fraction"] = _ratio(int(extra["deadline_misses"]), self._alive_sum)
+        out["deadline_miss_fraction"] = _ratio(int(extra["deadline_misses"]), self._owed_sum)
         return dict(sorted(out.items()))

@@ -188,6 +188,10 @@ _TICK_SCHEMA = {
         "beacons_delivered": {"type": "integer"},
         "beacons_lost": {"type": "integer"},
         "deadline_misses": {"type": "integer"},
+        "failed_for_miss": {
+            "type": "integer",
+            "description": "robots failed at this tick for missing its deadline",
+        },
         "sensed_truncated": {"type": "integer"},
         "power_ratio": {"type": ["number", "null"]},
         "commands": {

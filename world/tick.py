@@ -101,6 +101,9 @@ class TickRecord:
     beacons_delivered: int = 0
     beacons_lost: int = 0
     deadline_misses: int = 0
+    # robots failed at this tick for missing its deadline: dead in ``alive``, but they
+    # owed its command (their miss is one of ``deadline_misses``)
+    failed_for_miss: int = 0
     power_ratio: float | None = None  # Σ tx_radius² / Σ l^R² over live robots
     sensed_truncated: int = 0  # live robots sensing more than s_max objects (some dropped)
     commands: CommandStats = field(default_factory=CommandStats)
@@ -210,6 +213,7 @@ def feed(metrics: MetricsAccumulator, rec: TickRecord, tree: cKDTree | None = No
         rec.obs_vel,
         rec.alive,
         tree=tree,
+        failed_for_miss=rec.failed_for_miss,
     )
 
 
