@@ -259,6 +259,16 @@ class WorldConfig:
         )
         ticks = self.duration / self.control_period
         _check(
+            abs(ticks - round(ticks)) < 1e-9 * max(1.0, ticks),
+            "world.duration",
+            f"{self.duration:g} s is not a whole number of control periods "
+            f"(ΔT_c = {self.control_period:g} s); give "
+            + " or ".join(
+                f"{n * self.control_period:g} s"
+                for n in sorted({max(1, math.floor(ticks)), math.ceil(ticks)})
+            ),
+        )
+        _check(
             ticks <= MAX_TICKS,
             "world.duration",
             f"{self.duration:g} s at ΔT_c = {self.control_period:g} s is {ticks:.3g} ticks; "

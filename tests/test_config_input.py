@@ -153,6 +153,20 @@ def test_a_bad_channel_is_named_before_the_events_that_patch_it() -> None:
         resolve(with_overrides(_cfg(text), robots=4))
 
 
+def test_a_duration_that_is_not_whole_control_periods_is_refused() -> None:
+    """A run lasts exactly its duration: 3.5 s at ΔT_c = 1 s used to run 4 s (and an
+    event at 3.8 s, warned as never happening, happened at the final sample)."""
+    periods = "duration = 3.5\ncontrol_period = 1.0\nbeacon_period = 1.0"
+    text = SMALL.replace("duration = 1.0", periods)
+    with pytest.raises(ConfigError, match=r"world\.duration: 3\.5 s .*give 3 s or 4 s"):
+        _resolved(text)
+    with pytest.raises(ConfigError, match=r"world\.duration: 1\.05 s .*give 1 s or 1\.1 s"):
+        resolve(with_overrides(_cfg(SMALL), duration=1.05))
+    # 60 s at 0.1 s is 599.999... in floating point: whole.
+    assert resolve(with_overrides(_cfg(SMALL), duration=60.0)).world.ticks == 600
+    assert resolve(with_overrides(_cfg(SMALL), duration=0.3)).world.ticks == 3
+
+
 # --------------------------------------------------------------- 2. delay bounds
 
 
