@@ -704,7 +704,13 @@ def channel_overrides(
         elif model == "bernoulli":
             out = {**keep, "loss": "bernoulli", "p": float(loss)}
         elif model == "gilbert_elliott":
-            _check(loss < 1.0, "--loss", "must be < 1 for gilbert_elliott")
+            most = 1.0 / (1.0 + GE_P_BG)  # p_gb = 1: bad after every good transmission
+            _check(
+                loss <= most,
+                "--loss",
+                f"{loss:g} with gilbert_elliott: at most {most:g} (p_bg = {GE_P_BG:g}, bursts "
+                "of 4 on average); give the model's parameters in [channel] for more",
+            )
             out = {
                 **keep,
                 "loss": "gilbert_elliott",
@@ -714,6 +720,12 @@ def channel_overrides(
                 "loss_bad": 1.0,
             }
         else:
+            _check(
+                loss <= 0.5,
+                "--loss",
+                f"{loss:g} with distance: at most 0.5 (p(d) = 2P·(d/l^R)² reaches 1 at the "
+                "range); give the model's parameters in [channel] for more",
+            )
             out = {
                 **keep,
                 "loss": "distance",

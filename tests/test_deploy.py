@@ -158,6 +158,18 @@ def test_loss_overrides_give_the_mean_loss_rate(model: str, check) -> None:  # t
     assert ch["delay_s"] == 0.02
 
 
+@pytest.mark.parametrize(("model", "most"), [("gilbert_elliott", 0.8), ("distance", 0.5)])
+def test_a_loss_rate_the_model_cannot_realise_is_refused(model: str, most: float) -> None:
+    """Above its largest P a model's parameter would pass 1: it used to be clipped, so
+    --loss 0.9 ran at 0.8 and two values of a sweep ran the same channel."""
+    ch = with_overrides(PAPER, loss=most, loss_model=model).channel
+    assert max(ch.get("p_gb", 0.0), ch.get("p1", 0.0)) <= 1.0
+    with pytest.raises(
+        ConfigError, match=rf"--loss: {most + 0.05:g} with {model}: at most {most:g}"
+    ):
+        with_overrides(PAPER, loss=most + 0.05, loss_model=model)
+
+
 def test_loss_override_errors() -> None:
     assert with_overrides(PAPER, loss=0.0).channel == {"loss": "none"}
     with pytest.raises(ConfigError, match="--loss-model"):
