@@ -26,14 +26,16 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from agents.robot import RobotAgent
 from protocol import keys
 from protocol.auth import Keyring, SecureTransport, counting
 from protocol.messages import (
+    SHUTDOWN_DONE,
     AgentReport,
     BadMessageCounter,
+    Ready,
     RxBatch,
     Shutdown,
     State,
@@ -268,8 +270,13 @@ async def run_agents(
     world_timeout: float = 60.0,
     outage_timeout: float = 30.0,
     keyring: Keyring | None = None,
+    digest: str = "",
 ) -> dict[str, int]:
     """Run `agents` until the world says shutdown or goes away; return bad-message counts.
+
+    Each time the world arrives, the process announces its robots and ``digest`` (of
+    the configuration it resolved: deploy.config.role_digest) on ctl/ready/<first id>;
+    the world starts once every robot's agent is present and announced its own digest.
 
     A vanished world token while this session's router link is down (or goes down
     a moment later) is a transport outage: the agents wait up to ``outage_timeout``
@@ -290,7 +297,16 @@ async def run_agents(
     what = "sim ticks" if clock == "sim" else "states and beacons"
     log.info("%d agent(s): %s handled %s", len(agents), what, where)
     runners = [AgentRunner(a, tr, run_id, clock, bad, direct) for a in agents]
-    watch = _WorldWatch(tr, outage_timeout)
+    ready_key = keys.ctl(run_id, f"ready/{agents[0].params.id}")
+    ready = encode(Ready(ids=tuple(a.params.id for a in agents), digest=digest))
+
+    def announce() -> None:
+        try:
+            tr.publish(ready_key, ready)
+        except TransportError as exc:
+            log.warning("ready not sent: %s", exc)
+
+    watch = _WorldWatch(tr, outage_timeout, on_arrival=announce)
     loop = asyncio.get_running_loop()
     try:
 
@@ -298,6 +314,7 @@ async def run_agents(
             msg = decode_or_count(payload, Shutdown, bad, log)
             if msg is not None:
                 log.info("shutdown: %s", msg.reason)
+                watch.reason = msg.reason
                 # With direct ticks this runs on the zenoh thread (like the ticks it
                 # must stay in order with): the event is set on the loop.
                 loop.call_soon_threadsafe(watch.stop.set)
@@ -321,6 +338,12 @@ async def run_agents(
             if n:
                 bad.add(reason, n)
         _report(tr, run_id, runners, bad)
+        if watch.reason != SHUTDOWN_DONE:
+            raise RunEndedEarly(
+                "the world left without ending the run"
+                if watch.reason is None
+                else f"the run ended without completing: {watch.reason}"
+            )
         return bad.as_dict()
     finally:
         watch.cancel()
@@ -371,6 +394,12 @@ class WorldLost(RuntimeError):
     """The world did not come back after a transport outage."""
 
 
+class RunEndedEarly(RuntimeError):
+    """The run these agents served did not complete: the world ended it for a reason
+    other than its last tick (a failed agent under `fail`, a refused configuration,
+    an error), or went away without a word. The agent process exits non-zero."""
+
+
 class _WorldWatch:
     """Tells a gone world (stop) from a transport outage (wait for it to come back).
 
@@ -380,21 +409,31 @@ class _WorldWatch:
 
     CONFIRM_S = 0.25
 
-    def __init__(self, tr: Transport | SecureTransport, outage_timeout: float) -> None:
+    def __init__(
+        self,
+        tr: Transport | SecureTransport,
+        outage_timeout: float,
+        on_arrival: Callable[[], None] = lambda: None,
+    ) -> None:
         self.tr = tr
         self.outage_timeout = outage_timeout
+        self.on_arrival = on_arrival  # the world's token came (the first time, or back)
         self.world_seen = asyncio.Event()
         self.stop = asyncio.Event()
         self.error: WorldLost | None = None
+        self.reason: str | None = None  # the world's shutdown reason, if it said one
         self._world_here = False
         self._link_up = True
         self._timer: asyncio.TimerHandle | None = None
 
     def on_world(self, _key: str, alive: bool) -> None:
+        arrived = alive and not self._world_here
         self._world_here = alive
         if alive:
             self.world_seen.set()
             self._cancel_timer()
+            if arrived:
+                self.on_arrival()
         elif self.world_seen.is_set():
             self._judge_later(self.CONFIRM_S)
 

@@ -456,17 +456,29 @@ def cmd_world(args: argparse.Namespace) -> int:
     if not args.config or not recorded.exists():
         _write_config(cfg, recorded)
     with claim_run_dir(out, "world"):
-        return _run_role(spec, "world")
+        status = _run_role(spec, "world")
+    if status != 0 and not (out / "metrics.json").exists():
+        # As `swarm run` does for its world: what was recorded, or why nothing was.
+        from deploy.report import world_end_reason
+        from deploy.rundir import write_partial_outputs
+
+        reason = world_end_reason(out / "events.jsonl") or "the world failed"
+        write_partial_outputs(cfg, out, reason, figures=False, quiet=True, command="swarm world")
+    return status
 
 
 def _run_role(spec: RoleSpec, command: str) -> int:
     """`swarm world` / `swarm agent` in this process: a router it cannot join (or that
-    refuses its credentials) is one line and status 1, as for `swarm run`."""
+    refuses its credentials), a peer that never comes (the world, or the agents), and
+    for agents a run that did not complete are one line and status 1, as for `swarm
+    run`."""
+    from agents.runtime import RunEndedEarly, WorldLost
     from protocol.transport import TransportError
 
     try:
         return roles.run_role(spec)
-    except TransportError as exc:
+    except (TransportError, TimeoutError, WorldLost, RunEndedEarly) as exc:
+        # no router, no world (or agents) in time, the world gone or the run failed
         print(f"swarm {command}: {exc}", file=sys.stderr)
         return 1
 

@@ -9,6 +9,7 @@ frame.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -975,3 +976,36 @@ def config_from_json(text: str) -> SwarmConfig:
     )
     check_channel_and_events(cfg)
     return cfg
+
+
+def canonical(obj: Any) -> Any:
+    """Integral floats as ints, tuples as lists: ``1`` and ``1.0`` are the same value."""
+    if isinstance(obj, dict):
+        return {k: canonical(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [canonical(v) for v in obj]
+    if isinstance(obj, float) and obj.is_integer():
+        return int(obj)
+    return obj
+
+
+def config_digest(cfg: SwarmConfig, leave_out: tuple[str, ...] = ("run_id",)) -> str:
+    """SHA-256 (hex) of the resolved config without its top-level keys ``leave_out``.
+    Without its run id: what makes two study cases the same run (deploy/sweep.py)."""
+    d = cfg.to_dict()
+    for key in leave_out:
+        d.pop(key, None)
+    text = json.dumps(canonical(d), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+#: what may differ between the roles of one run: its label, and how this host packs
+#: its agents (the run id must be the same, or they would not hear each other)
+ROLE_DIGEST_LEAVES_OUT: tuple[str, ...] = ("run_id", "name", "backend", "agents_per_process")
+
+
+def role_digest(cfg: SwarmConfig) -> str:
+    """The digest every role of a run announces (SPEC §10, "Configuration agreement"):
+    the world refuses an agent whose resolved config has another one, as when hosts
+    were started with another scenario, seed or flags."""
+    return config_digest(cfg, ROLE_DIGEST_LEAVES_OUT)

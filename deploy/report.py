@@ -503,6 +503,16 @@ def read_events(path: Path) -> list[dict[str, Any]] | None:
         return None
 
 
+def world_end_reason(events: Path) -> str | None:
+    """The reason a failed world gave in its last event (``end``, ``ok: false``), if any
+    (deploy/roles.py logs it before the world exits)."""
+    last = (read_events(events) or [None])[-1]
+    if isinstance(last, dict) and last.get("kind") == "end" and last.get("ok") is False:
+        reason = last.get("reason")
+        return reason if isinstance(reason, str) and reason else None
+    return None
+
+
 # --------------------------------------------------------------------------- CLI
 
 

@@ -292,6 +292,7 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
     """The world: every tick of the run, then its outputs in ``spec.out_dir``."""
     import asyncio
 
+    from deploy.config import role_digest
     from deploy.rundir import write_world_outputs
     from world.core import setup_from_config
     from world.faults import FaultPolicy
@@ -316,6 +317,7 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
         events,
         policy,
         keyring=_keyring(spec),
+        digest=role_digest(cfg),
     )
     # Streamed while the world runs, flushed every 0.5 s: what a dead world leaves.
     recording = attach_recording(rt.core, out, cfg.to_json(), live_port=spec.live_port)
@@ -352,6 +354,7 @@ def _run_agents(spec: RoleSpec, cfg: SwarmConfig) -> int:
 
     from agents.runtime import run_agents
     from deploy.build import agent_program, make_agent
+    from deploy.config import role_digest
     from protocol.transport import agent_runtime_env
 
     os.environ.update(agent_runtime_env(len(spec.ids)))  # before this process's first session
@@ -371,6 +374,7 @@ def _run_agents(spec: RoleSpec, cfg: SwarmConfig) -> int:
             world_timeout=spec.world_timeout,
             outage_timeout=cfg.faults.outage_timeout_s,
             keyring=_keyring(spec),
+            digest=role_digest(cfg),
         )
     )
     if bad:

@@ -209,13 +209,13 @@ def run_swarm(
             )
     except Interrupted as exc:
         print(f"swarm run: {exc}; all processes stopped", file=sys.stderr)
-        _salvage(cfg, out, str(exc), figures, quiet)
+        write_partial_outputs(cfg, out, str(exc), figures, quiet)
         return 130
     except RunFailed as exc:
         print(f"swarm run: FAILED: {exc}", file=sys.stderr)
         if exc.role == "world" or not (out / "metrics.json").exists():
             reason = f"{exc.name or exc.role or 'a process'} died: {exc}"
-            _salvage(cfg, out, reason, figures, quiet)
+            write_partial_outputs(cfg, out, reason, figures, quiet)
         return 1
     _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
     return 0
@@ -255,17 +255,25 @@ def _new_swarm_key(out: Path) -> Path:
     return write_key_file(out / "swarm.key", new_swarm_key().hex() + "\n")
 
 
-def _salvage(cfg: SwarmConfig, out: Path, reason: str, figures: bool, quiet: bool) -> None:
+def write_partial_outputs(
+    cfg: SwarmConfig,
+    out: Path,
+    reason: str,
+    figures: bool,
+    quiet: bool,
+    command: str = "swarm run",
+) -> None:
     """What a run that did not complete leaves: metrics (``complete: false``), the
     trajectory and figures of the part that ran, rebuilt from recording.mcap; when
     nothing was recorded (the run failed or was stopped while starting), a metrics.json
-    that says so (deploy.report.unrecorded_metrics). Never raises."""
+    that says so (deploy.report.unrecorded_metrics). Never raises. ``command`` starts
+    the lines it prints."""
     from deploy.report import read_events, salvage, unrecorded_metrics
 
     metrics = salvage(out, reason, figures=figures)
     if metrics is not None:
         print(
-            f"swarm run: partial results written to {out} "
+            f"{command}: partial results written to {out} "
             f"({metrics.get('duration_s', 0.0):.1f} s simulated, complete: false)",
             file=sys.stderr,
         )
@@ -274,10 +282,10 @@ def _salvage(cfg: SwarmConfig, out: Path, reason: str, figures: bool, quiet: boo
         try:
             _write_json(out / "metrics.json", metrics)
         except (OSError, ValueError) as exc:  # ValueError: a value JSON cannot hold
-            print(f"swarm run: metrics.json not written: {exc}", file=sys.stderr)
+            print(f"{command}: metrics.json not written: {exc}", file=sys.stderr)
         else:
             print(
-                f"swarm run: nothing recorded in {out}; metrics.json says why (complete: false)",
+                f"{command}: nothing recorded in {out}; metrics.json says why (complete: false)",
                 file=sys.stderr,
             )
     if not quiet:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import hashlib
 import itertools
 import json
 import logging
@@ -43,6 +42,8 @@ from deploy.config import (
     FaultsConfig,
     SwarmConfig,
     WorldConfig,
+    canonical,
+    config_digest,
     config_from_dict,
     resolve,
     with_overrides,
@@ -60,7 +61,6 @@ __all__ = [
     "StudyError",
     "StudySpec",
     "check_key",
-    "config_digest",
     "load_study_file",
     "merge_layers",
     "parse_sweep",
@@ -429,7 +429,7 @@ def _distinct(where: str, values: Sequence[Any], each: str = "each value is a ca
     one value makes, for the message)."""
     seen: set[str] = set()
     for value in values:
-        text = json.dumps(_canonical(value), sort_keys=True)
+        text = json.dumps(canonical(value), sort_keys=True)
         if text in seen:
             raise StudyError(f"{where}: {value_text(value)} is given twice ({each})")
         seen.add(text)
@@ -623,26 +623,6 @@ def case_config(
         # ArithmeticError: a value the config takes but cannot place robots with
         # (world.v_init = [1, inf] overflows the sampler)
         raise StudyError(str(exc) or type(exc).__name__) from exc
-
-
-def _canonical(obj: Any) -> Any:
-    """Integral floats as ints, tuples as lists: ``1`` and ``1.0`` are the same case."""
-    if isinstance(obj, dict):
-        return {k: _canonical(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_canonical(v) for v in obj]
-    if isinstance(obj, float) and obj.is_integer():
-        return int(obj)
-    return obj
-
-
-def config_digest(cfg: SwarmConfig) -> str:
-    """SHA-256 of the resolved config without its run id: what makes two cases the
-    same run."""
-    d = cfg.to_dict()
-    d.pop("run_id", None)
-    text = json.dumps(_canonical(d), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 @dataclass(frozen=True)

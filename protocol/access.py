@@ -14,9 +14,9 @@ zenoh configs):
   named by its username (:func:`principal_of`): ``world``, ``launcher``, ``operator``,
   ``agent-<ids>`` (an agent process and its robots, ids as ``0-14`` or ``3,5,9-11``)
   and ``router`` / ``router-<name>`` (another router linked to this one). The world
-  may publish only the world's keys, an agent only ``tx/<id>``, ``cmd/<id>`` and
-  ``ctl/report/<id>`` of its own robots and its own liveliness tokens, the launcher
-  ``ctl/agent_exit``, the operator ``ctl/inject`` (the same split as
+  may publish only the world's keys, an agent only ``tx/<id>``, ``cmd/<id>``,
+  ``ctl/ready/<id>`` and ``ctl/report/<id>`` of its own robots and its own liveliness
+  tokens, the launcher ``ctl/agent_exit``, the operator ``ctl/inject`` (the same split as
   :func:`protocol.auth.expected_sender`); anyone else, nothing at all.
 - **Whom a link talks to**: TLS endpoints (``tls/HOST:PORT``) with a certificate and
   key on the listening router and the CA that signed it on the connecting side.
@@ -246,7 +246,7 @@ _WORLD_GRANTS: Final = Grants(
         "ctl/inject/ack",
         "ctl/agent_lost",
     ),
-    subscribe=("tx/*", "cmd/*", "ctl/report/*", "ctl/agent_exit", "ctl/inject"),
+    subscribe=("tx/*", "cmd/*", "ctl/ready/*", "ctl/report/*", "ctl/agent_exit", "ctl/inject"),
     tokens=("ctl/alive/world/0",),
     watch=("ctl/alive/**",),
 )
@@ -275,7 +275,9 @@ def grants(principal: Principal) -> Grants | None:
     if principal.kind == "agent":
         ids = principal.ids
         return Grants(
-            publish=tuple(f"{k}/{i}" for i in ids for k in ("tx", "cmd", "ctl/report")),
+            publish=tuple(
+                f"{k}/{i}" for i in ids for k in ("tx", "cmd", "ctl/ready", "ctl/report")
+            ),
             subscribe=(
                 *(f"{k}/{i}" for i in ids for k in ("state", "rx", "ctl/restart", "ctl/shutdown")),
                 "clock",

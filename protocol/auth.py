@@ -84,12 +84,12 @@ _MAC_CHUNK: Final = 2047
 _SHA256_BLOCK: Final = 64
 _KINDS: Final = ("robot", "world", "launcher", "operator")
 _PER_ROBOT = re.compile(
-    r"(tx|cmd|rx|state|ctl/restart|ctl/shutdown|ctl/report)/(0|[1-9][0-9]{0,3})"
+    r"(tx|cmd|rx|state|ctl/restart|ctl/shutdown|ctl/ready|ctl/report)/(0|[1-9][0-9]{0,3})"
 )
 _WORLD_KEYS: Final = frozenset(
     {"clock", "ctl/shutdown", "ctl/progress", "ctl/done", "ctl/inject/ack", "ctl/agent_lost"}
 )
-_FROM_ROBOT: Final = frozenset({"tx", "cmd", "ctl/report"})
+_FROM_ROBOT: Final = frozenset({"tx", "cmd", "ctl/ready", "ctl/report"})
 
 log = logging.getLogger("swarm.auth")
 

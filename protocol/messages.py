@@ -61,6 +61,7 @@ __all__ = [
     "MAX_SENSED",
     "MESSAGES",
     "SCHEMA_VERSION",
+    "SHUTDOWN_DONE",
     "AgentExit",
     "AgentLost",
     "AgentReport",
@@ -76,6 +77,7 @@ __all__ = [
     "Message",
     "MessageError",
     "Progress",
+    "Ready",
     "RxBatch",
     "Sensed",
     "SensedSet",
@@ -95,6 +97,8 @@ SCHEMA_VERSION: Final = 2  # 2: sensed objects travel as columns (docs/protocol.
 MAX_PAYLOAD_BYTES: Final = 1 << 20  # 1 MiB, checked before unpacking
 MAX_LMST: Final = 64  # logical neighbours listed in a beacon or command
 MAX_BEACONS: Final = 4096  # beacons in one RxBatch (and items of any list)
+DIGEST_CHARS: Final = 64  # a SHA-256 in hex (Ready.digest)
+SHUTDOWN_DONE: Final = "done"  # Shutdown.reason after the run's last tick
 MAX_SENSED: Final = 4096  # sensed objects in one State
 MAX_CHANNEL_ENTRIES: Final = 32  # keys of one map inside Inject.event
 MAX_STATUS_CHARS: Final = 64
@@ -1548,7 +1552,8 @@ class Clock(Message):
 @message(key="ctl/shutdown, ctl/shutdown/<id>, ctl/restart/<id>")
 class Shutdown(Message):
     """Control: every process (or robot ``<id>``'s agent) stops, or restarts;
-    ``reason`` is for the log."""
+    ``reason`` is for the log: :data:`SHUTDOWN_DONE` after the run's last tick,
+    anything else when the run ends early."""
 
     reason: str = str_field(MAX_TEXT_CHARS)
 
@@ -1622,6 +1627,18 @@ class InjectAck(Message):
     message: str = str_field(MAX_TEXT_CHARS)
     k: int = int_field(low=-1)
     t: float = float_field(low=0.0, unit="s")
+
+
+@message(key="ctl/ready/<id>")
+class Ready(Message):
+    """Control (ctl/ready/<id>, on the key of its first robot): the agent process of
+    robots ``ids`` is ready, and ``digest`` is the SHA-256 (hex) of the configuration it
+    resolved (deploy.config.role_digest). Sent each time the process sees the world
+    arrive; the world refuses an agent whose digest is not its own (SPEC §10,
+    "Configuration agreement")."""
+
+    ids: tuple[int, ...] = int_list_field(max_len=MAX_BEACONS)
+    digest: str = str_field(DIGEST_CHARS)
 
 
 @message(key="ctl/report/<id>")

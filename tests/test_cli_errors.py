@@ -4,6 +4,7 @@ is called in-process through deploy.cli.main and fails before any process starts
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 import time
@@ -205,11 +206,23 @@ def test_world_and_agent_that_cannot_join_their_router_say_so_in_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], role: str
 ) -> None:
     """No router at --connect: status 1 and `swarm <role>: could not connect to ...`,
-    as `swarm run` says it, not a traceback of the role."""
+    as `swarm run` says it, not a traceback of the role. The world then leaves a
+    metrics.json that says why, as `swarm run` does."""
+    out = tmp_path / "run"
     argv = [role, "--swarm-key", str(_key(tmp_path)), "--connect", "tcp/127.0.0.1:1"]
     capsys.readouterr()
-    err = _fails([*argv, "--run-id", "nobody", *SMALL], capsys, code=1)
-    assert "tcp/127.0.0.1:1" in err.strip().splitlines()[-1]
+    err = _fails(
+        [*argv, "--run-id", "nobody", *SMALL, *(["--out", str(out)] * (role == "world"))],
+        capsys,
+        code=1,
+    )
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err
+    named = next(line for line in lines if "tcp/127.0.0.1:1" in line)
+    assert named.startswith(f"swarm {role}: ")
+    if role == "world":
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["complete"] is False and "tcp/127.0.0.1:1" in metrics["incomplete_reason"]
 
 
 # --- 4: keygen and users targets --------------------------------------------------------

@@ -41,6 +41,7 @@ from protocol.messages import (
     Message,
     MessageError,
     Progress,
+    Ready,
     RxBatch,
     Sensed,
     Shutdown,
@@ -53,7 +54,7 @@ from protocol.messages import (
 
 ALL_TYPES: list[type[Message]] = [
     Beacon, RxBatch, Sensed, State, Command, Clock, Shutdown, Progress, Done, AgentExit,
-    AgentLost, Inject, InjectAck, AgentReport,
+    AgentLost, Inject, InjectAck, AgentReport, Ready,
 ]  # fmt: skip
 
 BEACON = Beacon(
@@ -110,6 +111,7 @@ SAMPLES: list[Message] = [
     InjectAck("req-2", False, "unknown robot 99", -1, 0.0),
     AgentReport(ids=(0, 1, 2), beacons=120, commands=360, dropped={"bad_mac": 3, "replayed": 1}),
     AgentReport(ids=(7,), beacons=0, commands=0, dropped={}),
+    Ready(ids=(5, 6, 7), digest="0f" * 32),
 ]
 
 
@@ -851,7 +853,6 @@ def test_the_table_covers_every_declared_message() -> None:
     assert set(ALL_TYPES) == set(MESSAGES)
     import protocol.messages as messages
 
-    assert not hasattr(messages, "Ready")  # unused, removed (issue 9)
     assert not hasattr(messages, "ChannelChange")  # the world's event of that name stays
 
 

@@ -22,14 +22,13 @@ from pathlib import Path
 import pytest
 
 from deploy import study_exec, study_report
-from deploy.config import load_scenario
+from deploy.config import config_digest, load_scenario
 from deploy.sweep import (
     StudyError,
     StudySpec,
     case_config,
     check_key,
     collide,
-    config_digest,
     load_study_file,
     merge_layers,
     parse_sweep,

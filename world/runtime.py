@@ -38,6 +38,7 @@ from protocol import keys
 from protocol.auth import Keyring, SecureTransport, counting
 from protocol.messages import (
     MAX_TEXT_CHARS,
+    SHUTDOWN_DONE,
     AgentExit,
     AgentLost,
     AgentReport,
@@ -49,6 +50,7 @@ from protocol.messages import (
     Inject,
     InjectAck,
     Progress,
+    Ready,
     Shutdown,
     decode_or_count,
     encode,
@@ -84,6 +86,7 @@ class WorldRuntime:
         event_log: EventLog | None = None,
         policy: FaultPolicy | None = None,
         keyring: Keyring | None = None,
+        digest: str | None = None,
     ) -> None:
         self.core = WorldCore(setup, event_log)
         self.run_id = run_id
@@ -96,6 +99,11 @@ class WorldRuntime:
         self.events = event_log
         self.policy = policy or FaultPolicy()
         self.keyring = keyring  # None: --insecure, payloads travel unauthenticated
+        # The digest of the world's resolved config (deploy.config.role_digest): an agent
+        # is ready once present and announcing the same one (None: no check, in process).
+        self.digest = digest
+        self._agreed: set[int] = set()  # robots whose present agent announced it
+        self._ready: set[int] = set()  # present, and agreed (or no check)
         self.faults = FaultRecord(setup.n)
         self.bad = BadMessageCounter()
         self.agents_alive: set[int] = set()
@@ -196,6 +204,8 @@ class WorldRuntime:
 
     def _agent_appeared(self, rid: int) -> None:
         self.agents_alive.add(rid)
+        if self.digest is None or rid in self._agreed:
+            self._ready.add(rid)
         pending = self._confirming.pop(rid, None)
         if pending is not None:
             pending.cancel()
@@ -209,6 +219,8 @@ class WorldRuntime:
 
     def _agent_vanished(self, rid: int) -> None:
         self.agents_alive.discard(rid)
+        self._ready.discard(rid)
+        self._agreed.discard(rid)  # a fresh agent announces its own
         if not self._started:
             log.warning("agent %d left before the run started", rid)
             return
@@ -337,11 +349,54 @@ class WorldRuntime:
         if self._reported >= self.agents_alive:
             self._reports_in.set()
 
+    def _on_ready(self, key: str, payload: bytes) -> None:
+        """An agent process announces its robots and its config's digest (SPEC §10)."""
+        msg = decode_or_count(payload, Ready, self.bad, log)
+        if msg is None:
+            return
+        n = self.core.setup.n
+        if not msg.ids or key.rpartition("/")[2] != str(msg.ids[0]):
+            self.bad.add("id_mismatch")
+            return
+        if not all(0 <= rid < n for rid in msg.ids):
+            self.bad.add("out_of_range:ids")
+            return
+        if self.digest is None:
+            return
+        if msg.digest != self.digest:
+            self._refuse(msg.ids, msg.digest)
+            return
+        self._agreed.update(msg.ids)
+        self._ready.update(rid for rid in msg.ids if rid in self.agents_alive)
+        if not self._started:
+            self._check_ready()
+
+    def _refuse(self, ids: tuple[int, ...], digest: str) -> None:
+        """The agent of ``ids`` resolved another configuration: before the start the run
+        cannot begin; after it, its robots fail (as under its failure policy)."""
+        reason = (
+            f"the agent of robot(s) {keys.compact_ids(ids)} resolved another configuration "
+            f"(digest {digest[:16]}, the world's {self.digest and self.digest[:16]}): start "
+            "every role with the same scenario, seed and flags (or the same --config)"
+        )
+        log.error("refused: %s", reason)
+        if self.events is not None:
+            self.events.log(self.core.t, "config_mismatch", robots=list(ids), digest=digest)
+        if not self._started:
+            if self._fatal is None:
+                self._fatal = RunAborted(reason)
+            self._all_alive.set()  # _wait_ready raises it
+            return
+        for rid in ids:
+            if self.core.alive[rid] and rid not in self._failed:
+                self._agent_lost(rid, "configuration digest differs from the world's")
+
     def _check_ready(self) -> None:
-        """Before the start: every robot's agent is present, or failed for good."""
+        """Before the start: every robot's agent is present (and agreed), or failed for
+        good."""
         # Both hold only ids 0..n-1; counted without building a set of n per arrival.
-        gone = len(self._gone_before_start - self.agents_alive)
-        if len(self.agents_alive) + gone >= self.core.setup.n:
+        gone = len(self._gone_before_start - self._ready)
+        if len(self._ready) + gone >= self.core.setup.n:
             self._all_alive.set()
 
     def _check_answered(self) -> None:
@@ -497,7 +552,7 @@ class WorldRuntime:
             else:
                 await self._run_realtime(progress_every)
             self.wall_s = time.perf_counter() - self._t0
-            self._shutdown_agents("done")
+            self._shutdown_agents(SHUTDOWN_DONE)
             self.core.finish()
             await self._collect_reports(REPORT_TIMEOUT_S)
             for reason, n in raw.drops.items():  # dropped unread by the transport (floods)
@@ -533,6 +588,7 @@ class WorldRuntime:
         tr.subscribe(keys.ctl(run, "agent_exit"), self._on_agent_exit)
         tr.subscribe(keys.ctl(run, "inject"), self._on_inject)
         tr.subscribe(keys.ctl_each(run, "report"), self._on_report)
+        tr.subscribe(keys.ctl_each(run, "ready"), self._on_ready)
         tr.watch_alive(keys.alive_all(run), self._on_alive)
         tr.watch_link(self._on_link)
         tr.declare_alive(keys.alive(run, "world", 0))
@@ -543,8 +599,15 @@ class WorldRuntime:
         except TimeoutError:
             gone = self.agents_alive | self._gone_before_start
             missing = sorted(set(range(self.core.setup.n)) - gone)
+            silent = sorted(self.agents_alive - self._ready)
+            parts = [f"{len(missing)} not present: {keys.compact_ids(missing)}"] if missing else []
+            if silent:
+                parts.append(
+                    f"{len(silent)} present but never announced their configuration "
+                    f"(ctl/ready): {keys.compact_ids(silent)}"
+                )
             raise TimeoutError(
-                f"{len(missing)} agent(s) not ready after {ready_timeout:.0f} s: {missing[:10]}"
+                f"agents not ready after {ready_timeout:.0f} s: {'; '.join(parts)}"
             ) from None
         self._raise_if_fatal()  # --on-agent-failure fail: an agent died before the start
         self._started = True

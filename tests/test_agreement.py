@@ -1,0 +1,97 @@
+"""Configuration agreement (SPEC §10): every role announces the digest of the config it
+resolved; the world refuses an agent whose digest is not its own, naming both."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from deploy.config import load_scenario, resolve, role_digest, with_overrides
+from tests.integration_util import REPO, run_cli
+
+SMALL = {"robots": 6, "duration": 3.0, "seed": 1}
+
+
+def _digest(**over: object) -> str:
+    return role_digest(resolve(with_overrides(load_scenario("paper"), **{**SMALL, **over})))
+
+
+def test_the_digest_is_what_makes_the_run() -> None:
+    base = _digest()
+    assert len(base) == 64 and int(base, 16) >= 0
+    assert _digest() == base  # resolved twice: the same
+    # What may differ between hosts: the run's label and how each host packs its agents.
+    cfg = resolve(with_overrides(load_scenario("paper"), **SMALL))
+    assert role_digest(replace(cfg, name="copy", agents_per_process=3, run_id="other")) == base
+    # What may not: the scenario, its seed, its flags.
+    for change in (
+        {"seed": 2},
+        {"robots": 7},
+        {"controller": "consensus"},
+        {"beacon_period": 0.2},
+        {"loss": 0.1},
+        {"deadline_s": 3.0},
+    ):
+        assert _digest(**change) != base, change
+
+
+def _cli(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+
+
+@pytest.mark.integration
+def test_the_world_refuses_an_agent_host_started_with_another_seed(tmp_path: Path) -> None:
+    """A router, the world and two agent hosts on loopback; the second host was given
+    --seed 2: the world ends before the first tick naming both digests and the robots,
+    metrics.json says so, and every role exits non-zero."""
+    from protocol.transport import free_loopback_port
+
+    d = tmp_path
+    for args in (
+        ["keygen", str(d / "swarm.key")],
+        ["keygen", "--from", str(d / "swarm.key"), "--ids", "0-2", str(d / "a.keys")],
+        ["keygen", "--from", str(d / "swarm.key"), "--ids", "3-5", str(d / "b.keys")],
+    ):
+        assert run_cli(args, 60).returncode == 0, args
+    port = free_loopback_port()
+    router = _cli("router", "--listen", f"tcp/127.0.0.1:{port}")
+    procs = [router]
+    try:
+        assert router.stdout is not None
+        while "listening" not in (line := router.stdout.readline()):
+            assert line, "the router exited"
+        common = ["--connect", f"tcp/127.0.0.1:{port}", "--robots", "6", "--duration", "3"]
+        common += ["--run-id", "agree", "--seed", "1"]
+        world = _cli("world", *common, "--swarm-key", str(d / "swarm.key"), "--out", str(d / "run"))
+        procs.append(world)
+        for ids, keys, seed in (("0-2", "a.keys", "1"), ("3-5", "b.keys", "2")):
+            agent = [*common, "--ids", ids, "--swarm-key", str(d / keys), "--seed", seed]
+            procs.append(_cli("agent", *agent, "--world-timeout", "30"))
+        codes = [p.wait(timeout=120) for p in procs[1:]]
+        world_out = world.communicate(timeout=30)[0]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+            p.communicate(timeout=30)
+    assert codes[0] == 1, world_out
+    assert codes[1:] == [1, 1]
+    theirs, ours = _digest(seed=2)[:16], _digest()[:16]
+    named = f"robot(s) 3-5 resolved another configuration (digest {theirs}, the world's {ours})"
+    assert named in world_out
+    metrics = json.loads((d / "run" / "metrics.json").read_text())
+    assert metrics["complete"] is False and named in metrics["incomplete_reason"]
+    events = [json.loads(line) for line in (d / "run" / "events.jsonl").read_text().splitlines()]
+    assert {"kind": "config_mismatch", "robots": [3, 4, 5]}.items() <= events[-2].items()
