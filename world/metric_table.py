@@ -687,7 +687,8 @@ METRICS: tuple[Metric, ...] = (
         spec=True,
         study=True,
         description="(beacon, receiver) pairs in range and lost (loss model, blackouts "
-        "and partitions).",
+        "and partitions, and receivers whose robot is dead: a failed or killed robot's "
+        "radio hears nothing).",
     ),
     Metric(
         name="observed_loss_rate",
@@ -701,7 +702,9 @@ METRICS: tuple[Metric, ...] = (
         summary=True,
         study=True,
         plot=True,
-        description="beacons_lost / beacons_in_range; null if nothing was in range.",
+        description="beacons_lost / beacons_in_range; null if nothing was in range. "
+        "Not the loss model's rate alone: beacons to dead robots and across blackouts "
+        "and partitions count (a lossless run with a killed robot reads > 0).",
     ),
     Metric(
         name="beacons_lost_in_transport",
