@@ -184,6 +184,8 @@ def spec_from_args(args: argparse.Namespace, out: Path | None = None) -> StudySp
     def pick(value: Any, default: Any) -> Any:
         return default if value is None else value
 
+    if args.scheduler is not None and pick(args.executor, base.executor) != "dask":
+        raise StudyError("--scheduler: a Dask scheduler's address; give --executor dask too")
     return StudySpec(
         scenario=pick(args.scenario, base.scenario),
         fixed=fixed,

@@ -382,6 +382,16 @@ def test_a_fixed_seed_with_a_list_of_seeds_is_an_error_not_ignored() -> None:
     ]
 
 
+def test_a_scheduler_without_the_dask_executor_is_an_error(tmp_path: Path) -> None:
+    """It was taken and ignored: the study ran here, and study.toml kept the address."""
+    out = tmp_path / "out"
+    args = ["study", "--out", str(out), "--robots", "2", "--duration", "1", "--seeds", "1"]
+    res = run_cli([*args, "--scheduler", "tcp://127.0.0.1:1"], 60)
+    assert res.returncode == 2
+    assert "--scheduler: a Dask scheduler's address; give --executor dask too" in res.stderr
+    assert not (out / "study.toml").exists()
+
+
 def test_a_study_or_scenario_file_that_is_not_text_is_named(tmp_path: Path) -> None:
     binary = tmp_path / "bin.toml"
     binary.write_bytes(b"\xff\xfe\x00 seeds = 2")
