@@ -426,6 +426,8 @@ def _move_earlier_run(out: Path, command: str, keep: tuple[str, ...] = ()) -> No
 
     if _in_progress(out):
         raise _in_progress_error(out, command)
+    if (out / "study.toml").is_file():  # deploy.study.STUDY_FILE (not imported: heavy)
+        raise UsageError(f"--out {out}: holds a study (study.toml); a run needs its own directory")
     inside = [f for f in keep if f and Path(f).resolve().is_relative_to(out.resolve())]
     if inside:
         return

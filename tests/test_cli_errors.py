@@ -201,6 +201,17 @@ def test_world_and_agent_refuse_bad_arguments(
     assert not Path("runs").exists()
 
 
+def test_a_run_into_a_study_directory_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """It used to write its outputs among the study's files (and a second run moved the
+    whole study aside)."""
+    (tmp_path / "study.toml").write_text("seeds = 2\n")
+    err = _fails([*RUN, "--out", str(tmp_path)], capsys)
+    assert f"--out {tmp_path}: holds a study (study.toml)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.toml"]
+
+
 @pytest.mark.parametrize("role", ["world", "agent"])
 def test_world_and_agent_that_cannot_join_their_router_say_so_in_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], role: str
