@@ -789,20 +789,24 @@ class WorldRuntime:
 
     def _never_heard_hint(self) -> str:
         """Why a present agent may never have answered: the failure reason's hint."""
+        short = f"a deadline of {self.deadline_s:g} s too short for a step"
         if self.keyring is None:
-            return "; its agent, though present, never sent a command (hung from the start?)"
+            return (
+                f"; its agent, though present, never sent a command (hung from the start? {short}?)"
+            )
         # Its token is up (tokens carry no MAC) but nothing it sent verified, or it could
         # not verify the world's states: the usual cause is an agent host given robot
         # keys derived from another swarm key.
         return (
-            "; its agent, though present, never sent a command that verified (robot keys "
-            "from another swarm key? its log counts the world's messages it dropped)"
+            "; its agent, though present, never sent a command that verified in time (robot "
+            f"keys from another swarm key? its log counts the world's messages it dropped; "
+            f"or {short}?)"
         )
 
     def _deadline_missed(self) -> None:
         core = self.core
         late = core.missing()
-        log.warning("tick %d: deadline %.1f s missed by %s", core.k, self.deadline_s, late)
+        log.warning("tick %d: deadline %g s missed by %s", core.k, self.deadline_s, late)
         if self.events is not None:
             self.events.log(core.t, "deadline_miss", robots=late)
         for rid in late:
