@@ -890,6 +890,16 @@ def warn_late_events(cfg: SwarmConfig) -> list[int]:
     late = []
     events = resolve_events(cfg.events, channel=ChannelConfig.from_dict(cfg.channel))
     for i, event in enumerate(events):
+        if event.time == cfg.world.duration:
+            _LOG.warning(
+                "scenario %s: [[events]][%d] (%s) at t = %g s is at the end of the run: it "
+                "changes only the final sample (a kill there leaves its robot out of the "
+                "final spread)",
+                cfg.name,
+                i,
+                event.type,
+                event.time,
+            )
         if event.time > cfg.world.duration:
             late.append(i)
             _LOG.warning(
@@ -902,6 +912,22 @@ def warn_late_events(cfg: SwarmConfig) -> list[int]:
                 cfg.world.duration,
             )
     return late
+
+
+def warn_short_ttl(cfg: SwarmConfig) -> bool:
+    """Log a warning if a neighbour's entry expires before its next beacon can come
+    (agent.ttl_periods < 1: the TTL is in units of ΔT); whether it did."""
+    ttl = cfg.agent.ttl_periods
+    if ttl >= 1.0:
+        return False
+    _LOG.warning(
+        "agent.ttl_periods = %g: a neighbour's entry expires after %g s, before its next "
+        "beacon (ΔT = %g s), so agents hold almost no neighbours",
+        ttl,
+        ttl * cfg.world.beacon_period,
+        cfg.world.beacon_period,
+    )
+    return True
 
 
 def resolve(cfg: SwarmConfig) -> SwarmConfig:
@@ -925,6 +951,7 @@ def resolve(cfg: SwarmConfig) -> SwarmConfig:
     packing = auto_packing(len(robots), clock=cfg.clock) if k == "auto" else k
     out = replace(cfg, robots=robots, agents_per_process=packing)
     warn_late_events(out)
+    warn_short_ttl(out)
     warn_unsafe_starts(out)
     warn_short_sensing(out)
     warn_outside_area(out)

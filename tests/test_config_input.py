@@ -119,6 +119,21 @@ def test_an_event_after_the_end_of_the_run_is_a_warning(caplog: pytest.LogCaptur
     assert "[[events]][0] (kill) at t = 500 s is after the end of the run" in caplog.text
 
 
+def test_an_event_at_the_end_and_a_short_ttl_are_warnings(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    text = SMALL + '[agent]\nttl_periods = 0.5\n[[events]]\ntype = "kill"\nt = 1.0\nrobot = 1\n'
+    with caplog.at_level(logging.WARNING):
+        cfg = _resolved(text)
+    assert cfg.events and cfg.agent.ttl_periods == 0.5
+    assert "[[events]][0] (kill) at t = 1 s is at the end of the run" in caplog.text
+    assert "agent.ttl_periods = 0.5: a neighbour's entry expires after 0.05 s" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        _resolved(SMALL)
+    assert caplog.text == ""
+
+
 def test_a_scenario_channel_change_keeps_the_delay_given_on_the_command_line() -> None:
     """lossy's change to 1 % Bernoulli loss names only the loss model: the delay and the
     jitter in force (the scenario's, or --delay / --jitter, or a study's sweep) go on."""
