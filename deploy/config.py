@@ -639,13 +639,16 @@ def with_overrides(cfg: SwarmConfig, **over: Any) -> SwarmConfig:
         for k in list(over)
         if k in {f.name for f in fields(AgentConfig)} and over[k] is not None
     }
+    loss = over.pop("loss", None)
     channel = channel_overrides(
         cfg.channel,
-        loss=over.pop("loss", None),
+        loss=loss,
         loss_model=over.pop("loss_model", None),
         delay=over.pop("delay", None),
         jitter=over.pop("jitter", None),
     )
+    if loss is not None:
+        _warn_loss_replaced(cfg, loss)
     top = {k: v for k, v in over.items() if v is not None}
     world = cfg.world
     robots = cfg.robots
@@ -674,6 +677,27 @@ def with_overrides(cfg: SwarmConfig, **over: Any) -> SwarmConfig:
     return replace(
         cfg, world=world, agent=agent, faults=faults, channel=channel, robots=robots, **top
     )
+
+
+def _warn_loss_replaced(cfg: SwarmConfig, loss: float) -> None:
+    """--loss sets the channel the run starts with; a scenario's channel change that names
+    a loss model replaces it from its time on (delay and jitter carry over): say so."""
+    for event in cfg.events:
+        change = event.get("channel") if isinstance(event, Mapping) else None
+        if (
+            event.get("type") == "channel_change"
+            and isinstance(change, Mapping)
+            and "loss" in change
+        ):
+            _LOG.warning(
+                "--loss %g holds until t = %s s, where scenario %s's channel_change sets "
+                "loss = %s (a channel change replaces the loss model; docs/world.md)",
+                loss,
+                event.get("t"),
+                cfg.name,
+                change["loss"],
+            )
+            return
 
 
 LOSS_MODELS = ("bernoulli", "gilbert_elliott", "distance")

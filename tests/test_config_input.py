@@ -134,6 +134,18 @@ def test_an_event_at_the_end_and_a_short_ttl_are_warnings(
     assert caplog.text == ""
 
 
+def test_loss_replaced_by_a_scenario_change_is_a_warning(caplog: pytest.LogCaptureFixture) -> None:
+    """lossy switches to 1 % Bernoulli at 30 s: --loss 0.3 holds only until then."""
+    with caplog.at_level(logging.WARNING):
+        with_overrides(load_scenario("lossy"), loss=0.3)
+    assert "--loss 0.3 holds until t = 30.0 s, where scenario lossy's channel_change" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        with_overrides(load_scenario("lossy"), delay=0.2)  # carried over: nothing to say
+        with_overrides(load_scenario("paper"), loss=0.3)
+    assert "holds until" not in caplog.text
+
+
 def test_a_scenario_channel_change_keeps_the_delay_given_on_the_command_line() -> None:
     """lossy's change to 1 % Bernoulli loss names only the loss model: the delay and the
     jitter in force (the scenario's, or --delay / --jitter, or a study's sweep) go on."""
