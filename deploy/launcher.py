@@ -116,7 +116,9 @@ def _keyed_specs(
 
 
 class _WorldMessages:
-    """What the launcher hears from the world: progress, shutdown and done."""
+    """What the launcher hears from the world: progress, shutdown and done; its
+    liveliness token and the launcher's own router link (``on_world_token``,
+    ``on_link``: the supervisor tells a hung world by them)."""
 
     def __init__(
         self,
@@ -138,6 +140,10 @@ class _WorldMessages:
         tr.subscribe(keys.ctl(run_id, "done"), self._done)
         self.on_agent_lost: Callable[[int, str], None] = lambda _robot, _reason: None
         tr.subscribe(keys.ctl(run_id, "agent_lost"), self._agent_lost)
+        self.on_world_token: Callable[[bool], None] = lambda _alive: None
+        self.on_link: Callable[[bool], None] = lambda _up: None
+        tr.watch_alive(keys.alive(run_id, "world", 0), lambda _k, alive: self.on_world_token(alive))
+        tr.watch_link(lambda up: self.on_link(up))
 
     def _progress(self, _key: str, payload: bytes) -> None:
         from protocol.messages import Progress, decode_or_count
@@ -371,9 +377,12 @@ def _supervisor(
         publish_exit=_ExitPublisher(tr, cfg.run_id),
         complete=(out_dir / "metrics.json").exists,
         world_reason=lambda: _world_end_reason(out_dir / "events.jsonl"),
+        connected=lambda: bool(tr.connected),
     )
     world.on_shutdown = sup.shutdown_seen
     world.on_agent_lost = sup.agent_lost
+    world.on_world_token = sup.world_token
+    world.on_link = sup.link_changed
     if starter.zygote is not None:
         sup.adopt(starter.zygote)
     return sup

@@ -18,6 +18,18 @@ by the zygote, or as subprocesses), watches every exit and decides what it means
   2**n`` seconds (n: restarts of that process so far), at most ``max_restarts`` times,
   then continues.
 
+A world that is there as a process but has **stopped** (SIGSTOP, a frozen host) is
+told by its liveliness token, which zenoh drops when the world's lease runs out
+(~10 s without its keep-alives), while the launcher's own router link stays up
+(:meth:`Supervisor.world_token`, :meth:`Supervisor.link_changed`): still running
+``world_gone_grace_s`` later, it is hung, killed (SIGKILL) and fails the run as a
+dead world would (``RunFailed`` naming it). A slow world keeps its token (zenoh's
+keep-alives run on its own threads, not the world's busy loop), so a long tick is
+never taken for a hang. Agents that exit while the world's token is gone (and the
+launcher's link is up) left because of the world (they judge it gone by the same
+token): their exits are held, not failures, until the world is judged; they go
+through the policy only if the world's token comes back.
+
 Once the world has said ``shutdown`` agents leaving is expected; once the run is done
 (:meth:`Supervisor.finish`) every exit is. Agents that cannot hear the shutdown
 because the router is gone are ended by the supervisor (:meth:`Supervisor.wait_exits`
@@ -46,6 +58,10 @@ log = logging.getLogger("swarm.supervisor")
 
 #: how long an exit status 0 may precede the world's `shutdown` or `done`, s
 DONE_GRACE_S = 2.0
+#: how long the world's process may outlive its liveliness token (the launcher's link
+#: up) before it counts as hung, s: a world ending normally closes its session and
+#: then writes what is left (its `end` line, the recording's index) and exits
+WORLD_GONE_GRACE_S = 5.0
 
 
 class RunFailed(RuntimeError):
@@ -111,7 +127,9 @@ class Supervisor:
     ``starter`` starts a spec; ``publish_exit`` sends an :class:`AgentExit` to the
     world (None: nowhere); ``complete()`` says whether the world's outputs are written;
     ``world_reason()`` the one-line reason a failed world gave (None: it gave none);
-    ``call_later`` is the loop's timer (injected by tests).
+    ``connected()`` whether the launcher's own session has a router link (a world
+    token lost without it is an outage, not a hang); ``call_later`` is the loop's
+    timer (injected by tests).
     """
 
     def __init__(
@@ -124,6 +142,8 @@ class Supervisor:
         world_reason: Callable[[], str | None] = lambda: None,
         call_later: Callable[..., Any] | None = None,
         done_grace_s: float = DONE_GRACE_S,
+        connected: Callable[[], bool] = lambda: True,
+        world_gone_grace_s: float = WORLD_GONE_GRACE_S,
     ) -> None:
         self.faults = faults
         self.starter = starter
@@ -154,6 +174,20 @@ class Supervisor:
         self._ended_for_world: dict[str, str] = {}
         self._watchers: set[asyncio.Future[int]] = set()
         self._starting: set[asyncio.Future[Child]] = set()
+        self._connected = connected
+        self._world_gone_grace = world_gone_grace_s
+        self._world_seen = False  # the world's liveliness token appeared once
+        self._world_here = False  # ... and is there now
+        self._world_judge: Any = None  # the pending judgment of a vanished token
+        #: the world was killed for hanging (its token gone, its process running)
+        self.world_hung = False
+        #: agent processes that ended while the world's token was gone (held)
+        self._left_with_world: list[Child] = []
+
+    @property
+    def world(self) -> Child | None:
+        """The world's process (None before it is started)."""
+        return next((c for c in self.children if c.role == "world"), None)
 
     @property
     def restarts(self) -> dict[str, int]:
@@ -185,7 +219,73 @@ class Supervisor:
         for timer in self._timers:
             timer.cancel()
         self._timers.clear()
+        self._cancel_world_judge()
         self.starter.close()
+
+    # --- the world's liveliness -------------------------------------------------------
+    def world_token(self, alive: bool) -> None:
+        """The world's liveliness token appeared (``alive``) or vanished. Vanished, it
+        is judged ``world_gone_grace_s`` later (see the module docstring)."""
+        self._world_here = alive
+        if alive:
+            self._world_seen = True
+            self._cancel_world_judge()
+            held, self._left_with_world = self._left_with_world, []
+            for agent in held:  # the world is back: they did not leave because of it
+                self._agent_lost(agent)
+        elif self._world_seen:
+            self._judge_world_later()
+
+    def link_changed(self, up: bool) -> None:
+        """The launcher's router link came back (``up``) or went: a world token still
+        missing once the link is back is judged again."""
+        if up and self._world_seen and not self._world_here:
+            self._judge_world_later()
+
+    def _world_away(self) -> bool:
+        """The world's token, present once, is gone now."""
+        return self._world_seen and not self._world_here
+
+    def _judge_world_later(self) -> None:
+        self._cancel_world_judge()
+        if not self.over:
+            self._world_judge = self._call_later(self._world_gone_grace, self._judge_world)
+
+    def _cancel_world_judge(self) -> None:
+        if self._world_judge is not None:
+            self._world_judge.cancel()
+            self._world_judge = None
+
+    def _judge_world(self) -> None:
+        """The world's token has been gone for the grace period: hung, if its process
+        runs on while the launcher's link is up and its outputs are not written."""
+        self._world_judge = None
+        world = self.world
+        if self.over or self.failure is not None or self._world_here or world is None:
+            return
+        if world.returncode is not None:
+            return  # it ended: its exit status decides
+        if not self._connected():
+            return  # the launcher's link is down too: an outage, judged when it is back
+        if self._complete():
+            return  # it wrote a complete run's outputs and is on its way out
+        grace = self._world_gone_grace
+        log.error(
+            "world (pid %s) is hung: its liveliness token has been gone for %g s while its "
+            "process runs on (stopped?); killing it (SIGKILL)",
+            world.pid,
+            grace,
+        )
+        signal_child(world, signal.SIGKILL)
+        self.world_hung = True
+        self.failure = RunFailed(
+            f"world hung: it stopped responding (its liveliness token gone for {grace:g} s "
+            f"while its process, pid {world.pid}, ran on); killed with SIGKILL "
+            f"(see {world.log_path})",
+            role="world",
+            name=world.name,
+        )
+        self.ended.set()
 
     async def wait_exits(self, timeout: float, router_up: bool = True) -> list[Child]:
         """Let the children exit by themselves; those still running after ``timeout`` s.
@@ -315,6 +415,13 @@ class Supervisor:
     def _agent_lost(self, agent: Child) -> None:
         """Apply the failure policy to an agent process that ended during the run."""
         if self.agents_leaving:
+            return
+        if self._world_away() and self._connected():
+            # It saw the world's token go, as we did, and left: the world's fault (judged
+            # in _judge_world), not the agent's — unless the world comes back.
+            msg = "%s exited with status %s after the world's liveliness token went: held"
+            log.info(msg, agent.name, agent.returncode)
+            self._left_with_world.append(agent)
             return
         assert agent.spec is not None
         policy = self.faults.on_agent_failure

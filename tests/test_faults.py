@@ -471,6 +471,54 @@ def test_killed_world_leaves_a_readable_partial_record(tmp_path: Path) -> None:
     assert processes_mentioning(f"swarm agent {run_id}") == []
 
 
+# --- the world hangs --------------------------------------------------------------------------
+
+
+def test_a_hung_world_is_killed_and_fails_the_run_naming_it(tmp_path: Path) -> None:
+    """SIGSTOP, not SIGKILL: the world's process lives on but does nothing. Its
+    liveliness token goes with its zenoh lease (~10 s); the launcher, whose own link is
+    up, kills it and ends the run as for a dead world (it used to wait forever, the
+    agents gone, each logged as a failure the run went on without)."""
+    run_id = "world-hung"
+    run = Run(["--scenario", str(scenario(tmp_path, 200.0)), "--run-id", run_id], tmp_path / "run")
+    run.wait_progress(0.3)
+    world = pid_of(f"swarm world {run_id}")
+    os.kill(world, signal.SIGSTOP)
+    try:
+        code, _, stderr = run.finish(timeout=90.0)
+    finally:
+        with suppress(ProcessLookupError):
+            os.kill(world, signal.SIGCONT)
+    assert code == 1, stderr[-3000:]
+    assert "FAILED: world hung: it stopped responding" in stderr, stderr[-3000:]
+    assert "the run goes on" not in stderr, stderr[-3000:]
+    m = run.metrics
+    assert m["complete"] is False and "stopped responding" in m["incomplete_reason"], m
+    assert m["ticks"] > 0 and m["duration_s"] > 0.0  # what was recorded, salvaged
+    assert m["agents_failed"] == 0, m["agent_failures"]
+    assert processes_mentioning(f"swarm world {run_id}") == []
+    assert processes_mentioning(f"swarm agent {run_id}") == []
+
+
+def test_a_world_paused_for_less_than_its_lease_is_not_taken_for_hung(tmp_path: Path) -> None:
+    """A world that does nothing for seconds (stopped for 4 s here, as a long tick on a
+    loaded machine would be busy) keeps its token, and the run completes."""
+    run_id = "world-paused"
+    run = Run(["--scenario", str(scenario(tmp_path, 200.0)), "--run-id", run_id], tmp_path / "run")
+    run.wait_progress(0.3)
+    world = pid_of(f"swarm world {run_id}")
+    os.kill(world, signal.SIGSTOP)
+    try:
+        stopped_at = time.monotonic()  # the fault's own length, on the wall clock
+        wait_for(lambda: time.monotonic() - stopped_at > 4.0, 10.0, "4 s of a stopped world")
+    finally:
+        os.kill(world, signal.SIGCONT)
+    code, _, stderr = run.finish()
+    assert code == 0, stderr[-3000:]
+    assert "hung" not in stderr
+    assert run.metrics["complete"] is True
+
+
 # --- live injection ----------------------------------------------------------------------------
 
 TEN = """
