@@ -50,6 +50,10 @@ log = logging.getLogger("swarm.launcher")
 
 #: after the world's `done`, how long the processes get to exit by themselves, s
 EXIT_TIMEOUT_S = 15.0
+#: a run failed while the world runs on (an agent's death under `fail`, which the world
+#: is told of and ends the run for, naming the agent; or the world's failed `done`):
+#: how long the world gets to record it and exit by itself before it is terminated, s
+WORLD_RECORD_TIMEOUT_S = 10.0
 
 
 def agent_groups(cfg: SwarmConfig) -> list[list[int]]:
@@ -140,6 +144,8 @@ class _WorldMessages:
         tr.subscribe(keys.ctl(run_id, "done"), self._done)
         self.on_agent_lost: Callable[[int, str], None] = lambda _robot, _reason: None
         tr.subscribe(keys.ctl(run_id, "agent_lost"), self._agent_lost)
+        #: the last progress heard: (tick, t in s)
+        self.last_progress: tuple[int, float] = (0, 0.0)
         self.on_world_token: Callable[[bool], None] = lambda _alive: None
         self.on_link: Callable[[bool], None] = lambda _up: None
         tr.watch_alive(keys.alive(run_id, "world", 0), lambda _k, alive: self.on_world_token(alive))
@@ -149,6 +155,8 @@ class _WorldMessages:
         from protocol.messages import Progress, decode_or_count
 
         p = decode_or_count(payload, Progress, self._bad, log)
+        if p is not None:
+            self.last_progress = (p.k, p.t)
         if p is not None and self._on_progress is not None:
             self._on_progress(
                 p.k,
@@ -248,10 +256,62 @@ async def _until_done(
     if stop.done():
         raise Interrupted(stop.result())
     if sup.failure is not None:
+        if sup.failure.role == "agent":
+            await _let_the_world_record(sup, stop)
         raise sup.failure
     sup.finish()
     # Without `done`: the world ended the run by exiting 0 with its outputs written.
     return done.result() if done.done() else Done(ok=True, reason="done", out_dir="")
+
+
+async def _let_the_world_record(sup: Supervisor, stop: asyncio.Future[int]) -> None:
+    """An agent's death failed the run (``fail``): the world, told of it
+    (``ctl/agent_exit``), ends the run itself, logging the failure and its reason
+    (`RunAborted: the agent of robot N failed: …`). Give it up to
+    :data:`WORLD_RECORD_TIMEOUT_S` to exit so (Ctrl-C cuts it short) instead of
+    terminating it first, which cut those lines off."""
+    world = sup.world
+    if world is None or world.returncode is not None:
+        return
+    log.info("waiting for the world to record the failure and end the run")
+    exited = asyncio.ensure_future(sup.world_exit(WORLD_RECORD_TIMEOUT_S))
+    try:
+        await asyncio.wait({exited, stop}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        exited.cancel()
+    if world.returncode is None and not stop.done():
+        log.warning("the world did not end the run %g s after the failure", WORLD_RECORD_TIMEOUT_S)
+
+
+def _record_agent_failure(sup: Supervisor, events: Path, at: tuple[int, float]) -> None:
+    """Under ``fail``, once every process is gone: the failed agent's robots get
+    their `agent_exit` and `agent_failed` lines in events.jsonl if the world, ended
+    before it heard of the death, did not log them (at ``at``, the last tick and time
+    the launcher heard of), so that the failure is in the salvaged metrics either way."""
+    from deploy.report import read_events
+    from world.faults import exit_reason
+
+    failure = sup.failure
+    if failure is None or failure.role != "agent" or sup.faults.on_agent_failure != "fail":
+        return
+    agent = next((c for c in sup.children if c.name == failure.name), None)
+    logged = read_events(events)
+    if agent is None or agent.spec is None or agent.returncode is None or logged is None:
+        return
+    failed = {e.get("robot") for e in logged if e.get("kind") == "agent_failed"}
+    missing = [rid for rid in agent.spec.ids if rid not in failed]
+    if not missing:
+        return
+    status, (k, t) = agent.returncode, at
+    why = f"agent process {exit_reason(status)}"
+    log.warning("the world did not record the failure of robot(s) %s: recording it", missing)
+    with open(events, "a", encoding="utf-8") as fh:
+        for rid in missing:
+            exit_line = {"t": t, "kind": "agent_exit", "robot": rid, "tick": k, "status": status}
+            exit_line |= {"reason": exit_reason(status), "restarting": False}
+            failed_line = {"t": t, "kind": "agent_failed", "robot": rid, "tick": k}
+            failed_line["reason"] = f"{why} (recorded by the launcher: the world did not)"
+            fh.write(json.dumps(exit_line) + "\n" + json.dumps(failed_line) + "\n")
 
 
 async def _collect(
@@ -268,6 +328,8 @@ async def _collect(
     the world's shutdown; the supervisor ends them (no failure: the run is complete)."""
     log_dir = sup.log_dir
     if not d.ok:
+        # Its `end` line is written after its `done`: let it exit by itself first.
+        await sup.world_exit(WORLD_RECORD_TIMEOUT_S)
         # A child that died (the zygote, say) is the cause; the world's reason would
         # only be what that did to it.
         raise sup.cause() or RunFailed(
@@ -447,7 +509,12 @@ async def launch(
             cfg, out_dir, connect, ready_timeout, swarm_key, access, tls_ca, live_port=live_port
         )
         await _start_roles(sup, specs)
-        d = await _until_done(sup, world.done, stop)
+        try:
+            d = await _until_done(sup, world.done, stop)
+        except RunFailed:
+            await sup.terminate()
+            _record_agent_failure(sup, out_dir / "events.jsonl", world.last_progress)
+            raise
         for reason, n in raw.drops.items():  # dropped unread by the transport
             if n:
                 bad.add(reason, n)

@@ -222,6 +222,15 @@ class Supervisor:
         self._cancel_world_judge()
         self.starter.close()
 
+    async def world_exit(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the world's process to end by itself; whether
+        it has (a world ending the run writes its `end` line before it exits)."""
+        world = self.world
+        if world is None:
+            return True
+        await _wait_for_exits([world], timeout)
+        return world.returncode is not None
+
     # --- the world's liveliness -------------------------------------------------------
     def world_token(self, alive: bool) -> None:
         """The world's liveliness token appeared (``alive``) or vanished. Vanished, it

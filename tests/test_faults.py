@@ -232,6 +232,68 @@ def test_killed_agent_under_fail_fails_the_run(tmp_path: Path) -> None:
     assert processes_mentioning("swarm agent faults-sim-fail") == []
 
 
+def test_under_fail_the_agents_failure_is_recorded_and_names_the_agent(tmp_path: Path) -> None:
+    """The launcher lets the world record the death it was told of, and end the run
+    for it, before it terminates the world: the failure is in events.jsonl and
+    metrics.json, and the world's `end` reason names the agent (it was "SystemExit:
+    143", or "CancelledError" with no agent_failed line at all, when the world was
+    SIGTERMed first)."""
+    run_id = "faults-fail-recorded"
+    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=200.0))
+    run = Run(
+        ["--scenario", str(sc), "--run-id", run_id, "--on-agent-failure", "fail"],
+        tmp_path / "run",
+    )
+    run.wait_progress(0.3)
+    os.kill(pid_of(f"swarm agent {run_id} 7"), signal.SIGKILL)
+    code, _, stderr = run.finish()
+    assert code == 1, stderr[-3000:]
+    assert "agent-7" in stderr or "robot 7" in stderr, stderr[-3000:]
+    events = run.events()
+    assert any(e["kind"] == "agent_exit" and e["robot"] == 7 for e in events), events[-5:]
+    assert any(e["kind"] == "agent_failed" and e["robot"] == 7 for e in events), events[-5:]
+    (end,) = [e for e in events if e["kind"] == "end"]
+    assert end["reason"].startswith("RunAborted: the agent of robot 7 failed"), end
+    m = run.metrics
+    assert m["complete"] is False
+    assert m["agents_failed"] == 1 and m["agent_failures"][0]["robot"] == 7, m["agent_failures"]
+    assert processes_mentioning(f"swarm agent {run_id}") == []
+    assert processes_mentioning(f"swarm world {run_id}") == []
+
+
+def test_under_fail_a_death_the_world_never_heard_of_is_still_recorded(tmp_path: Path) -> None:
+    """A world that cannot record the death (stopped, then killed at the teardown):
+    the launcher writes the agent's `agent_exit` and `agent_failed` lines itself, so
+    the salvaged metrics still hold the failure."""
+    run_id = "faults-fail-unheard"
+    run = Run(
+        [
+            *("--scenario", str(scenario(tmp_path, 200.0)), "--run-id", run_id),
+            *("--on-agent-failure", "fail"),
+        ],
+        tmp_path / "run",
+    )
+    run.wait_progress(0.3)
+    world = pid_of(f"swarm world {run_id}")
+    os.kill(world, signal.SIGSTOP)
+    try:
+        os.kill(pid_of(f"swarm agent {run_id} 3"), signal.SIGKILL)
+        code, _, stderr = run.finish(timeout=120.0)
+    finally:
+        with suppress(ProcessLookupError):
+            os.kill(world, signal.SIGCONT)
+    assert code == 1, stderr[-3000:]
+    assert "agent-3" in stderr, stderr[-3000:]
+    m = run.metrics
+    assert m["complete"] is False
+    assert m["agents_failed"] == 1, m
+    (failure,) = m["agent_failures"]
+    assert failure["robot"] == 3 and failure["status"] == -signal.SIGKILL, failure
+    assert "recorded by the launcher" in failure["reason"], failure
+    assert processes_mentioning(f"swarm world {run_id}") == []
+    assert processes_mentioning(f"swarm agent {run_id}") == []
+
+
 @pytest.mark.parametrize("policy", ["continue", "restart"])
 def test_an_agent_that_dies_before_the_start_does_not_hold_the_run(
     tmp_path: Path, policy: str
