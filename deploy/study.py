@@ -389,7 +389,7 @@ def run_study(args: argparse.Namespace) -> int:
     """`swarm study`: 0 when every case is ok, 1 if some failed, 2 for an invalid
     study, 130 when interrupted, 143 when terminated (the finished cases are kept and tabulated)."""
     from deploy import study_exec
-    from deploy.sweep import StudyError, plan_study, spec_to_toml
+    from deploy.sweep import StudyError, plan_study, sizes_text, spec_to_toml
 
     out = Path(args.out) if args.out else Path("runs") / f"study-{datetime.now(UTC):%Y%m%d-%H%M%S}"
     try:
@@ -408,9 +408,10 @@ def run_study(args: argparse.Namespace) -> int:
                 if not study_exec.is_finished(out / "cases" / c.id, c.digest)
             ]
             kept = len(runs) - len(todo)
-            sizes = " × ".join(f"{k} {n}" for k, n in plan_sizes(plan).items())
+            sizes = sizes_text(plan_sizes(plan))
+            n = len(plan.cases)
             print(
-                f"swarm study: {len(plan.cases)} cases ({sizes}), {kept} finished already, "
+                f"swarm study: {n} case{'' if n == 1 else 's'} ({sizes}), {kept} finished already, "
                 f"{len(todo)} to run ({spec.executor}) -> {out}",
                 file=sys.stderr,
             )

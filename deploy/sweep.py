@@ -625,6 +625,11 @@ def case_config(
         raise StudyError(str(exc) or type(exc).__name__) from exc
 
 
+def sizes_text(sizes: Mapping[str, int]) -> str:
+    """How many values each swept key has: "2 beacon_period values × 1 seed value"."""
+    return " × ".join(f"{n} {k} value{'' if n == 1 else 's'}" for k, n in sizes.items())
+
+
 @dataclass(frozen=True)
 class Case:
     """One row of the study: its position in the product, its swept values, and the
@@ -712,7 +717,7 @@ def plan_study(spec: StudySpec, progress: Callable[[int, int], None] | None = No
             raise StudyError(f"plot axis {axis!r}: not a swept key ({', '.join(names)})")
     total = math.prod(len(v) for v in sweep.values())
     if total > MAX_CASES:
-        sizes = " × ".join(f"{k} {len(v)}" for k, v in sweep.items())
+        sizes = sizes_text({k: len(v) for k, v in sweep.items()})
         raise StudyError(f"{total} cases ({sizes}): at most {MAX_CASES} in one study")
     with _once(logging.getLogger("deploy.config")):
         cases = _resolve_cases(doc, name, fixed, sweep, total, progress)

@@ -99,7 +99,10 @@ def test_a_study_too_big_to_plan_is_refused_at_once() -> None:
     with pytest.raises(StudyError, match=f"seeds: at most {MAX_CASES}"):
         StudySpec(seeds=10**20)
     many = [round(0.001 * i, 3) for i in range(400)]
-    with pytest.raises(StudyError, match=r"160000 cases \(channel.delay_s 400 × loss 400 × seed"):
+    with pytest.raises(
+        StudyError,
+        match=r"160000 cases \(400 channel.delay_s values × 400 loss values × 1 seed value\)",
+    ):
         plan_study(StudySpec(sweep={"channel.delay_s": many, "loss": many}))
 
 
