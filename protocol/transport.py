@@ -78,6 +78,7 @@ __all__ = [
     "DEFAULT_MAX_PAYLOAD_BYTES",
     "DROP_REASONS",
     "LEAN_RUNTIME",
+    "ROUTER_RUNTIME",
     "AliveToken",
     "EmbeddedRouter",
     "Inbox",
@@ -136,6 +137,19 @@ LEAN_RUNTIME: Final = (
 AGENT_RUNTIME: Final = (
     "(rx: (handover: app), net: (handover: app), acc: (handover: app), "
     "app: (worker_threads: 1), tx: (handover: app))"
+)
+#: zenoh's runtime for a process that runs a router, in place of :data:`LEAN_RUNTIME`
+#: (:class:`EmbeddedRouter` opens with it): the lean runtime with the rx work on a pool
+#: of its own, of two threads, instead of handed over to the one app thread. zenoh
+#: sets SO_LINGER 10 s on every TCP link, and the rx task that ends a link (its lease
+#: expired) makes the blocking close(2) on its own worker thread: when the peer is
+#: hung (SIGSTOPped, cut off) with data still unsent to it, that thread waits up to
+#: 10 s. On the lean runtime that thread is the process's only one: routing stopped
+#: for every peer (measured: 10 robots realtime, one agent stopped, 995 deadline
+#: misses and beacon p99 10 s; docs/faults.md, "A hung agent and the router").
+ROUTER_RUNTIME: Final = (
+    "(rx: (worker_threads: 2), net: (handover: app), acc: (handover: app), "
+    "app: (worker_threads: 1), tx: (worker_threads: 1))"
 )
 #: agents per process up to which :data:`AGENT_RUNTIME` is used (~1 KB each a tick)
 AGENT_RUNTIME_MAX_AGENTS: Final = 16
@@ -432,6 +446,25 @@ def _first_line(error: BaseException | None) -> str:
     return text.split(" at /", 1)[0][:200] or "no reason given"
 
 
+@contextlib.contextmanager
+def _router_runtime() -> Iterator[None]:
+    """While a router session opens: ``ZENOH_RUNTIME`` is :data:`ROUTER_RUNTIME` if it
+    was :data:`LEAN_RUNTIME` (what `swarm run` sets for itself and its children), then
+    back as it was. zenoh reads it when the process's first session opens, so this
+    decides the runtime only of a process whose first session is the router (the
+    launcher's, `swarm router`'s); a runtime of the user's own, or none (zenoh's
+    default pools, which have two rx threads), is left alone."""
+    before = os.environ.get("ZENOH_RUNTIME")
+    if before != LEAN_RUNTIME:
+        yield
+        return
+    os.environ["ZENOH_RUNTIME"] = ROUTER_RUNTIME
+    try:
+        yield
+    finally:
+        os.environ["ZENOH_RUNTIME"] = before
+
+
 class EmbeddedRouter:
     """A zenoh router inside this process, listening on ``<scheme>/<host>:<port>``.
 
@@ -440,7 +473,8 @@ class EmbeddedRouter:
     ``tcp`` or ``tls`` (which needs ``access.tls`` with a certificate and key);
     ``access`` (protocol.access) turns on authentication and access control. Use as a
     context manager or call :meth:`open` / :meth:`close`; close is bounded by
-    ``close_timeout_s``.
+    ``close_timeout_s``. In a process on :data:`LEAN_RUNTIME` whose first session this
+    is, zenoh runs on :data:`ROUTER_RUNTIME` (a hung peer must not stop the routing).
     """
 
     def __init__(
@@ -489,7 +523,9 @@ class EmbeddedRouter:
             port = self._port if self._port is not None else free_loopback_port()
             endpoint = f"{self._scheme}/{self._host}:{port}"
             try:
-                self._session = zenoh.open(router_config([endpoint], self._connect, self._access))
+                with _router_runtime():
+                    config = router_config([endpoint], self._connect, self._access)
+                    self._session = zenoh.open(config)
             except zenoh.ZError as exc:
                 last_error = exc
                 log.debug("router could not listen on %s: %s", endpoint, exc)

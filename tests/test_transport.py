@@ -809,8 +809,10 @@ def test_lean_runtime_applies_if_set_before_the_first_session(when: str, lean: b
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     pools = _thread_pools(env, when)
     # Default pools include rx, net and acc threads; the lean runtime hands them over
-    # to the single app worker.
-    assert ({"rx", "net", "acc"} & pools == set()) is lean, pools
+    # to the single app worker. The first session here is a router, which then runs
+    # on ROUTER_RUNTIME: the lean runtime with rx threads of its own.
+    assert ({"net", "acc"} & pools == set()) is lean, pools
+    assert not lean or "rx" in pools, pools
 
 
 # -------------------------------------------------------------------- bounded inbox
