@@ -708,8 +708,12 @@ def _endpoints(connect: str | None) -> list[str]:
 
 
 def _parse_ids(spec: str | None, n: int) -> list[int]:
-    if not spec:
+    if spec is None:
         return list(range(n))
+    if not spec.strip():
+        raise UsageError(
+            "--ids: empty; give robot ids such as 0-9 or 3,5 (or leave --ids out for all)"
+        )
     try:
         out = roles.parse_ids(spec)
     except ValueError as exc:

@@ -530,6 +530,8 @@ def load_scenario(path: Path | str | None) -> SwarmConfig:
             if not p.suffix:
                 file = resources.files("deploy.scenarios").joinpath(p.name + ".toml")
             if not file.is_file():
+                if p.is_dir():
+                    raise ConfigError(f"scenario: {path} is a directory, not a scenario file")
                 raise ConfigError(f"scenario: no such file {path} (and no shipped scenario)")
             source = file.name
     try:

@@ -201,6 +201,16 @@ def test_world_and_agent_refuse_bad_arguments(
     assert not Path("runs").exists()
 
 
+def test_a_scenario_directory_and_empty_ids_are_named(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    err = _fails([*RUN, "--scenario", str(tmp_path), "--out", str(tmp_path / "o")], capsys)
+    assert f"scenario: {tmp_path} is a directory, not a scenario file" in err
+    # --ids '' was taken for every robot
+    err = _fails(["agent", "--ids", "", "--connect", CONNECT, *SMALL], capsys)
+    assert "--ids: empty" in err
+
+
 def test_a_run_into_a_study_directory_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
