@@ -27,6 +27,7 @@ from world.metric_table import SUMMARY_ROWS
 
 if TYPE_CHECKING:
     from deploy.launcher import Zygote
+    from deploy.supervisor import RunFailed
 
 log = logging.getLogger("swarm.run")
 
@@ -214,8 +215,7 @@ def run_swarm(
     except RunFailed as exc:
         print(f"swarm run: FAILED: {exc}", file=sys.stderr)
         if exc.role == "world" or not (out / "metrics.json").exists():
-            reason = f"{exc.name or exc.role or 'a process'} died: {exc}"
-            write_partial_outputs(cfg, out, reason, figures, quiet)
+            write_partial_outputs(cfg, out, failure_reason(exc), figures, quiet)
         return 1
     _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
     return 0
@@ -239,6 +239,14 @@ def _finish(
     if not quiet:
         print_summary(metrics)
         print(f"run directory: {out}")
+
+
+def failure_reason(exc: RunFailed) -> str:
+    """metrics.json's ``incomplete_reason`` for a failed run: the failure (with the log
+    lines it quotes), led by the process that ended it unless it names it already
+    ("world hung: ...", not "world died: world hung: ...")."""
+    who = exc.name or exc.role or "a process"
+    return str(exc) if str(exc).startswith(who) else f"{who} died: {exc}"
 
 
 def density_metrics(cfg: SwarmConfig) -> dict[str, float]:

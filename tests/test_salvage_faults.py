@@ -224,14 +224,14 @@ def test_fault_replay_skips_what_does_not_fit() -> None:
 def test_nothing_recorded_still_leaves_metrics(
     recorded: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from deploy.rundir import _salvage
+    from deploy.rundir import write_partial_outputs
 
     cfg = _config(recorded)
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(cfg.to_json())
     reason = "agent-3 died: agent-3 exited with status 3 before the run finished"
-    _salvage(cfg, run, reason, figures=False, quiet=False)
+    write_partial_outputs(cfg, run, reason, figures=False, quiet=False)
     m = json.loads((run / "metrics.json").read_text())
     assert m["complete"] is False and m["incomplete_reason"] == reason
     assert (m["robots"], m["ticks"], m["duration_s"]) == (4, 0, 0.0)
@@ -260,7 +260,7 @@ def test_nothing_recorded_still_leaves_metrics(
             reason="agent process exit status 3 before the run started",
         )
         ev.log(0.0, "end", ok=False, reason="RunAborted: the agent of robot 3 failed")
-    _salvage(cfg, run, reason, figures=False, quiet=False)
+    write_partial_outputs(cfg, run, reason, figures=False, quiet=False)
     m = json.loads((run / "metrics.json").read_text())
     assert m["complete"] is False and m["degraded"] is True and m["agents_failed"] == 1
     (failure,) = m["agent_failures"]
@@ -269,7 +269,7 @@ def test_nothing_recorded_still_leaves_metrics(
     assert _row(capsys.readouterr().out, "agent failures") == "1"
 
     # Never raises: a run directory that is gone is reported, not fatal.
-    _salvage(cfg, tmp_path / "gone", reason, figures=False, quiet=True)
+    write_partial_outputs(cfg, tmp_path / "gone", reason, figures=False, quiet=True)
     assert "metrics.json not written" in capsys.readouterr().err
 
 
@@ -328,7 +328,7 @@ def test_an_agent_failing_the_start_under_fail_leaves_metrics(tmp_path: Path) ->
     assert m["robots"] == 6
     # What the world saw of it, if it was up in time.
     assert all(f["robot"] == 3 for f in m.get("agent_failures", []))
-    assert "INCOMPLETE: agent-3 died" in res.stdout
+    assert "INCOMPLETE: agent-3 exited with status 3" in res.stdout
     assert processes_mentioning(f"swarm agent {run_id}") == []
 
 
