@@ -393,10 +393,13 @@ def cmd_inject(args: argparse.Namespace) -> int:
         keyring = None
         if not args.insecure:
             if not args.swarm_key:
-                raise ValueError(
-                    "--swarm-key FILE is required (or --insecure): no swarm.key in the run "
-                    "directory (--run-dir)"
+                run_dir = Path(args.run_dir or Path("runs") / args.run_id)
+                where = (
+                    f"no swarm.key in the run directory {run_dir}"
+                    if run_dir.is_dir()
+                    else f"no run directory {run_dir} to find it in (--run-dir)"
                 )
+                raise ValueError(f"--swarm-key FILE is required (or --insecure): {where}")
             try:
                 keyring = Keyring(args.run_id, read_swarm_key(Path(args.swarm_key)))
             except UnicodeDecodeError:

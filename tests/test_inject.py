@@ -680,4 +680,8 @@ def test_cmd_inject_needs_the_swarm_key_or_insecure(
     monkeypatch.chdir(tmp_path)  # no runs/r1 to take the key from
     args = _cli().parse_args(["inject", "--run-id", "r1", "kill", "3"])
     assert args.func(args) == 2
-    assert "--swarm-key FILE is required" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--swarm-key FILE is required (or --insecure): no run directory runs/r1" in err
+    (tmp_path / "runs" / "r1").mkdir(parents=True)  # there, but without its key
+    assert args.func(_cli().parse_args(["inject", "--run-id", "r1", "kill", "3"])) == 2
+    assert "no swarm.key in the run directory runs/r1" in capsys.readouterr().err
