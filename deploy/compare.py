@@ -95,7 +95,33 @@ def _config_rows(runs: Sequence[RunSummary]) -> list[Row]:
         values = tuple(get(r.config, *path) for r in runs)
         texts = tuple("—" if v is None else str(v) for v in values)
         rows.append(Row(key, label, texts, values, len(set(texts)) > 1))
+    shown = {".".join(path) for _, _, path in fields}
+    flat = [_flat(r.config) for r in runs]
+    for key in sorted(set().union(*flat) - shown - _NOT_COMPARED):
+        values = tuple(f.get(key) for f in flat)
+        texts = tuple("—" if v is None else str(v) for v in values)
+        if len(set(texts)) > 1:  # every other setting the runs differ in, by its key
+            rows.append(Row(key, key, texts, values, True))
     return rows
+
+
+#: config keys not compared: the run's id, and the robots' placements and obstacles
+#: (which follow the seed and the scenario, compared above; their count is world.robots)
+_NOT_COMPARED = frozenset({"run_id", "robots", "obstacles"})
+
+
+def _flat(cfg: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """config.json as dotted keys (``world.beacon_period``); lists as JSON text."""
+    out: dict[str, Any] = {}
+    for key, value in cfg.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{name}."))
+        elif isinstance(value, list):
+            out[name] = json.dumps(value, sort_keys=True)
+        else:
+            out[name] = value
+    return out
 
 
 def compare_rows(runs: Sequence[RunSummary]) -> list[Row]:

@@ -114,3 +114,31 @@ def test_same_directory_names_get_their_parents(tmp_path: Path) -> None:
         d.mkdir(parents=True)
         (d / "metrics.json").write_text(json.dumps({"complete": True}))
     assert compare._names([compare.load_run(a), compare.load_run(b)]) == ["x/run", "y/run"]
+
+
+def test_every_setting_the_runs_differ_in_gets_a_row(tmp_path: Path) -> None:
+    """Beyond scenario, controller, seed, loss model, backend and clock: any other key of
+    config.json that differs (ΔT, a loss parameter...), by its dotted name; the robots'
+    placements and the run id are not compared."""
+    base = {
+        "name": "paper",
+        "run_id": "a",
+        "world": {"seed": 0, "beacon_period": 0.1, "robots": 4},
+        "agent": {"controller": "safe"},
+        "channel": {"loss": "none"},
+        "robots": [{"id": 0, "pos": [0.0, 0.0]}],
+    }
+    other = json.loads(json.dumps(base))
+    other["run_id"] = "b"
+    other["world"]["beacon_period"] = 0.5
+    other["channel"] = {"loss": "bernoulli", "p": 0.1}
+    other["robots"][0]["pos"] = [1.0, 0.0]
+    runs = [compare.RunSummary(tmp_path / n, n, {}, c) for n, c in (("a", base), ("b", other))]
+    rows = {r.key: r for r in compare.compare_rows(runs)}
+    assert rows["world.beacon_period"].texts == ("0.1", "0.5")
+    assert rows["world.beacon_period"].differs
+    assert rows["channel.p"].texts == ("—", "0.1")
+    assert rows["loss_model"].texts == ("none", "bernoulli")
+    for key in ("run_id", "world.robots", "world.seed", "channel.loss"):
+        assert key not in rows, key
+    assert not any("pos" in text for row in rows.values() for text in row.texts)  # placements
