@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import logging
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -298,7 +299,8 @@ async def run_agents(
     log.info("%d agent(s): %s handled %s", len(agents), what, where)
     runners = [AgentRunner(a, tr, run_id, clock, bad, direct) for a in agents]
     ready_key = keys.ctl(run_id, f"ready/{agents[0].params.id}")
-    ready = encode(Ready(ids=tuple(a.params.id for a in agents), digest=digest))
+    process = f"{socket.gethostname()}:{os.getpid()}"
+    ready = encode(Ready(ids=tuple(a.params.id for a in agents), digest=digest, process=process))
 
     def announce() -> None:
         try:

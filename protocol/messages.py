@@ -1635,10 +1635,12 @@ class Ready(Message):
     robots ``ids`` is ready, and ``digest`` is the SHA-256 (hex) of the configuration it
     resolved (deploy.config.role_digest). Sent each time the process sees the world
     arrive; the world refuses an agent whose digest is not its own (SPEC §10,
-    "Configuration agreement")."""
+    "Configuration agreement"). ``process`` names the process (``host:pid``), so that
+    two processes serving the same robots are told apart."""
 
     ids: tuple[int, ...] = int_list_field(max_len=MAX_BEACONS)
     digest: str = str_field(DIGEST_CHARS)
+    process: str = str_field(MAX_TEXT_CHARS, default="")
 
 
 @message(key="ctl/report/<id>")

@@ -51,14 +51,14 @@ def _cli(*args: str) -> subprocess.Popen[str]:
     )
 
 
-@pytest.mark.integration
-def test_the_world_refuses_an_agent_host_started_with_another_seed(tmp_path: Path) -> None:
-    """A router, the world and two agent hosts on loopback; the second host was given
-    --seed 2: the world ends before the first tick naming both digests and the robots,
-    metrics.json says so, and every role exits non-zero."""
+def _run_roles(
+    d: Path, agents: list[tuple[str, str, str]], duration: float = 3.0
+) -> tuple[list[int], str]:
+    """A router, the world (seed 1, robots 0-5) and one agent host per (ids, key file,
+    seed), started in that order on loopback; every role's exit status (world first)
+    and the world's output."""
     from protocol.transport import free_loopback_port
 
-    d = tmp_path
     for args in (
         ["keygen", str(d / "swarm.key")],
         ["keygen", "--from", str(d / "swarm.key"), "--ids", "0-2", str(d / "a.keys")],
@@ -72,11 +72,12 @@ def test_the_world_refuses_an_agent_host_started_with_another_seed(tmp_path: Pat
         assert router.stdout is not None
         while "listening" not in (line := router.stdout.readline()):
             assert line, "the router exited"
-        common = ["--connect", f"tcp/127.0.0.1:{port}", "--robots", "6", "--duration", "3"]
+        common = ["--connect", f"tcp/127.0.0.1:{port}", "--robots", "6"]
+        common += ["--duration", f"{duration:g}"]
         common += ["--run-id", "agree", "--seed", "1"]
         world = _cli("world", *common, "--swarm-key", str(d / "swarm.key"), "--out", str(d / "run"))
         procs.append(world)
-        for ids, keys, seed in (("0-2", "a.keys", "1"), ("3-5", "b.keys", "2")):
+        for ids, keys, seed in agents:
             agent = [*common, "--ids", ids, "--swarm-key", str(d / keys), "--seed", seed]
             procs.append(_cli("agent", *agent, "--world-timeout", "30"))
         codes = [p.wait(timeout=120) for p in procs[1:]]
@@ -86,12 +87,37 @@ def test_the_world_refuses_an_agent_host_started_with_another_seed(tmp_path: Pat
             if p.poll() is None:
                 p.terminate()
             p.communicate(timeout=30)
-    assert codes[0] == 1, world_out
-    assert codes[1:] == [1, 1]
+    return codes, world_out
+
+
+def _events(d: Path) -> list[dict]:
+    return [json.loads(line) for line in (d / "run" / "events.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.integration
+def test_the_world_refuses_an_agent_host_started_with_another_seed(tmp_path: Path) -> None:
+    """The second agent host was given --seed 2: the world ends before the first tick
+    naming both digests and the robots, metrics.json says so, and every role exits
+    non-zero."""
+    codes, world_out = _run_roles(tmp_path, [("0-2", "a.keys", "1"), ("3-5", "b.keys", "2")])
+    assert codes == [1, 1, 1], world_out
     theirs, ours = _digest(seed=2)[:16], _digest()[:16]
     named = f"robot(s) 3-5 resolved another configuration (digest {theirs}, the world's {ours})"
     assert named in world_out
-    metrics = json.loads((d / "run" / "metrics.json").read_text())
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["complete"] is False and named in metrics["incomplete_reason"]
-    events = [json.loads(line) for line in (d / "run" / "events.jsonl").read_text().splitlines()]
-    assert {"kind": "config_mismatch", "robots": [3, 4, 5]}.items() <= events[-2].items()
+    assert {"kind": "config_mismatch", "robots": [3, 4, 5]}.items() <= _events(tmp_path)[-2].items()
+
+
+@pytest.mark.integration
+def test_two_agent_processes_for_the_same_robots_are_named(tmp_path: Path) -> None:
+    """Robots 0-2 have two agent hosts: the run goes on (both answer), and the world says
+    so in its log and in events.jsonl, naming both processes. Both are started before
+    the host of 3-5, without which the run cannot start, and the run lasts long enough
+    for a late one to be heard during it."""
+    hosts = [("0-2", "a.keys", "1"), ("0-2", "a.keys", "1"), ("3-5", "b.keys", "1")]
+    codes, world_out = _run_roles(tmp_path, hosts, duration=20.0)
+    assert codes == [0, 0, 0, 0], world_out
+    (twice,) = [e for e in _events(tmp_path) if e["kind"] == "duplicate_agent"]
+    assert twice["robots"] == [0, 1, 2] and twice["process"] != twice["other"]
+    assert f"a second agent process ({twice['process']}) announced itself" in world_out

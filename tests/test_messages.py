@@ -111,7 +111,7 @@ SAMPLES: list[Message] = [
     InjectAck("req-2", False, "unknown robot 99", -1, 0.0),
     AgentReport(ids=(0, 1, 2), beacons=120, commands=360, dropped={"bad_mac": 3, "replayed": 1}),
     AgentReport(ids=(7,), beacons=0, commands=0, dropped={}),
-    Ready(ids=(5, 6, 7), digest="0f" * 32),
+    Ready(ids=(5, 6, 7), digest="0f" * 32, process="m2:4242"),
 ]
 
 

@@ -103,6 +103,7 @@ class WorldRuntime:
         # is ready once present and announcing the same one (None: no check, in process).
         self.digest = digest
         self._agreed: set[int] = set()  # robots whose present agent announced it
+        self._announcer: dict[int, str] = {}  # robot -> the process that announced it
         self._ready: set[int] = set()  # present, and agreed (or no check)
         self.faults = FaultRecord(setup.n)
         self.bad = BadMessageCounter()
@@ -221,6 +222,7 @@ class WorldRuntime:
         self.agents_alive.discard(rid)
         self._ready.discard(rid)
         self._agreed.discard(rid)  # a fresh agent announces its own
+        self._announcer.pop(rid, None)
         if not self._started:
             log.warning("agent %d left before the run started", rid)
             return
@@ -366,10 +368,37 @@ class WorldRuntime:
         if msg.digest != self.digest:
             self._refuse(msg.ids, msg.digest)
             return
+        self._check_single_agent(msg)
         self._agreed.update(msg.ids)
         self._ready.update(rid for rid in msg.ids if rid in self.agents_alive)
         if not self._started:
             self._check_ready()
+
+    def _check_single_agent(self, msg: Ready) -> None:
+        """Two processes announcing the same present robots both answer for them (the
+        world takes whichever command comes first): an error in the log and an event.
+        Not a refusal: a fresh agent may announce itself a moment before its dead
+        predecessor's token is gone, and a token does not say whose it is."""
+        twice = [
+            rid
+            for rid in msg.ids
+            if rid in self._agreed and self._announcer.get(rid, msg.process) != msg.process
+        ]
+        if twice:
+            other = self._announcer[twice[0]]
+            log.error(
+                "robot(s) %s: a second agent process (%s) announced itself while %s serves "
+                "them; both answer for them: stop one",
+                keys.compact_ids(twice),
+                msg.process,
+                other,
+            )
+            if self.events is not None:
+                self.events.log(
+                    self.core.t, "duplicate_agent", robots=twice, process=msg.process, other=other
+                )
+        for rid in msg.ids:
+            self._announcer[rid] = msg.process
 
     def _refuse(self, ids: tuple[int, ...], digest: str) -> None:
         """The agent of ``ids`` resolved another configuration: before the start the run
