@@ -325,6 +325,26 @@ def test_a_swarm_with_no_live_robot_has_not_converged() -> None:
     assert dead.computed()["velocity_spread_initial"] is None
 
 
+def test_a_tick_with_no_live_robot_is_no_connected_graph() -> None:
+    """Two robots out of each other's range: disconnected at tick 0, then one alone
+    (connected, trivially), then none: the fraction is over the two ticks with a live
+    robot (it read 2/3 when a dead swarm counted as connected); all dead, it is null."""
+    apart = [[0.0, 0.0], [50.0, 0.0]]
+    acc = _acc(2)
+    for k, alive in enumerate([[True, True], [True, False], [False, False]]):
+        _tick(acc, k, apart, alive=np.array(alive))
+    out = acc.computed()
+    assert out["physical_connected_fraction"] == 0.5
+    assert out["lmst_connected_fraction"] == 0.5
+    dead = _acc(2)
+    _tick(dead, 0, apart, alive=np.array([False, False]))
+    assert dead.computed()["physical_connected_fraction"] is None
+    assert dead.computed()["lmst_connected_fraction"] is None
+    assert metric_table.metric("physical_connected_fraction").text(dead.computed()) == (
+        "no live robot"
+    )
+
+
 def test_connectivity_fractions_on_hand_made_graphs() -> None:
     acc = _acc(4, comm_range=np.array([1.5, 1.5, 1.5, 1.0]))
     line = [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]
@@ -369,7 +389,7 @@ def test_graph_metrics_match_networkx(n: int, seed: int) -> None:
     phys_conn = lmst_conn = reported_conn = both = 0
     deg_sum = ldeg_sum = real_sum = alive_sum = 0
     max_deg = 0
-    ticks = 4
+    ticks, graph_ticks = 4, 0
     for k in range(ticks):
         pos = rng.uniform(0, 6, (n, 2))
         alive = rng.random(n) > 0.2
@@ -390,6 +410,9 @@ def test_graph_metrics_match_networkx(n: int, seed: int) -> None:
         r = nx.Graph()  # the realised ones: both ends within range
         r.add_nodes_from(live)
         r.add_edges_from((i, j) for i, j in h.edges if g.has_edge(i, j))
+        if not live:  # no graph: the tick counts for no fraction
+            continue
+        graph_ticks += 1
         pc = len(live) <= 1 or nx.is_connected(g)
         lc = len(live) <= 1 or nx.is_connected(r)
         phys_conn += pc
@@ -402,10 +425,15 @@ def test_graph_metrics_match_networkx(n: int, seed: int) -> None:
         alive_sum += len(live)
         max_deg = max([max_deg] + [len(logical[i]) for i in live])
     out = acc.computed()
-    assert out["physical_connected_fraction"] == pytest.approx(phys_conn / ticks)
-    assert out["lmst_connected_fraction"] == pytest.approx(lmst_conn / ticks)
-    assert out["lmst_connected_fraction_reported"] == pytest.approx(reported_conn / ticks)
-    assert out["lmst_connected_fraction"] <= out["physical_connected_fraction"]
+
+    def fraction(count: int) -> float | None:
+        return count / graph_ticks if graph_ticks else None
+
+    assert out["physical_connected_fraction"] == pytest.approx(fraction(phys_conn))
+    assert out["lmst_connected_fraction"] == pytest.approx(fraction(lmst_conn))
+    assert out["lmst_connected_fraction_reported"] == pytest.approx(fraction(reported_conn))
+    if graph_ticks:
+        assert out["lmst_connected_fraction"] <= out["physical_connected_fraction"]
     expect_when = both / phys_conn if phys_conn else None
     assert out["lmst_connected_when_physical"] == pytest.approx(expect_when)
     if alive_sum:
@@ -762,7 +790,7 @@ def test_a_missing_value_reads_as_what_it_is() -> None:
     assert latency.text(sim) == latency.text({"complete": True}) == "not measured"  # inproc
     one_tick = {"complete": True, "ticks": 1, "lmst_connected_fraction": None}
     assert metric_table.metric("lmst_connected_fraction").text(one_tick) == (
-        "no tick after discovery"
+        "no live tick after discovery"
     )
     table = metric_table.markdown_table()
     assert "Null reads “not converged” in the summary." in table

@@ -514,14 +514,16 @@ METRICS: tuple[Metric, ...] = (
         label="physical graph connected (fraction of ticks)",
         fmt="{:.3f}",
         nullable=True,
+        none_text="no live robot",
         origin=_A,
         spec=True,
         summary=True,
         study=True,
         plot=True,
         description="Fraction of ticks in which the physical graph on the live robots "
-        "(edge iff ‖r_ij‖ ≤ min(l^R_i, l^R_j)) is connected; 0 or 1 live robots count "
-        "as connected.",
+        "(edge iff ‖r_ij‖ ≤ min(l^R_i, l^R_j)) is connected, over the ticks with a live "
+        "robot (1 live robot counts as connected; a tick with none counts for neither); "
+        "null if no tick had one.",
     ),
     Metric(
         name="lmst_connected_fraction",
@@ -529,17 +531,18 @@ METRICS: tuple[Metric, ...] = (
         label="LMST connected, realised links (fraction of ticks)",
         fmt="{:.3f}",
         nullable=True,
-        none_text="no tick after discovery",
+        none_text="no live tick after discovery",
         origin=_A,
         spec=True,
         summary=True,
         study=True,
         plot=True,
-        description="Fraction of ticks after the discovery phase in which the logical "
+        description="Fraction of ticks after the discovery phase (with a live robot) in "
+        "which the logical "
         "graph is connected, on realised links: {i, j} with j ∈ LN_i as reported, both "
         "live and both within range at that tick, ‖r_ij‖ ≤ min(l^R_i, l^R_j). An entry "
         "of LN_i whose robot has already left the range is no link. Null without a tick after "
-        "the discovery phase.",
+        "the discovery phase with a live robot.",
     ),
     Metric(
         name="lmst_connected_fraction_reported",

@@ -173,6 +173,7 @@ class MetricsAccumulator:
     def _start_counts(self) -> None:
         """The running totals, all empty before the first tick."""
         self._logical_ticks = 0
+        self._graph_ticks = 0  # ticks with a live robot
         self._logical_alive_sum = 0
         self._phys_connected_after = 0
         self._ticks = 0
@@ -314,8 +315,13 @@ class MetricsAccumulator:
         links: NDArray[np.int64],
         near: tuple[NDArray[np.int64], NDArray[np.float64]],
     ) -> None:
-        """The physical graph and the logical graph (realised and as reported)."""
+        """The physical graph and the logical graph (realised and as reported). A tick
+        with no live robot has no graph: it counts for neither (a swarm whose robots all
+        died was not "connected" then)."""
         n = self._n
+        if not live.any():
+            return
+        self._graph_ticks += 1
         phys_links = physical_links(p, self._comm, live, near=near)
         phys = is_connected(n, live, phys_links)
         self._phys_connected += phys
@@ -578,7 +584,7 @@ class MetricsAccumulator:
             "velocity_spread_threshold": self._threshold,
             "convergence_time_s": convergence_time(t, spread, self._threshold),
             "discovery_s": self._discovery_s,
-            "physical_connected_fraction": _ratio(self._phys_connected, self._ticks),
+            "physical_connected_fraction": _ratio(self._phys_connected, self._graph_ticks),
             "lmst_connected_fraction": _ratio(self._lmst_connected, logical_ticks),
             "lmst_connected_fraction_reported": _ratio(
                 self._lmst_reported_connected, logical_ticks
