@@ -453,3 +453,14 @@ def test_transmit_many_validates_arguments() -> None:
     src, receivers, times = ch.transmit_many([], 0.0, pos, [], tree)
     assert src.size == receivers.size == times.size == 0
     assert ch.totals()["sent"] == 0
+
+
+def test_a_misspelt_channel_key_gets_a_suggestion() -> None:
+    """`delay = 0.1` in [channel] (the key is delay_s) was "unknown key for loss model
+    'none'", which reads as if the loss model were at fault."""
+    with pytest.raises(ValueError, match=r"^delay: unknown key .* \(did you mean 'delay_s'\?\)$"):
+        ChannelConfig.from_dict({"delay": 0.1})
+    with pytest.raises(ValueError, match=r"\(did you mean 'loss_bad'\?\)$"):
+        ChannelConfig.from_dict({"loss": "gilbert_elliott", "p_gb": 0.1, "p_bg": 0.2, "los_bad": 1})
+    with pytest.raises(ValueError, match=r"^zzz: unknown key for loss model 'none'$"):
+        ChannelConfig.from_dict({"zzz": 1})

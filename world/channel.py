@@ -8,6 +8,7 @@ delay model (s). Every random draw comes from the `numpy.random.Generator` hande
 
 from __future__ import annotations
 
+import difflib
 import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -226,7 +227,13 @@ class ChannelConfig:
         unknown = sorted(str(k) for k in d if k not in allowed)
         if unknown:
             owners = [m for m in sorted(_LOSS_MODELS) if unknown[0] in _REQUIRED[m] + _OPTIONAL[m]]
-            hint = f' (a key of {owners[0]!r}: set loss = "{owners[0]}" too)' if owners else ""
+            if owners:
+                hint = f' (a key of {owners[0]!r}: set loss = "{owners[0]}" too)'
+            else:
+                every = {"loss", *_DELAY_KEYS, *(k for m in _LOSS_MODELS for k in _REQUIRED[m])}
+                every |= {k for m in _LOSS_MODELS for k in _OPTIONAL[m]}
+                near = difflib.get_close_matches(unknown[0], sorted(every), n=1)
+                hint = f" (did you mean {near[0]!r}?)" if near else ""
             raise ValueError(f"{unknown[0]}: unknown key for loss model {name!r}{hint}")
         for key in _REQUIRED[name]:
             if key not in d:
