@@ -306,7 +306,7 @@ def _report(out: Path, plan: Plan, rows: list[dict], summary: list[dict], plots:
 def write_outputs(out: Path, plan: Plan, replot: bool = False) -> tuple[list[dict], list[str]]:
     """cases.csv, summary.csv, the plots and report.md of the study directory ``out``
     from what its case directories hold; returns (the case rows, the plot paths)."""
-    from deploy.study_report import aggregate, summary_columns, write_csv
+    from deploy.study_report import aggregate, identical_groups, summary_columns, write_csv
     from world.metric_table import STUDY_COLUMNS
 
     rows = _rows(out, plan)
@@ -315,6 +315,13 @@ def write_outputs(out: Path, plan: Plan, replot: bool = False) -> tuple[list[dic
     )
     summary = aggregate(rows, plan.by, STUDY_COLUMNS)
     write_csv(out / "summary.csv", summary_columns(plan.by, STUDY_COLUMNS), summary)
+    for group in identical_groups(summary, plan.by):
+        print(
+            f"swarm study: the seeds{f' of {group}' if group else ''} gave identical runs "
+            "(every metric the same): "
+            "nothing in this scenario depends on the seed there, so its ± 0 is no replication",
+            file=sys.stderr,
+        )
     plots: list[str] = []
     if any(r["status"] == "ok" for r in rows):
         try:

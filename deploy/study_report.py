@@ -135,6 +135,25 @@ def aggregate(
     return out
 
 
+def identical_groups(summary: Sequence[Mapping[str, Any]], by: Sequence[str]) -> list[str]:
+    """The summary rows (as "key=value, ..." of ``by``; "" if nothing but the seed is
+    swept) whose ok cases, two or more, gave
+    the same value of every metric that is not timed on the wall clock: seeds that change
+    nothing (explicit robots on a lossless channel without jitter), whose ± 0 is no
+    replication."""
+    from world.metric_table import STUDY_COLUMNS, metric
+
+    compared = [m for m in STUDY_COLUMNS if not metric(m).wall_clock]
+    out = []
+    for row in summary:
+        if int(row.get("ok") or 0) < 2:
+            continue
+        stds = [row.get(f"{m}_std") for m in compared if (row.get(f"{m}_n") or 0) >= 2]
+        if stds and all(s == 0.0 for s in stds):
+            out.append(", ".join(f"{k}={row[k]}" for k in by))
+    return out
+
+
 def metric_value(value: Any) -> int | float | bool | None:
     """A metrics.json value as a study cell: a finite number (or a bool) as it is,
     anything else — None, NaN, ±Infinity, a string, a list — None (missing), so that no

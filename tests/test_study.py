@@ -437,6 +437,27 @@ def test_aggregate_one_row_per_combination_over_ok_cases() -> None:
     ]
 
 
+def test_seeds_that_change_nothing_are_named() -> None:
+    """Two ok seeds with every metric (bar the wall-clock ones) the same: no replication."""
+    from world.metric_table import STUDY_COLUMNS
+
+    def row(loss: str, seed: str, **metrics: float) -> dict:
+        return {"loss": loss, "seed": seed, "status": "ok", **metrics}
+
+    rows = [
+        row("0", "0", collisions=0, wall_total_s=1.0),
+        row("0", "1", collisions=0, wall_total_s=2.0),  # the same but for the wall clock
+        row("0.5", "0", collisions=0),
+        row("0.5", "1", collisions=1),
+        row("0.9", "0", collisions=0),  # one ok case: nothing to say
+    ]
+    summary = study_report.aggregate(rows, ["loss"], STUDY_COLUMNS)
+    assert study_report.identical_groups(summary, ["loss"]) == ["loss=0"]
+    assert study_report.identical_groups(
+        study_report.aggregate(rows[:2], [], STUDY_COLUMNS), []
+    ) == [""]
+
+
 def test_report_md_links_the_plots_and_tabulates_the_summary(tmp_path: Path) -> None:
     summary = study_report.aggregate(
         [
