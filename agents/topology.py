@@ -115,8 +115,16 @@ def _check_positions(positions: object) -> NDArray[np.float64]:
     return xy
 
 
-def _check_ranges(comm_range: float | ArrayLike, n: int) -> NDArray[np.float64]:
-    """Communication ranges (m) as an (n,) array; a scalar applies to every node."""
+def _check_ranges(
+    comm_range: float | ArrayLike | Mapping[int, float], n: int
+) -> NDArray[np.float64]:
+    """Communication ranges (m) as an (n,) array; a scalar applies to every node, a
+    mapping id -> range (as lmst_neighbors takes) must hold every id 0..n-1."""
+    if isinstance(comm_range, Mapping):
+        missing = [i for i in range(n) if i not in comm_range]
+        if missing:
+            raise ValueError(f"comm_range: no range for node(s) {missing[:10]}")
+        comm_range = [comm_range[i] for i in range(n)]
     try:
         ranges = np.asarray(comm_range, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -299,14 +307,14 @@ def lmst_neighbors(
 
 def lmst_topology(
     positions: ArrayLike,
-    comm_range: float | ArrayLike,
+    comm_range: float | ArrayLike | Mapping[int, float],
     variant: str = "directed",
 ) -> list[set[int]]:
     """LMST topology of a whole swarm, computed node by node as each robot would.
 
     Args:
         positions: (N, 2) array of positions in m; ids are row indices.
-        comm_range: l^R in m, a scalar or an (N,) array.
+        comm_range: l^R in m, a scalar, an (N,) array or a mapping id -> range.
         variant: ``"directed"`` (LN_i as is, the paper's ``R_i -> R_j``), ``"plus"``
             (i-j kept if i->j or j->i) or ``"minus"`` (kept iff i->j and j->i).
 
@@ -384,7 +392,7 @@ def physical_topology(positions: ArrayLike, comm_range: float | ArrayLike) -> li
 
     Args:
         positions: (N, 2) array in m; ids are row indices.
-        comm_range: l^R in m, a scalar or an (N,) array.
+        comm_range: l^R in m, a scalar, an (N,) array or a mapping id -> range.
     """
     xy = _check_positions(positions)
     n = xy.shape[0]

@@ -674,7 +674,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
-    roles.set_title(f"swarm router {args.listen}")
+    # `swarm <role> <run-id> ...` (SPEC §3) when it serves one run; else its endpoint
+    served = [args.run_id] if args.run_id else []
+    roles.set_title(" ".join(["swarm router", *served, args.listen]))
     try:
         router.open()
     except TransportError as exc:

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from agents.topology import (
     DISTANCE_RESOLUTION_M,
+    VARIANTS,
     apply_variant,
     connected_components,
     is_connected,
@@ -421,3 +422,15 @@ def test_local_tree_rows_equal_lmst_neighbors(seed: int, n: int) -> None:
     rows, radius = local_tree_rows(xy, ranges, centre)
     assert set(rows) == expected
     assert radius == transmission_radius(centre, positions, expected)
+
+
+def test_lmst_topology_takes_a_mapping_of_ranges_as_lmst_neighbors_does() -> None:
+    rng = np.random.default_rng(5)
+    pos = rng.uniform(0.0, 6.0, (12, 2))
+    ranges = rng.uniform(1.5, 4.0, 12)
+    by_id = {i: float(r) for i, r in enumerate(ranges)}
+    for variant in VARIANTS:
+        assert lmst_topology(pos, by_id, variant) == lmst_topology(pos, ranges, variant)
+    assert physical_topology(pos, by_id) == physical_topology(pos, ranges)
+    with pytest.raises(ValueError, match=r"comm_range: no range for node\(s\) \[11\]"):
+        lmst_topology(pos, {i: 2.0 for i in range(11)})
