@@ -641,10 +641,12 @@ class WorldRuntime:
         self._raise_if_fatal()  # --on-agent-failure fail: an agent died before the start
         self._started = True
         n, failed = self.core.setup.n, len(self._gone_before_start)
+        agreed = f", every one on configuration {self.digest[:16]}" if self.digest else ""
         if failed:
-            log.warning("%d agents ready, %d failed before the start; starting", n - failed, failed)
+            msg = "%d agents ready%s, %d failed before the start; starting"
+            log.warning(msg, n - failed, agreed, failed)
         else:
-            log.info("all %d agents ready; starting (%s clock)", n, self.clock)
+            log.info("all %d agents ready%s; starting (%s clock)", n, agreed, self.clock)
 
     async def _collect_reports(self, timeout: float) -> None:
         """After the shutdown: every present agent's report, or what came in ``timeout``."""
