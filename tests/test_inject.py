@@ -138,7 +138,7 @@ def test_parse_channel_file(tmp_path: Path) -> None:
         (["partition", "--groups", "0-3/"], "--groups"),
         (["loss"], "P"),
         (["loss", "1.5"], "must be in"),
-        (["loss", "1", "--model", "gilbert_elliott"], "must be < 1"),
+        (["loss", "1", "--model", "gilbert_elliott"], "1 with gilbert_elliott: at most 0.8"),
         (["loss", "0.1", "--model", "nope"], "invalid choice"),
         (["channel"], "--file"),
     ],
