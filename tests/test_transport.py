@@ -720,7 +720,7 @@ def test_sync_open_fails_fast_without_router() -> None:
 # ----------------------------------------------------------------------- runtime
 
 _THREADS_AFTER_OPEN = """
-import json, os, sys
+import json, os, sys, time
 import zenoh  # imported first, as the zygote does before it forks
 from protocol.transport import EmbeddedRouter, SyncTransport, lean_runtime_env
 when = sys.argv[1]
@@ -737,10 +737,19 @@ def comm(task):
             return f.read().strip()
     except FileNotFoundError:
         return None
-names = sorted(n for n in map(comm, os.listdir("/proc/self/task")) if n is not None)
+def names():
+    return sorted(n for n in map(comm, os.listdir("/proc/self/task")) if n is not None)
+# zenoh starts a pool's threads when it first runs a task there: the router's rx task of
+# the client's link may start a moment after the client's open returns (a loaded host).
+# Only the lean router runtime's rx threads are waited for (the other runtimes have them
+# from the start, or none at all).
+deadline = time.monotonic() + (10.0 if when == "before_first_session" else 0.0)
+while not any(n.startswith("rx") for n in names()) and time.monotonic() < deadline:
+    time.sleep(0.02)  # a poll on the condition, bounded by the deadline
+found = names()
 client.close()
 router.close()
-print(json.dumps(names))
+print(json.dumps(found))
 """
 
 
