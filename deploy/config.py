@@ -1052,9 +1052,17 @@ def config_digest(cfg: SwarmConfig, leave_out: tuple[str, ...] = ("run_id",)) ->
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-#: what may differ between the roles of one run: its label, and how this host packs
-#: its agents (the run id must be the same, or they would not hear each other)
-ROLE_DIGEST_LEAVES_OUT: tuple[str, ...] = ("run_id", "name", "backend", "agents_per_process")
+#: what may differ between the roles of one run: its label, how this host packs its
+#: agents, and how the run is supervised (the world's deadline and the fault policy,
+#: which no agent acts on); the run id must be the same, or they would not hear each other
+ROLE_DIGEST_LEAVES_OUT: tuple[str, ...] = (
+    "run_id",
+    "name",
+    "backend",
+    "agents_per_process",
+    "deadline_s",
+    "faults",
+)
 
 
 def role_digest(cfg: SwarmConfig) -> str:

@@ -28,6 +28,8 @@ def test_the_digest_is_what_makes_the_run() -> None:
     # What may differ between hosts: the run's label and how each host packs its agents.
     cfg = resolve(with_overrides(load_scenario("paper"), **SMALL))
     assert role_digest(replace(cfg, name="copy", agents_per_process=3, run_id="other")) == base
+    # ... and how the run is supervised: the world's deadline, the fault policy.
+    assert _digest(deadline_s=3.0, on_agent_failure="fail") == base
     # What may not: the scenario, its seed, its flags.
     for change in (
         {"seed": 2},
@@ -35,7 +37,8 @@ def test_the_digest_is_what_makes_the_run() -> None:
         {"controller": "consensus"},
         {"beacon_period": 0.2},
         {"loss": 0.1},
-        {"deadline_s": 3.0},
+        {"comm_range": 5.0},
+        {"clock": "realtime"},
     ):
         assert _digest(**change) != base, change
 
