@@ -68,6 +68,8 @@ log = logging.getLogger("swarm.world")
 
 #: how long the world waits for the agents' reports after the shutdown, s
 REPORT_TIMEOUT_S = 2.0
+#: how long every agent may be present with some not having announced their config, s
+READY_GRACE_S = 5.0
 
 
 class RunAborted(RuntimeError):
@@ -104,6 +106,7 @@ class WorldRuntime:
         self.digest = digest
         self._agreed: set[int] = set()  # robots whose present agent announced it
         self._announcer: dict[int, str] = {}  # robot -> the process that announced it
+        self._unannounced: asyncio.TimerHandle | None = None  # see _start_unannounced
         self._ready: set[int] = set()  # present, and agreed (or no check)
         self.faults = FaultRecord(setup.n)
         self.bad = BadMessageCounter()
@@ -422,11 +425,38 @@ class WorldRuntime:
 
     def _check_ready(self) -> None:
         """Before the start: every robot's agent is present (and agreed), or failed for
-        good."""
+        good. Every agent present but some not agreed: they get READY_GRACE_S to announce
+        (see :meth:`_start_unannounced`)."""
         # Both hold only ids 0..n-1; counted without building a set of n per arrival.
+        n = self.core.setup.n
         gone = len(self._gone_before_start - self._ready)
-        if len(self._ready) + gone >= self.core.setup.n:
+        if len(self._ready) + gone >= n:
             self._all_alive.set()
+            return
+        present = len(self.agents_alive) + len(self._gone_before_start - self.agents_alive)
+        if present >= n and self._unannounced is None:
+            loop = asyncio.get_running_loop()
+            self._unannounced = loop.call_later(READY_GRACE_S, self._start_unannounced)
+
+    def _start_unannounced(self) -> None:
+        """Every agent has been present for READY_GRACE_S, some without an announcement
+        that verified (robot keys from another swarm key: nothing they send verifies).
+        The run starts: such an agent cannot answer either, and misses its deadlines
+        until it is failed with the hint (:meth:`_never_heard_hint`)."""
+        self._unannounced = None
+        if self._started or self._all_alive.is_set():
+            return
+        silent = sorted(self.agents_alive - self._ready)
+        present = len(self.agents_alive) + len(self._gone_before_start - self.agents_alive)
+        if present < self.core.setup.n or not silent:
+            return  # one left meanwhile: wait for it again
+        log.warning(
+            "robot(s) %s: their agent is present but announced no configuration that "
+            "verified in %g s; starting without it",
+            keys.compact_ids(silent),
+            READY_GRACE_S,
+        )
+        self._all_alive.set()
 
     def _check_answered(self) -> None:
         if not self._owed and not self._beacon_owed:
