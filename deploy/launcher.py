@@ -414,16 +414,12 @@ def _authenticated(
     return SecureTransport(raw, ring, counting(bad, log))
 
 
-def _world_end_reason(events: Path) -> str | None:
-    """The reason a failed world gave in its last event (``end``, ``ok: false``), if any
-    (deploy/roles.py logs it before the world exits)."""
-    from deploy.report import read_events
+def _world_end_reason(out_dir: Path) -> str | None:
+    """deploy.report.world_end_reason of the run's events.jsonl (imported only when a
+    run failed: it costs ~0.3 s)."""
+    from deploy.report import world_end_reason
 
-    last = (read_events(events) or [None])[-1]
-    if isinstance(last, dict) and last.get("kind") == "end" and last.get("ok") is False:
-        reason = last.get("reason")
-        return reason if isinstance(reason, str) and reason else None
-    return None
+    return world_end_reason(out_dir / "events.jsonl")
 
 
 def _supervisor(
@@ -438,7 +434,7 @@ def _supervisor(
         out_dir / "logs",
         publish_exit=_ExitPublisher(tr, cfg.run_id),
         complete=(out_dir / "metrics.json").exists,
-        world_reason=lambda: _world_end_reason(out_dir / "events.jsonl"),
+        world_reason=lambda: _world_end_reason(out_dir),
         connected=lambda: bool(tr.connected),
     )
     world.on_shutdown = sup.shutdown_seen
