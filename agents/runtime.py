@@ -298,17 +298,7 @@ async def run_agents(
     what = "sim ticks" if clock == "sim" else "states and beacons"
     log.info("%d agent(s): %s handled %s", len(agents), what, where)
     runners = [AgentRunner(a, tr, run_id, clock, bad, direct) for a in agents]
-    ready_key = keys.ctl(run_id, f"ready/{agents[0].params.id}")
-    process = f"{socket.gethostname()}:{os.getpid()}"
-    ready = encode(Ready(ids=tuple(a.params.id for a in agents), digest=digest, process=process))
-
-    def announce() -> None:
-        try:
-            tr.publish(ready_key, ready)
-        except TransportError as exc:
-            log.warning("ready not sent: %s", exc)
-
-    watch = _WorldWatch(tr, outage_timeout, on_arrival=announce)
+    watch = _WorldWatch(tr, outage_timeout, on_arrival=_announcer(tr, run_id, agents, digest))
     loop = asyncio.get_running_loop()
     try:
 
@@ -349,19 +339,42 @@ async def run_agents(
         return bad.as_dict()
     finally:
         watch.cancel()
-        for r in runners:
-            await r.stop()
-            if r.steps:
-                log.info(
-                    "agent %d: %d steps, %.3f ms per step in the robot's logic, "
-                    "CPU read on 1 step in %d (%.3f ms CPU)",
-                    r.id,
-                    r.steps,
-                    1e3 * r.step_s / r.steps,
-                    CPU_SAMPLE_EVERY,
-                    1e3 * r.step_cpu_s / r.cpu_samples,  # step 0 is always read
-                )
+        await _stop_runners(runners)
         await tr.close()
+
+
+def _announcer(
+    tr: Transport | SecureTransport, run_id: str, agents: Sequence[RobotAgent], digest: str
+) -> Callable[[], None]:
+    """What announces this process to the world (ctl/ready/<first id>): its robots, the
+    digest of its configuration and ``host:pid``, sent again each time the world comes."""
+    key = keys.ctl(run_id, f"ready/{agents[0].params.id}")
+    process = f"{socket.gethostname()}:{os.getpid()}"
+    ready = encode(Ready(ids=tuple(a.params.id for a in agents), digest=digest, process=process))
+
+    def announce() -> None:
+        try:
+            tr.publish(key, ready)
+        except TransportError as exc:
+            log.warning("ready not sent: %s", exc)
+
+    return announce
+
+
+async def _stop_runners(runners: Sequence[AgentRunner]) -> None:
+    """Stop every runner and log what its robot's steps cost."""
+    for r in runners:
+        await r.stop()
+        if r.steps:
+            log.info(
+                "agent %d: %d steps, %.3f ms per step in the robot's logic, "
+                "CPU read on 1 step in %d (%.3f ms CPU)",
+                r.id,
+                r.steps,
+                1e3 * r.step_s / r.steps,
+                CPU_SAMPLE_EVERY,
+                1e3 * r.step_cpu_s / r.cpu_samples,  # step 0 is always read
+            )
 
 
 def _report(

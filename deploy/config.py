@@ -684,13 +684,11 @@ def with_overrides(cfg: SwarmConfig, **over: Any) -> SwarmConfig:
 def _warn_loss_replaced(cfg: SwarmConfig, loss: float) -> None:
     """--loss sets the channel the run starts with; a scenario's channel change that names
     a loss model replaces it from its time on (delay and jitter carry over): say so."""
-    for event in cfg.events:
-        change = event.get("channel") if isinstance(event, Mapping) else None
-        if (
-            event.get("type") == "channel_change"
-            and isinstance(change, Mapping)
-            and "loss" in change
-        ):
+    for event in cfg.events:  # not checked yet: check_channel_and_events names what is wrong
+        if not isinstance(event, Mapping) or event.get("type") != "channel_change":
+            continue
+        change = event.get("channel")
+        if isinstance(change, Mapping) and "loss" in change:
             _LOG.warning(
                 "--loss %g holds until t = %s s, where scenario %s's channel_change sets "
                 "loss = %s (a channel change replaces the loss model; docs/world.md)",

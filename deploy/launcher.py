@@ -290,6 +290,7 @@ def _record_agent_failure(sup: Supervisor, events: Path, at: tuple[int, float]) 
     the launcher heard of), so that the failure is in the salvaged metrics either way."""
     from deploy.report import read_events
     from world.faults import exit_reason
+    from world.recorder import EventLog
 
     failure = sup.failure
     if failure is None or failure.role != "agent" or sup.faults.on_agent_failure != "fail":
@@ -305,13 +306,19 @@ def _record_agent_failure(sup: Supervisor, events: Path, at: tuple[int, float]) 
     status, (k, t) = agent.returncode, at
     why = f"agent process {exit_reason(status)}"
     log.warning("the world did not record the failure of robot(s) %s: recording it", missing)
-    with open(events, "a", encoding="utf-8") as fh:
+    with EventLog(events) as lines:  # the world's own lines, as world/runtime.py logs them
         for rid in missing:
-            exit_line = {"t": t, "kind": "agent_exit", "robot": rid, "tick": k, "status": status}
-            exit_line |= {"reason": exit_reason(status), "restarting": False}
-            failed_line = {"t": t, "kind": "agent_failed", "robot": rid, "tick": k}
-            failed_line["reason"] = f"{why} (recorded by the launcher: the world did not)"
-            fh.write(json.dumps(exit_line) + "\n" + json.dumps(failed_line) + "\n")
+            lines.log(
+                t,
+                "agent_exit",
+                robot=rid,
+                tick=k,
+                status=status,
+                reason=exit_reason(status),
+                restarting=False,
+            )
+            reason = f"{why} (recorded by the launcher: the world did not)"
+            lines.log(t, "agent_failed", robot=rid, tick=k, reason=reason)
 
 
 async def _collect(

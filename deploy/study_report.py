@@ -137,10 +137,9 @@ def aggregate(
 
 def identical_groups(summary: Sequence[Mapping[str, Any]], by: Sequence[str]) -> list[str]:
     """The summary rows (as "key=value, ..." of ``by``; "" if nothing but the seed is
-    swept) whose ok cases, two or more, gave
-    the same value of every metric that is not timed on the wall clock: seeds that change
-    nothing (explicit robots on a lossless channel without jitter), whose ± 0 is no
-    replication."""
+    swept) whose ok cases, two or more, gave the same value of every metric that is not
+    timed on the wall clock: seeds that change nothing (explicit robots on a lossless
+    channel without jitter), whose ± 0 is no replication."""
     from world.metric_table import STUDY_COLUMNS, metric
 
     compared = [m for m in STUDY_COLUMNS if not metric(m).wall_clock]

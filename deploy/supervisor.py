@@ -179,8 +179,6 @@ class Supervisor:
         self._world_seen = False  # the world's liveliness token appeared once
         self._world_here = False  # ... and is there now
         self._world_judge: Any = None  # the pending judgment of a vanished token
-        #: the world was killed for hanging (its token gone, its process running)
-        self.world_hung = False
         #: agent processes that ended while the world's token was gone (held)
         self._left_with_world: list[Child] = []
 
@@ -248,7 +246,7 @@ class Supervisor:
     def link_changed(self, up: bool) -> None:
         """The launcher's router link came back (``up``) or went: a world token still
         missing once the link is back is judged again."""
-        if up and self._world_seen and not self._world_here:
+        if up and self._world_away():
             self._judge_world_later()
 
     def _world_away(self) -> bool:
@@ -286,7 +284,6 @@ class Supervisor:
             grace,
         )
         signal_child(world, signal.SIGKILL)
-        self.world_hung = True
         self.failure = RunFailed(
             f"world hung: it stopped responding (its liveliness token gone for {grace:g} s "
             f"while its process, pid {world.pid}, ran on); killed with SIGKILL "

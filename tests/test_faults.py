@@ -119,6 +119,18 @@ def logged(path: Path, text: str) -> bool:
 
 
 @contextmanager
+def stopped(pid: int) -> Iterator[None]:
+    """Process ``pid`` SIGSTOPped (hung, not dead) while the block runs, then let go
+    (SIGCONT), if it is still there."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        with suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGCONT)
+
+
+@contextmanager
 def external_router(port: int) -> Iterator[Callable[[], subprocess.Popen[str]]]:
     """`swarm router` on 127.0.0.1:port; yields a function that (re)starts it."""
     procs: list[subprocess.Popen[str]] = []
@@ -274,14 +286,9 @@ def test_under_fail_a_death_the_world_never_heard_of_is_still_recorded(tmp_path:
         tmp_path / "run",
     )
     run.wait_progress(0.3)
-    world = pid_of(f"swarm world {run_id}")
-    os.kill(world, signal.SIGSTOP)
-    try:
+    with stopped(pid_of(f"swarm world {run_id}")):
         os.kill(pid_of(f"swarm agent {run_id} 3"), signal.SIGKILL)
         code, _, stderr = run.finish(timeout=120.0)
-    finally:
-        with suppress(ProcessLookupError):
-            os.kill(world, signal.SIGCONT)
     assert code == 1, stderr[-3000:]
     assert "agent-3" in stderr, stderr[-3000:]
     m = run.metrics
@@ -345,14 +352,9 @@ def test_a_hung_agent_is_ended_and_its_policy_applies(tmp_path: Path, policy: st
         tmp_path / "run",
     )
     run.wait_progress(0.2)
-    victim = pid_of(f"swarm agent {run_id} 2")
-    os.kill(victim, signal.SIGSTOP)
-    try:
+    with stopped(pid_of(f"swarm agent {run_id} 2")):
         run.wait_line(lambda line: "the world failed robot(s) 2" in line, 60.0)
         code, stdout, stderr = run.finish()
-    finally:
-        with suppress(ProcessLookupError):
-            os.kill(victim, signal.SIGCONT)
     assert code == 0, stderr[-3000:]
     m = run.metrics
     assert m["degraded"] is True and "DEGRADED" in stdout
@@ -544,13 +546,8 @@ def test_a_hung_world_is_killed_and_fails_the_run_naming_it(tmp_path: Path) -> N
     run_id = "world-hung"
     run = Run(["--scenario", str(scenario(tmp_path, 200.0)), "--run-id", run_id], tmp_path / "run")
     run.wait_progress(0.3)
-    world = pid_of(f"swarm world {run_id}")
-    os.kill(world, signal.SIGSTOP)
-    try:
+    with stopped(pid_of(f"swarm world {run_id}")):
         code, _, stderr = run.finish(timeout=90.0)
-    finally:
-        with suppress(ProcessLookupError):
-            os.kill(world, signal.SIGCONT)
     assert code == 1, stderr[-3000:]
     assert "FAILED: world hung: it stopped responding" in stderr, stderr[-3000:]
     assert "the run goes on" not in stderr, stderr[-3000:]
@@ -568,13 +565,9 @@ def test_a_world_paused_for_less_than_its_lease_is_not_taken_for_hung(tmp_path: 
     run_id = "world-paused"
     run = Run(["--scenario", str(scenario(tmp_path, 200.0)), "--run-id", run_id], tmp_path / "run")
     run.wait_progress(0.3)
-    world = pid_of(f"swarm world {run_id}")
-    os.kill(world, signal.SIGSTOP)
-    try:
+    with stopped(pid_of(f"swarm world {run_id}")):
         stopped_at = time.monotonic()  # the fault's own length, on the wall clock
         wait_for(lambda: time.monotonic() - stopped_at > 4.0, 10.0, "4 s of a stopped world")
-    finally:
-        os.kill(world, signal.SIGCONT)
     code, _, stderr = run.finish()
     assert code == 0, stderr[-3000:]
     assert "hung" not in stderr

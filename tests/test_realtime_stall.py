@@ -35,8 +35,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
 ROOT = Path(__file__).resolve().parent.parent
 
-#: One helper process: ``router`` (prints its endpoint), ``threads`` (prints the names
-#: of its threads once a router and a session are open), ``feed EP KEY`` (1 KB every
+#: One helper process: ``router`` (prints its endpoint), ``feed EP KEY`` (1 KB every
 #: 20 ms, forever) or ``sink EP KEY TOKEN`` (subscribes, declares TOKEN, prints ready).
 HELPER = r"""
 import os, sys, threading, time
@@ -49,14 +48,6 @@ if mode == "router":
     own.subscribe("stall/ok", lambda key, payload: None)
     print(router.endpoint, flush=True)
     sys.stdin.read()  # until the test closes our stdin
-    router.close()
-elif mode == "threads":
-    router = EmbeddedRouter().open()
-    own = SyncTransport.open([router.endpoint])
-    tasks = __import__("glob").glob("/proc/self/task/*/comm")
-    names = sorted(open(p).read().strip() for p in tasks)
-    print(" ".join(names), flush=True)
-    own.close()
     router.close()
 elif mode == "feed":
     tr = SyncTransport.open([sys.argv[2]])
@@ -116,23 +107,14 @@ def procs() -> Iterator[list[subprocess.Popen[str]]]:
                 pipe.close()
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs /proc")
-def test_the_embedded_router_has_rx_threads_of_its_own(procs) -> None:
-    """The mechanism of the fix, deterministically: a process on the lean runtime that
-    opens a router runs zenoh's rx work on two threads of its own (ROUTER_RUNTIME), so
-    one of them stuck in a lingering close leaves the other routing."""
-    proc = _helper("threads")
-    procs.append(proc)
-    names = _first_line(proc).split()
-    assert "rx-0" in names and "rx-1" in names, names
-
-
 def test_a_stopped_subscriber_does_not_stall_the_embedded_router(procs) -> None:
     """Whether the old runtime stalls here depends on a race in zenoh (which thread
     drops the link last, and whether data is still unsent to the stopped peer then):
     it stalled 10.1 s in 1 of 6 runs of this test on the old runtime, where `swarm run`
     with 10 realtime robots stalled in 3 of 3. The property checked is the one that
-    matters: no stall; the test above checks the fix's mechanism every time."""
+    matters: no stall. The fix's mechanism, rx threads of the router's own on the lean
+    runtime, is checked every time by tests/test_transport.py
+    (test_lean_runtime_applies_if_set_before_the_first_session)."""
     router = _helper("router")
     procs.append(router)
     endpoint = _first_line(router)

@@ -205,7 +205,7 @@ class MetricsAccumulator:
         self._logical_degree_sum = 0
         self._realised_degree_sum = 0
         self._alive_sum = 0
-        self._owed_sum = 0  # commands expected: live robot-ticks and failed_for_miss
+        self._failed_owed = 0  # Σ failed_for_miss: owed commands of robots not live
         self._max_logical_degree = 0
 
     # -- per tick ------------------------------------------------------------------------
@@ -254,7 +254,7 @@ class MetricsAccumulator:
         self._max_accel = max(self._max_accel, float(_norms(u).max()))
         self._record_spread(t, v, live)
         self._graphs(t, p, live, links, near)
-        self._owed_sum += int(live.sum()) + int(failed_for_miss)
+        self._failed_owed += int(failed_for_miss)
         self._ticks += 1
         self._t_last = t
 
@@ -592,7 +592,7 @@ class MetricsAccumulator:
             "lmst_connected_when_physical": _ratio(
                 self._both_connected, self._phys_connected_after
             ),
-            "live_robot_ticks": self._owed_sum,
+            "live_robot_ticks": self._alive_sum + self._failed_owed,
             "mean_physical_degree": _ratio(self._phys_degree_sum, self._alive_sum),
             "mean_logical_degree": _ratio(self._logical_degree_sum, logical_alive),
             "mean_logical_degree_realised": _ratio(self._realised_degree_sum, logical_alive),
@@ -615,5 +615,6 @@ class MetricsAccumulator:
             raise ValueError(f"extra: keys {clash} are computed by MetricsAccumulator")
         out = {**self.computed(), **json_ready(dict(extra))}
         # DERIVED_KEYS: ratios of the counters in extra to this accumulator's counts.
-        out["deadline_miss_fraction"] = _ratio(int(extra["deadline_misses"]), self._owed_sum)
+        misses, owed = int(extra["deadline_misses"]), int(out["live_robot_ticks"])
+        out["deadline_miss_fraction"] = _ratio(misses, owed)
         return dict(sorted(out.items()))

@@ -104,8 +104,9 @@ class WorldRuntime:
         # The digest of the world's resolved config (deploy.config.role_digest): an agent
         # is ready once present and announcing the same one (None: no check, in process).
         self.digest = digest
-        self._agreed: set[int] = set()  # robots whose present agent announced it
-        self._announcer: dict[int, str] = {}  # robot -> the process that announced it
+        #: robot -> the process (host:pid) whose announcement of that digest is the last
+        #: heard for the robot's present agent: the robots agreed
+        self._announcer: dict[int, str] = {}
         self._unannounced: asyncio.TimerHandle | None = None  # see _start_unannounced
         self._ready: set[int] = set()  # present, and agreed (or no check)
         self.faults = FaultRecord(setup.n)
@@ -208,7 +209,7 @@ class WorldRuntime:
 
     def _agent_appeared(self, rid: int) -> None:
         self.agents_alive.add(rid)
-        if self.digest is None or rid in self._agreed:
+        if self.digest is None or rid in self._announcer:
             self._ready.add(rid)
         pending = self._confirming.pop(rid, None)
         if pending is not None:
@@ -224,8 +225,7 @@ class WorldRuntime:
     def _agent_vanished(self, rid: int) -> None:
         self.agents_alive.discard(rid)
         self._ready.discard(rid)
-        self._agreed.discard(rid)  # a fresh agent announces its own
-        self._announcer.pop(rid, None)
+        self._announcer.pop(rid, None)  # a fresh agent announces itself
         if not self._started:
             log.warning("agent %d left before the run started", rid)
             return
@@ -369,24 +369,20 @@ class WorldRuntime:
         if self.digest is None:
             return
         if msg.digest != self.digest:
-            self._refuse(msg.ids, msg.digest)
+            self._refuse(msg.ids, msg.digest, self.digest)
             return
-        self._check_single_agent(msg)
-        self._agreed.update(msg.ids)
+        self._agree(msg)
         self._ready.update(rid for rid in msg.ids if rid in self.agents_alive)
         if not self._started:
             self._check_ready()
 
-    def _check_single_agent(self, msg: Ready) -> None:
-        """Two processes announcing the same present robots both answer for them (the
-        world takes whichever command comes first): an error in the log and an event.
-        Not a refusal: a fresh agent may announce itself a moment before its dead
+    def _agree(self, msg: Ready) -> None:
+        """The robots of ``msg`` agreed, announced by its process. Another process that
+        announced the same robots before (their agent still present) answers for them
+        too (the world takes whichever command comes first): an error in the log and an
+        event. Not a refusal: a fresh agent may announce itself a moment before its dead
         predecessor's token is gone, and a token does not say whose it is."""
-        twice = [
-            rid
-            for rid in msg.ids
-            if rid in self._agreed and self._announcer.get(rid, msg.process) != msg.process
-        ]
+        twice = [rid for rid in msg.ids if self._announcer.get(rid, msg.process) != msg.process]
         if twice:
             other = self._announcer[twice[0]]
             log.error(
@@ -403,12 +399,13 @@ class WorldRuntime:
         for rid in msg.ids:
             self._announcer[rid] = msg.process
 
-    def _refuse(self, ids: tuple[int, ...], digest: str) -> None:
-        """The agent of ``ids`` resolved another configuration: before the start the run
-        cannot begin; after it, its robots fail (as under its failure policy)."""
+    def _refuse(self, ids: tuple[int, ...], digest: str, ours: str) -> None:
+        """The agent of ``ids`` resolved another configuration (``digest``, the world's
+        ``ours``): before the start the run cannot begin; after it, its robots fail (as
+        under its failure policy)."""
         reason = (
             f"the agent of robot(s) {keys.compact_ids(ids)} resolved another configuration "
-            f"(digest {digest[:16]}, the world's {self.digest and self.digest[:16]}): start "
+            f"(digest {digest[:16]}, the world's {ours[:16]}): start "
             "every role with the same scenario, seed and flags (or the same --config)"
         )
         log.error("refused: %s", reason)
@@ -433,10 +430,14 @@ class WorldRuntime:
         if len(self._ready) + gone >= n:
             self._all_alive.set()
             return
-        present = len(self.agents_alive) + len(self._gone_before_start - self.agents_alive)
-        if present >= n and self._unannounced is None:
+        if self._all_present() and self._unannounced is None:
             loop = asyncio.get_running_loop()
             self._unannounced = loop.call_later(READY_GRACE_S, self._start_unannounced)
+
+    def _all_present(self) -> bool:
+        """Every robot's agent is present, or failed for good before the start."""
+        gone = len(self._gone_before_start - self.agents_alive)
+        return len(self.agents_alive) + gone >= self.core.setup.n
 
     def _start_unannounced(self) -> None:
         """Every agent has been present for READY_GRACE_S, some without an announcement
@@ -447,8 +448,7 @@ class WorldRuntime:
         if self._started or self._all_alive.is_set():
             return
         silent = sorted(self.agents_alive - self._ready)
-        present = len(self.agents_alive) + len(self._gone_before_start - self.agents_alive)
-        if present < self.core.setup.n or not silent:
+        if not self._all_present() or not silent:
             return  # one left meanwhile: wait for it again
         log.warning(
             "robot(s) %s: their agent is present but announced no configuration that "
