@@ -796,7 +796,9 @@ def test_swarm_run_secure_end_to_end(tmp_path: Path) -> None:
     credentials and not with an agent's."""
     from protocol.transport import SyncTransport, TransportError
 
-    scenario = six_robots(tmp_path / "secure.toml", seed=5, duration=60)
+    # Long enough for the garbage and two `swarm inject` processes (each starts an
+    # interpreter) on a loaded host: at 60 s the run had once ended before the first.
+    scenario = six_robots(tmp_path / "secure.toml", seed=5, duration=200)
     out = tmp_path / "run"
     run_id = run_id_for(str(tmp_path))
     proc = subprocess.Popen(
