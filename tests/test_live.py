@@ -20,6 +20,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from contextlib import suppress
 from pathlib import Path
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
 from websockets.exceptions import ConnectionClosed  # noqa: E402
@@ -36,7 +38,7 @@ from deploy.config import config_from_dict, resolve  # noqa: E402
 from deploy.launcher import role_specs  # noqa: E402
 from deploy.roles import RoleSpec  # noqa: E402
 from world.core import setup_from_config  # noqa: E402
-from world.recording import TOPICS, Recording  # noqa: E402
+from world.recording import LIVE_STOP_TIMEOUT_S, TOPICS, Recording  # noqa: E402
 from world.tick import TickRecord  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -258,8 +260,60 @@ def test_recording_live_view_publishes_every_channel(tmp_path: Path) -> None:
     # returns at the close and fails on a timeout) and nothing listens on the port.
     for _ in client.frames(timeout=30.0):
         pass
-    with pytest.raises(OSError):
-        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+    assert_refused(port)
+
+
+def assert_refused(port: int, timeout_s: float = 10.0) -> None:
+    """Nothing listens on ``port``: a connection is refused within ``timeout_s``. One
+    accepted connection is not proof of a listener (loopback can connect a socket to
+    itself when its ephemeral port is ``port``), so it is tried until refused."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=5).close()
+        except OSError:
+            return
+        assert time.monotonic() < deadline, f"something still listens on port {port}"
+
+
+def wait_accepted(port: int, deadline: float) -> None:
+    """Until the listener on 127.0.0.1:``port`` has accepted every connection: its
+    accept queue (rx_queue of its LISTEN line in /proc/net/tcp) is empty."""
+    local = f"0100007F:{port:04X}"
+    while True:
+        queued = None
+        for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[1] == local and fields[3] == "0A":  # LISTEN
+                queued = int(fields[4].split(":")[1], 16)
+        assert queued is not None, f"nothing listens on {local}"
+        if queued == 0:
+            return
+        assert time.monotonic() < deadline, "the live view never accepted the connection"
+        time.sleep(0.01)  # polling the kernel's queue, not a synchronisation sleep
+
+
+def test_close_is_not_held_by_a_client_without_handshake(tmp_path: Path) -> None:
+    """A TCP client on the live port that never sends its WebSocket handshake (a port
+    scanner, a stalled viewer) holds foxglove-sdk's stop(); close() waits a bounded time,
+    the file is complete and the port is closed."""
+    cfg = resolve(config_from_dict(copy.deepcopy(DOC)))
+    setup = setup_from_config(cfg)
+    port = free_port()
+    rec = Recording(tmp_path / "recording.mcap", cfg.to_json(), setup, live_port=port)
+    with socket.create_connection(("127.0.0.1", port), timeout=5):
+        wait_accepted(port, time.monotonic() + 30.0)
+        rec.on_tick(_tick(setup, 0))
+        closing = threading.Thread(target=rec.close, kwargs={"summary": {"ok": 1}})
+        start = time.monotonic()
+        closing.start()
+        closing.join(30.0)
+        assert not closing.is_alive(), "close() is held by the client"
+        assert time.monotonic() - start < LIVE_STOP_TIMEOUT_S + 5.0
+        assert_refused(port)
+    with (tmp_path / "recording.mcap").open("rb") as f:
+        topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
+    assert TOPICS["summary"] in topics  # closed with its footer: the normal reader reads it
 
 
 def _tick(setup, k: int) -> TickRecord:  # type: ignore[no-untyped-def]

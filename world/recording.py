@@ -76,6 +76,7 @@ from __future__ import annotations
 import colorsys
 import itertools
 import json
+import logging
 import math
 import struct
 import threading
@@ -117,6 +118,8 @@ from world.initial import pairs_inside, unsafe_reach
 from world.metrics import MetricsAccumulator
 from world.recorder import EventLog, plain_data
 from world.tick import TickRecord, accumulator_for, feed, tick_to_plain
+
+log = logging.getLogger("swarm.recording")
 
 if TYPE_CHECKING:
     from world.core import WorldCore, WorldSetup
@@ -1495,7 +1498,7 @@ class Recording:
             self._closed = True
             self._writer.close()
         if self._server is not None:
-            self._server.stop()
+            _stop_live(self._server, LIVE_STOP_TIMEOUT_S)
 
     def __enter__(self) -> Recording:
         return self
@@ -1506,6 +1509,34 @@ class Recording:
 
 #: Event kinds logged at warning level on /swarm/log.
 _WARNINGS = frozenset({"deadline_miss", "agent_left", "agent_failed", "transport_outage"})
+
+
+#: How long close() waits for the live view's server to stop. foxglove-sdk's
+#: ``stop()`` waits for every connection's task, and one that has opened a TCP
+#: connection but not finished its WebSocket handshake has no timeout: it holds the
+#: stop until the client goes (measured with foxglove-sdk 0.30: over 11 minutes).
+#: The listener is closed at once, so past this wait nothing new can connect.
+LIVE_STOP_TIMEOUT_S = 2.0
+
+
+def _stop_live(server: Any, timeout_s: float) -> bool:
+    """Stop the live view's ``server`` within ``timeout_s``: True if it stopped, else
+    False, with a warning, its last client left to a daemon thread (the process can
+    still exit: the thread is not waited for)."""
+    port = server.port  # read before the stop, which holds the server
+    done = threading.Thread(target=server.stop, name="live-view-stop", daemon=True)
+    done.start()
+    done.join(timeout_s)
+    if done.is_alive():
+        log.warning(
+            "live view on %s:%s: a client still holds a connection %.0f s after the "
+            "stop (no WebSocket handshake?); not waited for",
+            LIVE_HOST,
+            port,
+            timeout_s,
+        )
+        return False
+    return True
 
 
 def _start_live(ctx: foxglove.Context, port: int, name: str) -> Any:
