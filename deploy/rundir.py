@@ -159,7 +159,8 @@ def run_swarm(
     tls_ca: str = "",
     live_port: int = 0,
 ) -> int:
-    """`swarm run`: returns the exit status (0 ok, 1 the run failed, 130 interrupted).
+    """`swarm run`: returns the exit status (0 ok, 1 the run failed, 128 + the signal
+    when interrupted: 130 for Ctrl-C, 143 for SIGTERM, as `swarm study`).
     ``live_port`` > 0: the world serves the Foxglove live view there (--live).
 
     ``progress(k, total_k, wall_s)``: called as the run goes (deploy.ui.RunProgress; the
@@ -211,7 +212,7 @@ def run_swarm(
     except Interrupted as exc:
         print(f"swarm run: {exc}; all processes stopped", file=sys.stderr)
         write_partial_outputs(cfg, out, str(exc), figures, quiet)
-        return 130
+        return 128 + exc.signum
     except RunFailed as exc:
         print(f"swarm run: FAILED: {exc}", file=sys.stderr)
         if exc.role == "world" or not (out / "metrics.json").exists():

@@ -320,7 +320,7 @@ def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path, auth: str) -> No
     "sig, backend", [("SIGINT", "zenoh"), ("SIGTERM", "zenoh"), ("SIGTERM", "inproc")]
 )
 def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str, backend: str) -> None:
-    """Ctrl-C / SIGTERM on `swarm run`: exit 130, a clear line, no process left, and the
+    """Ctrl-C / SIGTERM on `swarm run`: exit 130 / 143, a clear line, no process left, and the
     part that ran salvaged (metrics.json complete: false, saying why), on either backend."""
     import json
     import signal
@@ -331,7 +331,7 @@ def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str, backend: s
     assert proc.stderr is not None
     proc.send_signal(getattr(signal, sig))
     rest = proc.stderr.read()
-    assert proc.wait(timeout=60) == 130
+    assert proc.wait(timeout=60) == 128 + getattr(signal, sig)
     proc.stderr.close()
     assert f"interrupted by {sig}" in rest
     assert run_processes(tag, run_id_for(tag)) == []
@@ -389,7 +389,7 @@ def test_every_process_carries_its_title(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGTERM)
         assert proc.stderr is not None
         proc.stderr.read()
-        assert proc.wait(timeout=60) == 130
+        assert proc.wait(timeout=60) == 143
         proc.stderr.close()
     expected = [f"swarm agent {run_id} {i}" for i in range(6)]
     expected += [f"swarm run {run_id}", f"swarm world {run_id}", f"swarm zygote {run_id}"]
