@@ -220,11 +220,14 @@ def _from_run_dir(args: argparse.Namespace) -> None:
         args.credentials = str(cred)
 
 
-def _ended_hint(args: argparse.Namespace) -> str:
-    """Why the run may not answer: it has ended, if its directory holds its metrics."""
+def _ended(args: argparse.Namespace) -> Path | None:
+    """The metrics.json of the run directory if the run has ended, else None. A run
+    writes it last (its world, or the launcher for a run that failed), and a new run into
+    the same directory first moves the earlier one away, so it is there only once no
+    world is left to answer."""
     run_dir = Path(args.run_dir) if args.run_dir is not None else Path("runs") / args.run_id
     metrics = run_dir / "metrics.json"
-    return f" (the run has ended: {metrics} is written)" if metrics.is_file() else ""
+    return metrics if metrics.is_file() else None
 
 
 def event_document(args: argparse.Namespace) -> dict[str, Any]:
@@ -410,13 +413,18 @@ def cmd_inject(args: argparse.Namespace) -> int:
     except ValueError as exc:  # AccessError and AuthError too
         print(f"swarm inject: {exc}", file=sys.stderr)
         return 2
+    if (metrics := _ended(args)) is not None:
+        print(
+            f"swarm inject: run {args.run_id!r} has ended ({metrics} is written)", file=sys.stderr
+        )
+        return 1
     from protocol.transport import client_access
 
     try:
         with client_access(access):
             ack = inject(args.run_id, document, connect, args.timeout, keyring)
     except (InjectError, ValueError) as exc:
-        print(f"swarm inject: {exc}{_ended_hint(args)}", file=sys.stderr)
+        print(f"swarm inject: {exc}", file=sys.stderr)
         return 1
     print(f"applied at tick {ack.k} (t = {ack.t:g} s): {ack.message}")
     return 0

@@ -655,8 +655,8 @@ def test_the_run_directory_gives_the_endpoints_and_keys(
 def test_a_run_that_has_ended_is_named_as_such(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """An inject into a finished run (its router gone with it) says the run has ended,
-    not only that it could not connect."""
+    """An inject into a finished run says so at once, without waiting for a world that
+    is gone (the run's router may outlive it), not only that it could not connect."""
     from deploy.rundir import write_connect
     from protocol.transport import free_loopback_port
 
@@ -669,9 +669,15 @@ def test_a_run_that_has_ended_is_named_as_such(
     assert args.func(args) == 1
     assert "has ended" not in capsys.readouterr().err  # still going, for all it knows
     (run_dir / "metrics.json").write_text("{}")
+
+    def no_session(*_: object) -> None:
+        raise AssertionError("inject opened a session to a run that has ended")
+
+    monkeypatch.setattr("deploy.inject.inject", no_session)
     args = _cli().parse_args(argv)
     assert args.func(args) == 1
-    assert "(the run has ended: runs/done1/metrics.json is written)" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "run 'done1' has ended (runs/done1/metrics.json is written)" in err
 
 
 def test_cmd_inject_needs_the_swarm_key_or_insecure(
