@@ -33,6 +33,7 @@ from agents.robot import RobotAgent
 from protocol import keys
 from protocol.auth import Keyring, SecureTransport, counting
 from protocol.messages import (
+    MAX_REPORTED_REASONS,
     SHUTDOWN_DONE,
     AgentReport,
     BadMessageCounter,
@@ -346,15 +347,20 @@ async def run_agents(
 def _announcer(
     tr: Transport | SecureTransport, run_id: str, agents: Sequence[RobotAgent], digest: str
 ) -> Callable[[], None]:
-    """What announces this process to the world (ctl/ready/<first id>): its robots, the
-    digest of its configuration and ``host:pid``, sent again each time the world comes."""
-    key = keys.ctl(run_id, f"ready/{agents[0].params.id}")
+    """What announces this process's robots to the world: for each, ctl/ready/<id> with
+    the digest of its configuration and ``host:pid``, sent again each time the world
+    comes. One message a robot, sealed with its key (SPEC §10: no robot speaks for
+    another)."""
     process = f"{socket.gethostname()}:{os.getpid()}"
-    ready = encode(Ready(ids=tuple(a.params.id for a in agents), digest=digest, process=process))
+    ready = [
+        (keys.ctl(run_id, f"ready/{a.params.id}"), encode(Ready(a.params.id, digest, process)))
+        for a in agents
+    ]
 
     def announce() -> None:
         try:
-            tr.publish(key, ready)
+            for key, payload in ready:
+                tr.publish(key, payload)
         except TransportError as exc:
             log.warning("ready not sent: %s", exc)
 
@@ -383,26 +389,20 @@ def _report(
     runners: Sequence[AgentRunner],
     bad: BadMessageCounter,
 ) -> None:
-    """Tell the world what this process published and dropped (ctl/report/<first id>)."""
+    """Tell the world what each robot published (ctl/report/<id>, one a robot, sealed
+    with its key), and what this process dropped (in its first robot's report)."""
     dropped = bad.as_dict()
     if len(dropped) > MAX_REPORTED_REASONS:  # the rest summed up: the message stays small
         top = sorted(dropped.items(), key=lambda kv: -kv[1])
         dropped = dict(top[: MAX_REPORTED_REASONS - 1])
         dropped["other"] = sum(n for _, n in top[MAX_REPORTED_REASONS - 1 :])
-    report = AgentReport(
-        ids=tuple(r.id for r in runners),
-        beacons=sum(r.beacons_sent for r in runners),
-        commands=sum(r.commands_sent for r in runners),
-        dropped=dropped,
-    )
     try:
-        tr.publish(keys.ctl(run_id, f"report/{runners[0].id}"), encode(report))
+        for r in runners:
+            report = AgentReport(r.id, r.beacons_sent, r.commands_sent, dropped)
+            tr.publish(keys.ctl(run_id, f"report/{r.id}"), encode(report))
+            dropped = {}
     except TransportError as exc:
         log.warning("report not sent: %s", exc)
-
-
-#: drop reasons an agent reports by name (the rest as "other")
-MAX_REPORTED_REASONS = 32
 
 
 class WorldLost(RuntimeError):

@@ -45,6 +45,7 @@ import linecache
 import logging
 import math
 import numbers
+import re
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -58,6 +59,7 @@ __all__ = [
     "MAX_CHANNEL_ENTRIES",
     "MAX_LMST",
     "MAX_PAYLOAD_BYTES",
+    "MAX_REPORTED_REASONS",
     "MAX_SENSED",
     "MESSAGES",
     "SCHEMA_VERSION",
@@ -105,6 +107,7 @@ MAX_STATUS_CHARS: Final = 64
 MAX_TEXT_CHARS: Final = 1024  # reasons, messages, strings inside Inject.event
 MAX_PATH_CHARS: Final = 4096
 MAX_KEY_CHARS: Final = 64  # map keys inside Inject.event, request ids
+MAX_REPORTED_REASONS: Final = 32  # drop reasons in one AgentReport (the rest as "other")
 MAX_INT: Final = (1 << 63) - 1  # any int field; keeps every message encodable
 GAIN_MAX: Final = 1.0 + 1e-6  # Command.gain = Σ b_ij <= 1, with solver tolerance
 
@@ -364,6 +367,23 @@ def _plain_map(value: object, name: str) -> dict[str, Any]:
     if not isinstance(value, Mapping):
         raise MessageError(f"bad_type:{name}", f"expected map, got {type(value).__name__}")
     result: dict[str, Any] = _plain_data(value, name)
+    return result
+
+
+#: A drop reason as counted (BadMessageCounter): ``reason`` or ``reason:field``.
+_REASON: Final = re.compile(r"[a-z][a-z0-9_]{0,31}(:[a-z][a-z0-9_]{0,31})?")
+
+
+def _counts(value: object, name: str, max_len: int) -> dict[str, int]:
+    if not isinstance(value, Mapping):
+        raise MessageError(f"bad_type:{name}", f"expected map, got {type(value).__name__}")
+    if len(value) > max_len:
+        raise MessageError(f"too_long:{name}", f"{len(value)} > {max_len} entries")
+    result: dict[str, int] = {}
+    for reason, n in value.items():
+        if type(reason) is not str or not _REASON.fullmatch(reason):
+            raise MessageError(f"bad_value:{name}", f"not a drop reason: {reason!r:.80}")
+        result[reason] = _int(n, name)
     return result
 
 
@@ -853,6 +873,24 @@ class ColumnsSpec(FieldSpec):
         )
 
 
+class CountsSpec(FieldSpec):
+    """Counts by reason: ≤ ``max_len`` entries, each a drop reason (``reason`` or
+    ``reason:field``, lower case) and an int ≥ 0."""
+
+    def __init__(self, max_len: int) -> None:
+        super().__init__()
+        self.max_len = max_len
+
+    def check_src(self, v: str, own: str) -> str:
+        return f"_counts({v}, {self.name!r}, {self.max_len})"
+
+    def describe(self) -> str:
+        return (
+            f"map of ≤ {self.max_len} drop reasons (`reason` or `reason:field`, "
+            "lower case, ≤ 65 chars) to int ≥ 0"
+        )
+
+
 class PlainMapSpec(FieldSpec):
     def check_src(self, v: str, own: str) -> str:
         return f"_plain_map({v}, {self.name!r})"
@@ -934,6 +972,11 @@ def columns_field(
     return _field(ColumnsSpec(container, record, max_len), default)
 
 
+def counts_field(max_len: int) -> Any:
+    """Counts by drop reason (:class:`CountsSpec`)."""
+    return _field(CountsSpec(max_len), _NO_DEFAULT)
+
+
 def plain_map_field() -> Any:
     """A map of plain data (str keys; str, int, float, bool, nil, lists, maps)."""
     return _field(PlainMapSpec(), _NO_DEFAULT)
@@ -994,6 +1037,7 @@ _CODEGEN_GLOBALS: Final[dict[str, Any]] = {
     "_nested_from_wire": _nested_from_wire,
     "_nested_fast": _nested_fast,
     "_plain_map": _plain_map,
+    "_counts": _counts,
     "_all_in": _all_in,
     "_np_isfinite": np.isfinite,
     "_frombuffer": np.frombuffer,
@@ -1250,7 +1294,7 @@ M = TypeVar("M", bound=Message)
 @dataclass_transform(
     field_specifiers=(
         int_field, float_field, bool_field, str_field, vec2_field, ids_field,
-        int_list_field, nested_field, columns_field, plain_map_field,
+        int_list_field, nested_field, columns_field, counts_field, plain_map_field,
     )
 )  # fmt: skip
 def message(key: str) -> Callable[[type[M]], type[M]]:
@@ -1631,28 +1675,32 @@ class InjectAck(Message):
 
 @message(key="ctl/ready/<id>")
 class Ready(Message):
-    """Control (ctl/ready/<id>, on the key of its first robot): the agent process of
-    robots ``ids`` is ready, and ``digest`` is the SHA-256 (hex) of the configuration it
-    resolved (deploy.config.role_digest). Sent each time the process sees the world
-    arrive; the world refuses an agent whose digest is not its own (SPEC §10,
-    "Configuration agreement"). ``process`` names the process (``host:pid``), so that
-    two processes serving the same robots are told apart."""
+    """Control (ctl/ready/<id>, sealed with robot ``id``'s key): the agent of robot
+    ``id`` is ready, and ``digest`` is the SHA-256 (hex) of the configuration it
+    resolved (deploy.config.role_digest). An agent process sends one for each of its
+    robots, each time it sees the world arrive (a message speaks for the one robot whose
+    key seals it: a process cannot announce robots it holds no key of); the world
+    refuses an agent whose digest is not its own (SPEC §10, "Configuration agreement").
+    ``process`` names the process (``host:pid``), so that two processes serving the same
+    robot are told apart."""
 
-    ids: tuple[int, ...] = int_list_field(max_len=MAX_BEACONS)
+    id: int = int_field()
     digest: str = str_field(DIGEST_CHARS)
     process: str = str_field(MAX_TEXT_CHARS, default="")
 
 
 @message(key="ctl/report/<id>")
 class AgentReport(Message):
-    """Control (ctl/report/<id>, on the key of its first robot): what an agent process
-    counted, sent once when it shuts down: the beacons and commands it published and
-    the messages it dropped, by reason (``dropped``: reason -> count)."""
+    """Control (ctl/report/<id>, sealed with robot ``id``'s key): what the agent of robot
+    ``id`` counted, sent once when it shuts down: the beacons and commands it published
+    and the messages dropped (``dropped``: reason -> count). An agent process sends one
+    for each of its robots; the drops are the process's (its transport drops before it
+    knows a robot), so they travel in the report of its first robot only."""
 
-    ids: tuple[int, ...] = int_list_field(max_len=MAX_BEACONS)
+    id: int = int_field()
     beacons: int = int_field()
     commands: int = int_field()
-    dropped: dict[str, Any] = plain_map_field()
+    dropped: dict[str, int] = counts_field(MAX_REPORTED_REASONS)
 
 
 # ------------------------------------------------------------------------------ docs

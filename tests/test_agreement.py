@@ -4,6 +4,7 @@ resolved; the world refuses an agent whose digest is not its own, naming both.""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -105,11 +106,15 @@ def test_the_world_refuses_an_agent_host_started_with_another_seed(tmp_path: Pat
     codes, world_out = _run_roles(tmp_path, [("0-2", "a.keys", "1"), ("3-5", "b.keys", "2")])
     assert codes == [1, 1, 1], world_out
     theirs, ours = _digest(seed=2)[:16], _digest()[:16]
-    named = f"robot(s) 3-5 resolved another configuration (digest {theirs}, the world's {ours})"
-    assert named in world_out
+    named = re.search(
+        rf"robot ([345]) resolved another configuration \(digest {theirs}, the world's {ours}\)",
+        world_out,
+    )
+    assert named is not None, world_out
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert metrics["complete"] is False and named in metrics["incomplete_reason"]
-    assert {"kind": "config_mismatch", "robots": [3, 4, 5]}.items() <= _events(tmp_path)[-2].items()
+    assert metrics["complete"] is False and named[0] in metrics["incomplete_reason"]
+    (refused,) = [e for e in _events(tmp_path) if e["kind"] == "config_mismatch"]
+    assert refused["robots"] == [int(named[1])]  # the first refusal ends the run: one
 
 
 @pytest.mark.integration
@@ -121,6 +126,8 @@ def test_two_agent_processes_for_the_same_robots_are_named(tmp_path: Path) -> No
     hosts = [("0-2", "a.keys", "1"), ("0-2", "a.keys", "1"), ("3-5", "b.keys", "1")]
     codes, world_out = _run_roles(tmp_path, hosts, duration=20.0)
     assert codes == [0, 0, 0, 0], world_out
-    (twice,) = [e for e in _events(tmp_path) if e["kind"] == "duplicate_agent"]
-    assert twice["robots"] == [0, 1, 2] and twice["process"] != twice["other"]
-    assert f"a second agent process ({twice['process']}) announced itself" in world_out
+    twice = [e for e in _events(tmp_path) if e["kind"] == "duplicate_agent"]
+    assert sorted(rid for e in twice for rid in e["robots"]) == [0, 1, 2]  # one a robot
+    assert len({(e["process"], e["other"]) for e in twice}) == 1
+    assert twice[0]["process"] != twice[0]["other"]
+    assert f"a second agent process ({twice[0]['process']}) announced itself" in world_out

@@ -8,12 +8,13 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 from deploy.build import make_agent
 from deploy.config import config_from_dict, resolve
 from protocol import keys
-from protocol.messages import Beacon, Command, State, encode
+from protocol.messages import AgentReport, Beacon, Command, Ready, State, encode
 from world.core import WorldCore, setup_from_config
 from world.runtime import WorldRuntime
 
@@ -50,7 +51,15 @@ def test_the_core_counts_what_it_refuses_and_applies_nothing_of_it() -> None:
     core.submit_beacon(_beacon(7))  # no such robot
     core.submit_command(Command(id=0, k=5, u=(0.1, 0.0)))  # another tick
     core.submit_command(Command(id=9, k=0, u=(0.1, 0.0)))  # no such robot
-    assert dict(core.dropped) == {"from_dead_robot": 1, "out_of_range:id": 2, "stale_tick": 1}
+    # Logical neighbours the run does not have (a buggy or hijacked agent): it used to
+    # pass, and the world's recording of the tick raised and ended the run.
+    core.submit_command(Command(id=1, k=0, u=(0.1, 0.0), lmst=(0, 7)))
+    assert dict(core.dropped) == {
+        "from_dead_robot": 1,
+        "out_of_range:id": 2,
+        "out_of_range:lmst": 1,
+        "stale_tick": 1,
+    }
     assert core.missing() == [0, 1]  # none of them counts as an answer
     core.advance()
     assert core.record.last is not None
@@ -59,9 +68,40 @@ def test_the_core_counts_what_it_refuses_and_applies_nothing_of_it() -> None:
     assert metrics["bad_messages_by_reason"] == {
         "from_dead_robot": 1,
         "out_of_range:id": 2,
+        "out_of_range:lmst": 1,
         "stale_tick": 1,
     }
-    assert metrics["bad_messages"] == 4
+    assert metrics["bad_messages"] == 5
+
+
+def test_a_robot_speaks_only_for_itself_in_its_announcement_and_report() -> None:
+    """Ready and AgentReport name one robot, on its own key (whose seal says the sender
+    holds that robot's key): one for another robot is dropped as id_mismatch and changes
+    nothing; a report's drop reasons are checked by the codec."""
+
+    async def scenario() -> None:  # the start's grace timer needs a loop
+        cfg = _cfg()
+        run = cfg.run_id
+        rt = WorldRuntime(setup_from_config(cfg), run, "sim", 1.0, digest="ab" * 32)
+        for rid in range(3):
+            rt._agent_appeared(rid)
+        rt._on_ready(keys.ctl(run, "ready/2"), encode(Ready(id=0, digest="ff" * 32)))
+        rt._on_ready(keys.ctl(run, "ready/2"), encode(Ready(id=1, digest="ab" * 32, process="x:1")))
+        rt._on_ready(keys.ctl(run, "ready/9"), encode(Ready(id=9, digest="ab" * 32)))
+        assert rt._fatal is None and rt._ready == set()  # robot 2's key refused none of them
+        rt._on_report(keys.ctl(run, "report/2"), encode(AgentReport(0, 5, 5, {"bad_mac": 10**15})))
+        forged = AgentReport(2, 5, 5, {}).to_wire() | {"v": 2, "dropped": {"My reason": 7}}
+        rt._on_report(keys.ctl(run, "report/2"), msgpack.packb(forged))
+        assert rt._reported == set()
+        assert rt.bad.as_dict() == {"id_mismatch": 3, "out_of_range:id": 1, "bad_value:dropped": 1}
+        rt._on_ready(keys.ctl(run, "ready/2"), encode(Ready(id=2, digest="ab" * 32, process="h:2")))
+        rt._on_report(keys.ctl(run, "report/2"), encode(AgentReport(2, 5, 7, {"bad_mac": 3})))
+        assert rt._ready == {2} and rt._reported == {2}
+        assert rt._dropped()["bad_mac"] == 3
+        if rt._unannounced is not None:
+            rt._unannounced.cancel()
+
+    asyncio.run(scenario())
 
 
 def test_the_world_runtime_counts_wrong_keys_and_stale_ticks() -> None:

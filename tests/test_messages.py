@@ -109,9 +109,9 @@ SAMPLES: list[Message] = [
     Inject("req-1", {"type": "channel", "channel": {"loss": "bernoulli", "p": 0.1}, "ids": [1]}),
     InjectAck("req-1", True, "channel: bernoulli p=0.1", 42, 4.2),
     InjectAck("req-2", False, "unknown robot 99", -1, 0.0),
-    AgentReport(ids=(0, 1, 2), beacons=120, commands=360, dropped={"bad_mac": 3, "replayed": 1}),
-    AgentReport(ids=(7,), beacons=0, commands=0, dropped={}),
-    Ready(ids=(5, 6, 7), digest="0f" * 32, process="m2:4242"),
+    AgentReport(id=0, beacons=120, commands=360, dropped={"bad_mac": 3, "replayed": 1}),
+    AgentReport(id=7, beacons=0, commands=0, dropped={}),
+    Ready(id=5, digest="0f" * 32, process="m2:4242"),
 ]
 
 

@@ -282,6 +282,8 @@ class WorldCore:
         i = cmd.id
         if not 0 <= i < self._n:
             self.dropped["out_of_range:id"] += 1
+        elif cmd.lmst and max(cmd.lmst) >= self._n:  # ids of robots the run does not have
+            self.dropped["out_of_range:lmst"] += 1
         elif strict and cmd.k != self.k:
             self.dropped["stale_tick"] += 1
         else:

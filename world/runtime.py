@@ -107,6 +107,7 @@ class WorldRuntime:
         #: robot -> the process (host:pid) whose announcement of that digest is the last
         #: heard for the robot's present agent: the robots agreed
         self._announcer: dict[int, str] = {}
+        self._duplicates: set[tuple[str, str]] = set()  # (process, other) logged
         self._unannounced: asyncio.TimerHandle | None = None  # see _start_unannounced
         self._ready: set[int] = set()  # present, and agreed (or no check)
         self.faults = FaultRecord(setup.n)
@@ -129,7 +130,7 @@ class WorldRuntime:
         self._back_by: float | None = None  # realtime: agents must be back by then
         self._fatal: RunAborted | None = None
         self._commands_received = 0
-        self._reports: dict[int, AgentReport] = {}  # by first robot id
+        self._reports: dict[int, AgentReport] = {}  # by robot id
         self._reported: set[int] = set()
         self._reports_in = asyncio.Event()
         #: where the world's wall time goes under the sim clock (s, summed over ticks)
@@ -344,81 +345,83 @@ class WorldRuntime:
 
     def _on_report(self, key: str, payload: bytes) -> None:
         msg = decode_or_count(payload, AgentReport, self.bad, log)
-        if msg is None:
+        if msg is None or not self._own_robot(key, msg.id):
             return
-        if not msg.ids or key.rpartition("/")[2] != str(msg.ids[0]):
-            self.bad.add("id_mismatch")
-            return
-        self._reports[msg.ids[0]] = msg
-        self._reported.update(msg.ids)
+        self._reports[msg.id] = msg
+        self._reported.add(msg.id)
         if self._reported >= self.agents_alive:
             self._reports_in.set()
 
     def _on_ready(self, key: str, payload: bytes) -> None:
-        """An agent process announces its robots and its config's digest (SPEC §10)."""
+        """The agent of a robot announces it and its config's digest (SPEC §10)."""
         msg = decode_or_count(payload, Ready, self.bad, log)
-        if msg is None:
-            return
-        n = self.core.setup.n
-        if not msg.ids or key.rpartition("/")[2] != str(msg.ids[0]):
-            self.bad.add("id_mismatch")
-            return
-        if not all(0 <= rid < n for rid in msg.ids):
-            self.bad.add("out_of_range:ids")
-            return
-        if self.digest is None:
+        if msg is None or not self._own_robot(key, msg.id) or self.digest is None:
             return
         if msg.digest != self.digest:
-            self._refuse(msg.ids, msg.digest, self.digest)
+            self._refuse(msg.id, msg.digest, self.digest)
             return
         self._agree(msg)
-        self._ready.update(rid for rid in msg.ids if rid in self.agents_alive)
+        if msg.id in self.agents_alive:
+            self._ready.add(msg.id)
         if not self._started:
             self._check_ready()
 
+    def _own_robot(self, key: str, rid: int) -> bool:
+        """A message of robot ``rid`` came on its own key (ctl/<kind>/<rid>, whose seal
+        says its sender holds that robot's key) and names one of the run's robots; else
+        it is counted and dropped."""
+        if key.rpartition("/")[2] != str(rid):
+            self.bad.add("id_mismatch")
+            return False
+        if rid >= self.core.setup.n:
+            self.bad.add("out_of_range:id")
+            return False
+        return True
+
     def _agree(self, msg: Ready) -> None:
-        """The robots of ``msg`` agreed, announced by its process. Another process that
-        announced the same robots before (their agent still present) answers for them
-        too (the world takes whichever command comes first): an error in the log and an
-        event. Not a refusal: a fresh agent may announce itself a moment before its dead
+        """Robot ``msg.id`` agreed, announced by its process. Another process that
+        announced it before (its agent still present) answers for it too (the world
+        takes whichever command comes first): an error in the log and an event. Not a
+        refusal: a fresh agent may announce itself a moment before its dead
         predecessor's token is gone, and a token does not say whose it is."""
-        twice = [rid for rid in msg.ids if self._announcer.get(rid, msg.process) != msg.process]
-        if twice:
-            other = self._announcer[twice[0]]
-            log.error(
-                "robot(s) %s: a second agent process (%s) announced itself while %s serves "
-                "them; both answer for them: stop one",
-                keys.compact_ids(twice),
-                msg.process,
-                other,
-            )
+        rid = msg.id
+        other = self._announcer.get(rid, msg.process)
+        if other != msg.process:
+            if (msg.process, other) not in self._duplicates:  # a line per pair, not per robot
+                self._duplicates.add((msg.process, other))
+                log.error(
+                    "robot %d (and any robot after it in events.jsonl's duplicate_agent): a "
+                    "second agent process (%s) announced itself while %s serves it; both "
+                    "answer for it: stop one",
+                    rid,
+                    msg.process,
+                    other,
+                )
             if self.events is not None:
                 self.events.log(
-                    self.core.t, "duplicate_agent", robots=twice, process=msg.process, other=other
+                    self.core.t, "duplicate_agent", robots=[rid], process=msg.process, other=other
                 )
-        for rid in msg.ids:
-            self._announcer[rid] = msg.process
+        self._announcer[rid] = msg.process
 
-    def _refuse(self, ids: tuple[int, ...], digest: str, ours: str) -> None:
-        """The agent of ``ids`` resolved another configuration (``digest``, the world's
-        ``ours``): before the start the run cannot begin; after it, its robots fail (as
-        under its failure policy)."""
+    def _refuse(self, rid: int, digest: str, ours: str) -> None:
+        """The agent of robot ``rid`` resolved another configuration (``digest``, the
+        world's ``ours``): before the start the run cannot begin (the first such robot
+        is the one named); after it, the robot fails (as under its failure policy)."""
+        if not self._started and self._fatal is not None:
+            return  # the run is refused already
         reason = (
-            f"the agent of robot(s) {keys.compact_ids(ids)} resolved another configuration "
+            f"the agent of robot {rid} resolved another configuration "
             f"(digest {digest[:16]}, the world's {ours[:16]}): start "
             "every role with the same scenario, seed and flags (or the same --config)"
         )
         log.error("refused: %s", reason)
         if self.events is not None:
-            self.events.log(self.core.t, "config_mismatch", robots=list(ids), digest=digest)
+            self.events.log(self.core.t, "config_mismatch", robots=[rid], digest=digest)
         if not self._started:
-            if self._fatal is None:
-                self._fatal = RunAborted(reason)
+            self._fatal = RunAborted(reason)
             self._all_alive.set()  # _wait_ready raises it
-            return
-        for rid in ids:
-            if self.core.alive[rid] and rid not in self._failed:
-                self._agent_lost(rid, "configuration digest differs from the world's")
+        elif self.core.alive[rid] and rid not in self._failed:
+            self._agent_lost(rid, "configuration digest differs from the world's")
 
     def _check_ready(self) -> None:
         """Before the start: every robot's agent is present (and agreed), or failed for
@@ -691,9 +694,7 @@ class WorldRuntime:
         """Drops by reason of this process and of every agent that reported."""
         by_reason = Counter(self.bad.as_dict())
         for report in self._reports.values():
-            for reason, n in report.dropped.items():
-                if type(n) is int and n >= 0:
-                    by_reason[reason] += n
+            by_reason.update(report.dropped)  # reasons and counts checked by the codec
         return by_reason
 
     def world_time(self, now: float) -> float:
