@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 from deploy import roles
 from deploy.roles import RoleSpec
+from protocol.files import read_text_file
 
 if TYPE_CHECKING:
     import subprocess
@@ -269,7 +270,7 @@ def read_config_file(path: str) -> SwarmConfig:
     from deploy.config import ConfigError, config_from_json
 
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = read_text_file(path)
     except OSError as exc:
         raise UsageError(f"--config {path}: cannot read it ({exc.strerror or exc})") from None
     except UnicodeDecodeError:

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from protocol.files import read_text_file
+
 __all__ = ["RunSummary", "add_compare_parser", "cmd_compare", "compare_rows", "load_run"]
 
 
@@ -48,7 +50,7 @@ class Row:
 
 def _read_json(path: Path) -> dict[str, Any]:
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(read_text_file(path))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: cannot read ({exc})") from exc
     if not isinstance(data, dict):

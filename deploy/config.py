@@ -26,6 +26,7 @@ import numpy as np
 
 from agents.robot import CONTROLLERS
 from agents.topology import VARIANTS as LMST_VARIANTS
+from protocol.files import read_text_file
 from protocol.keys import MAX_ROBOTS
 
 CLOCKS = ("sim", "realtime")
@@ -532,10 +533,12 @@ def load_scenario(path: Path | str | None) -> SwarmConfig:
             if not file.is_file():
                 if p.is_dir():
                     raise ConfigError(f"scenario: {path} is a directory, not a scenario file")
+                if p.exists():  # a FIFO, a device: nothing to read a scenario from
+                    raise ConfigError(f"scenario: {path} is not a regular file")
                 raise ConfigError(f"scenario: no such file {path} (and no shipped scenario)")
             source = file.name
     try:
-        text = file.read_text(encoding="utf-8")
+        text = read_text_file(file) if isinstance(file, Path) else file.read_text("utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError(
             f"scenario {source}: not UTF-8 text ({exc.reason} at byte {exc.start}); "

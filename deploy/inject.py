@@ -38,6 +38,7 @@ from typing import Any, Final, NoReturn
 from deploy.config import LOSS_MODELS, channel_overrides
 from protocol import keys
 from protocol.auth import Keyring, SecureTransport, read_swarm_key
+from protocol.files import read_text_file
 from protocol.messages import DecodeError, Inject, InjectAck, decode, encode
 from world.channel import ChannelConfig
 from world.inject import parse_ids
@@ -260,7 +261,7 @@ def event_document(args: argparse.Namespace) -> dict[str, Any]:
 
 def _channel_file(path: Path) -> dict[str, Any]:
     try:
-        table: Any = tomllib.loads(path.read_text(encoding="utf-8"))
+        table: Any = tomllib.loads(read_text_file(path))
     except OSError as exc:
         raise ValueError(f"--file: cannot read {path}: {exc.strerror or exc}") from exc
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

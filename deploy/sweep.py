@@ -48,6 +48,7 @@ from deploy.config import (
     resolve,
     with_overrides,
 )
+from protocol.files import read_text_file
 from world.metric_table import STUDY_COLUMNS, STUDY_PLOTS
 
 __all__ = [
@@ -486,7 +487,7 @@ def load_study_file(path: Path | str) -> StudySpec:
     the file."""
     p = Path(path)
     try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+        doc = tomllib.loads(read_text_file(p))
     except OSError as exc:
         raise StudyError(f"study file {p}: {exc.strerror or exc}") from exc
     except UnicodeDecodeError:
@@ -581,7 +582,7 @@ def scenario_document(ref: str | None) -> tuple[dict[str, Any], str]:
         text, source = shipped.joinpath("paper.toml").read_text(), "paper.toml"
     elif Path(ref).is_file():
         try:
-            text, source = Path(ref).read_text(encoding="utf-8"), ref
+            text, source = read_text_file(ref), ref
         except OSError as exc:
             raise StudyError(f"scenario {ref}: {exc.strerror or exc}") from None
         except UnicodeDecodeError:

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from protocol.auth import _warn_if_open, write_key_file
+from protocol.files import read_text_file
 from protocol.keys import compact_ids, parse_ids
 
 __all__ = [
@@ -119,7 +120,7 @@ class Credentials:
 
 def _read(path: Path, what: str) -> str:
     try:
-        return Path(path).read_text()
+        return read_text_file(path)
     except OSError as exc:
         raise AccessError(f"{what} {path}: cannot read it ({exc.strerror})") from None
     except UnicodeDecodeError:

@@ -46,6 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
+from protocol.files import read_text_file
 from protocol.keys import MAX_ROBOTS
 
 __all__ = [
@@ -134,7 +135,7 @@ def write_key_file(path: Path, text: str) -> Path:
 def _read_key_text(path: Path, what: str) -> str:
     """The text of the key file ``path``; AuthError if it cannot be read or is not text."""
     try:
-        return Path(path).read_text()
+        return read_text_file(path)
     except OSError as exc:
         raise AuthError(f"{what} {path}: cannot read it ({exc.strerror})") from None
     except UnicodeDecodeError:

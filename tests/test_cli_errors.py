@@ -384,3 +384,45 @@ def test_study_out_that_is_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[
     for out in ("afile", "afile/sub"):
         assert out in _fails([*STUDY[:-1], out], capsys)
     assert (tmp_path / "afile").read_text() == "x"
+
+
+# --- inputs that are not regular files ------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [*RUN, "--swarm-key", "{bad}"],
+        ["run", "--config", "{bad}"],
+        [*RUN, "--scenario", "{bad}"],
+        ["router", "--listen", "tcp/127.0.0.1:0", "--auth", "{bad}"],
+        ["study", "--file", "{bad}"],
+        ["inject", "--run-id", "r1", "--swarm-key", "{bad}", "kill", "1"],
+        ["inject", "--run-id", "r1", "--insecure", "channel", "--file", "{bad}"],
+    ],
+)
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_an_input_that_is_a_fifo_or_a_device_is_refused_unread(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str], kind: str
+) -> None:
+    """A key, users, config, scenario, study or channel file that is a FIFO (read_text
+    waited for a writer for ever) or a device (/dev/zero: read until memory ran out)."""
+    if kind == "fifo":
+        bad = tmp_path / "pipe"
+        os.mkfifo(bad)
+    else:
+        bad = Path("/dev/zero")
+    err = _fails([str(bad) if a == "{bad}" else a for a in argv], capsys)
+    assert "not a regular file" in err, err
+
+
+def test_read_text_file_bounds_what_it_reads(tmp_path: Path) -> None:
+    from protocol.files import read_text_file
+
+    path = tmp_path / "big.toml"
+    path.write_text("x" * 101)
+    assert read_text_file(path, limit=101) == "x" * 101
+    with pytest.raises(OSError, match="larger than 100 bytes"):
+        read_text_file(path, limit=100)
+    with pytest.raises(IsADirectoryError):
+        read_text_file(tmp_path)
