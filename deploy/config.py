@@ -386,7 +386,8 @@ class RobotSpec:
         _check(
             speed <= self.v_max * (1 + 1e-12),
             f"{name}.vel",
-            f"initial speed {speed:.3f} m/s exceeds v_max {self.v_max} m/s (eq. 1)",
+            f"initial speed {speed!r} m/s exceeds v_max {self.v_max!r} m/s by "
+            f"{speed - self.v_max:.3g} m/s (eq. 1)",
         )
 
 

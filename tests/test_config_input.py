@@ -194,6 +194,17 @@ def test_a_duration_that_is_not_whole_control_periods_is_refused() -> None:
     assert resolve(with_overrides(_cfg(SMALL), duration=0.3)).world.ticks == 3
 
 
+def test_a_speed_just_over_v_max_is_refused_with_the_excess() -> None:
+    """‖(1.414214, 1.414214)‖ = 2.0000006 > 2 (eq. 1): refused, and the message shows
+    why (it read "initial speed 2.000 m/s exceeds v_max 2.0 m/s")."""
+    text = SMALL + "[[robots]]\npos = [0.0, 0.0]\nvel = [1.414214, 1.414214]\n"
+    text += "[[robots]]\npos = [9.0, 9.0]\nvel = [0.0, 0.0]\n"
+    with pytest.raises(
+        ConfigError, match=r"2\.000000618\d* m/s exceeds v_max 2\.0 m/s by 6\.19e-07"
+    ):
+        _resolved(text.replace("robots = 4\n", ""))
+
+
 # --------------------------------------------------------------- 2. delay bounds
 
 
