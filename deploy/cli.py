@@ -673,8 +673,10 @@ def cmd_router(args: argparse.Namespace) -> int:
     def handler(signum: int, _frame: object) -> None:
         stop["now"] = True
 
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    from deploy.supervisor import STOP_SIGNALS
+
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, handler)
     # `swarm <role> <run-id> ...` (SPEC §3) when it serves one run; else its endpoint
     served = [args.run_id] if args.run_id else []
     roles.set_title(" ".join(["swarm router", *served, args.listen]))

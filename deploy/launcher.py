@@ -19,7 +19,6 @@ import asyncio
 import json
 import logging
 import os
-import signal
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -29,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 from deploy.children import Starter, Zygote
 from deploy.roles import RoleSpec
 from deploy.rundir import write_connect
-from deploy.supervisor import DONE_GRACE_S, Interrupted, RunFailed, Supervisor
+from deploy.supervisor import DONE_GRACE_S, STOP_SIGNALS, Interrupted, RunFailed, Supervisor
 
 if TYPE_CHECKING:
     from deploy.config import SwarmConfig
@@ -230,14 +229,15 @@ class _ExitPublisher:
 
 
 def _catch_signals(loop: asyncio.AbstractEventLoop) -> asyncio.Future[int]:
-    """SIGINT and SIGTERM resolve the returned future (with the signal number)."""
+    """SIGINT, SIGTERM and SIGHUP (STOP_SIGNALS) resolve the returned future (with the
+    signal number)."""
     stop: asyncio.Future[int] = loop.create_future()
 
     def on_signal(signum: int) -> None:
         if not stop.done():
             stop.set_result(signum)
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in STOP_SIGNALS:
         loop.add_signal_handler(sig, on_signal, sig)
     return stop
 
@@ -523,7 +523,7 @@ async def launch(
                 bad.add(reason, n)
         return await _collect(sup, d, out_dir, t_start, bad.as_dict(), router_up=raw.connected)
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in STOP_SIGNALS:
             loop.remove_signal_handler(sig)
         if sup is not None:
             await sup.terminate()

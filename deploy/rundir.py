@@ -160,7 +160,7 @@ def run_swarm(
     live_port: int = 0,
 ) -> int:
     """`swarm run`: returns the exit status (0 ok, 1 the run failed, 128 + the signal
-    when interrupted: 130 for Ctrl-C, 143 for SIGTERM, as `swarm study`).
+    when interrupted: 130 for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP, as `swarm study`).
     ``live_port`` > 0: the world serves the Foxglove live view there (--live).
 
     ``progress(k, total_k, wall_s)``: called as the run goes (deploy.ui.RunProgress; the
@@ -310,15 +310,15 @@ def print_summary(metrics: dict[str, Any]) -> None:
 
 @contextlib.contextmanager
 def _signals_interrupt() -> Iterator[None]:
-    """Within: SIGINT and SIGTERM raise :class:`deploy.launcher.Interrupted` in this
+    """Within: SIGINT, SIGTERM and SIGHUP raise :class:`deploy.launcher.Interrupted` in this
     (the main) thread, so that an in-process run stopped by either is salvaged as the
     distributed one is (its launcher turns them into Interrupted too)."""
-    from deploy.launcher import Interrupted
+    from deploy.supervisor import STOP_SIGNALS, Interrupted
 
     def stop(signum: int, _frame: object) -> None:
         raise Interrupted(signum)
 
-    before = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    before = {sig: signal.signal(sig, stop) for sig in STOP_SIGNALS}
     try:
         yield
     finally:

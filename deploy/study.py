@@ -424,11 +424,11 @@ def run_study(args: argparse.Namespace) -> int:
             )
             interrupted: int | None = None
             try:
-                with _sigterm_as_sigint() as terminated:
+                with _stop_signals_as_sigint() as stopped_by:
                     if todo:
                         _execute(plan, todo, out, args.quiet, kept)
             except KeyboardInterrupt:
-                interrupted = 128 + signal.SIGTERM if terminated else 130
+                interrupted = 128 + (stopped_by[0] if stopped_by else signal.SIGINT)
                 print("swarm study: interrupted; finished cases are kept", file=sys.stderr)
             rows, _ = write_outputs(out, plan, replot=args.replot)
     except StudyError as exc:
@@ -459,25 +459,28 @@ def run_study(args: argparse.Namespace) -> int:
 
 
 @contextlib.contextmanager
-def _sigterm_as_sigint() -> Iterator[list[bool]]:
-    """SIGTERM (``kill PID``, ``timeout``, a batch system's stop) handled as Ctrl-C while
-    the cases run: the running ones are stopped, the finished ones tabulated. Yields a
-    list that is ``[True]`` once a SIGTERM came (the study then exits 143, not 130)."""
-    got: list[bool] = []
+def _stop_signals_as_sigint() -> Iterator[list[int]]:
+    """SIGTERM (``kill PID``, ``timeout``, a batch system's stop) and SIGHUP (the
+    terminal closed) handled as Ctrl-C while the cases run: the running ones are
+    stopped, the finished ones tabulated. Yields a list that holds the signal once one
+    came (the study then exits 128 + it: 143, 129; 130 for Ctrl-C)."""
+    got: list[int] = []
 
-    def on_term(_sig: int, _frame: Any) -> None:
-        got.append(True)
+    def on_stop(sig: int, _frame: Any) -> None:
+        got.append(sig)
         os.kill(os.getpid(), signal.SIGINT)  # asyncio's and KeyboardInterrupt's path
 
+    caught = (signal.SIGTERM, signal.SIGHUP)
     try:
-        previous = signal.signal(signal.SIGTERM, on_term)
-    except ValueError:  # not the main thread: leave SIGTERM as it is
+        previous = {sig: signal.signal(sig, on_stop) for sig in caught}
+    except ValueError:  # not the main thread: leave them as they are
         yield got
         return
     try:
         yield got
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def write_study_file(out: Path, text: str) -> Path:

@@ -45,7 +45,7 @@ import signal
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 from deploy.children import Child, Starter, signal_child, terminate
 from deploy.roles import RoleSpec, compact_ids
@@ -77,8 +77,15 @@ class RunFailed(RuntimeError):
         self.name = name
 
 
+#: The signals that stop a run, a study or a router as Ctrl-C does: SIGTERM (``kill``,
+#: ``timeout``, a batch system) and SIGHUP (the terminal closed, the ssh link dropped),
+#: which would otherwise end the process before it writes what the run did. Exit 128 +
+#: the signal.
+STOP_SIGNALS: Final = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 class Interrupted(RunFailed):
-    """Ctrl-C or SIGTERM stopped the run (everything it started was shut down)."""
+    """Ctrl-C, SIGTERM or SIGHUP stopped the run (everything it started was shut down)."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(f"interrupted by {signal.Signals(signum).name}")

@@ -317,10 +317,12 @@ def test_hostile_traffic_is_dropped_and_counted(tmp_path: Path, auth: str) -> No
 
 
 @pytest.mark.parametrize(
-    "sig, backend", [("SIGINT", "zenoh"), ("SIGTERM", "zenoh"), ("SIGTERM", "inproc")]
+    "sig, backend",
+    [("SIGINT", "zenoh"), ("SIGTERM", "zenoh"), ("SIGHUP", "zenoh"), ("SIGTERM", "inproc")],
 )
 def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str, backend: str) -> None:
-    """Ctrl-C / SIGTERM on `swarm run`: exit 130 / 143, a clear line, no process left, and the
+    """Ctrl-C / SIGTERM / SIGHUP (a closed terminal) on `swarm run`: exit 128 + the
+    signal, a clear line, no process left, and the
     part that ran salvaged (metrics.json complete: false, saying why), on either backend."""
     import json
     import signal

@@ -338,12 +338,14 @@ def test_the_kept_study_file_is_replaced_whole(
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_sigterm_stops_the_study_as_ctrl_c_does_and_tabulates_what_finished(
-    tmp_path: Path,
+    tmp_path: Path, sig: signal.Signals
 ) -> None:
-    """`kill PID` (or `timeout`, a batch system's stop) once a case has finished: the
-    running case is stopped and dropped, the tables say ok / not run, exit 143 (it
-    died at once before, leaving no cases.csv and its run to PR_SET_PDEATHSIG)."""
+    """`kill PID` (or `timeout`, a batch system's stop), or a closed terminal (SIGHUP),
+    once a case has finished: the running case is stopped and dropped, the tables say
+    ok / not run, exit 128 + the signal (it died at once before, leaving no cases.csv
+    and its run to PR_SET_PDEATHSIG)."""
     out = tmp_path / "out"
     argv = ["study", "--scenario", "paper", "--robots", "4", "--backend", "inproc"]
     argv += ["--duration", "20", "--seeds", "3", "--out", str(out), "--quiet"]
@@ -354,9 +356,9 @@ def test_sigterm_stops_the_study_as_ctrl_c_does_and_tabulates_what_finished(
             return bool(done) or proc.poll() is not None
 
         wait_for(one_finished, 120, "a finished case")
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 143, stderr
+    assert proc.returncode == 128 + sig, stderr
     assert "interrupted; finished cases are kept" in stderr
     statuses = [r["status"] for r in _rows(out / "cases.csv")]
     assert "ok" in statuses and "not run" in statuses and set(statuses) == {"ok", "not run"}
