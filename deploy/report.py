@@ -222,6 +222,7 @@ def rebuild(
     figures: bool = True,
     incomplete_reason: str | None = None,
     out_dir: Path | None = None,
+    keep_complete: bool = False,
 ) -> dict[str, Any]:
     """Rebuild metrics.json, trajectory.npz and the figures from run_dir/recording.mcap.
 
@@ -240,7 +241,9 @@ def rebuild(
     bad_messages_by_reason, which no event records, stay out. A whole recording keeps
     the world's own ``complete``/``incomplete_reason`` (true if it has none). Returns the
     metrics.
-    Raises :class:`RecordingError` if there is nothing to rebuild from.
+    Raises :class:`RecordingError` if there is nothing to rebuild from, or, with
+    ``keep_complete``, if the metrics.json it would replace is of a complete run and the
+    recording gives an incomplete one (a damaged or truncated file): nothing is written.
     """
     from deploy.rundir import density_metrics, write_world_outputs
 
@@ -265,6 +268,12 @@ def rebuild(
             faults["wall_s"] = wall  # to the world's end, past the last recorded tick
     earlier = _earlier_metrics(out)
     metrics = {**_metrics(rr, contents, incomplete_reason, faults), **density_metrics(cfg)}
+    if keep_complete and earlier.get("complete") is True and not metrics["complete"]:
+        raise RecordingError(
+            f"{out / 'metrics.json'} is of a complete run ({earlier.get('ticks')} ticks) and "
+            f"{run_dir / RECORDING_NAME} gives an incomplete one ({metrics.get('ticks')} "
+            "ticks: damaged or cut short?); nothing replaced (--force replaces it)"
+        )
     if incomplete_reason is None and not metrics["complete"]:
         metrics["incomplete_reason"] = (
             _earlier_reason(earlier, metrics["duration_s"]) or metrics["incomplete_reason"]
@@ -525,20 +534,35 @@ def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run directory")
     p.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace a complete run's outputs even with an incomplete recording's",
+    )
     p.set_defaults(func=cmd_report)
     return p
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """Rebuild RUN_DIR's outputs; 0, 2 for a user error (RUN_DIR is not a directory, or
-    its recording cannot be read or is not a recording: the CLI's convention for a file
-    that is not what it should be), 1 if the outputs cannot be written."""
+    """Rebuild RUN_DIR's outputs; 0, 2 for a user error (RUN_DIR is not a directory, holds
+    a run still in progress, or its recording cannot be read or is not a recording: the
+    CLI's convention for a file that is not what it should be, or would replace a
+    complete run's outputs with less), 1 if the outputs cannot be written."""
+    from deploy.cli import UsageError, claim_run_dir
+
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         print(f"swarm report: {run_dir}: no such run directory", file=sys.stderr)
         return 2
     try:
-        metrics = rebuild(run_dir, figures=not args.no_figures)
+        with claim_run_dir(run_dir, "run"):  # a run still writing it is left alone
+            metrics = rebuild(run_dir, figures=not args.no_figures, keep_complete=not args.force)
+    except UsageError:
+        print(
+            f"swarm report: {run_dir} holds a run in progress: its outputs come at its end",
+            file=sys.stderr,
+        )
+        return 2
     except RecordingError as exc:
         print(f"swarm report: {exc}", file=sys.stderr)
         return 2
@@ -547,13 +571,15 @@ def cmd_report(args: argparse.Namespace) -> int:
         return 1
     reason = str(metrics.get("incomplete_reason", "")).splitlines()  # may end in log lines
     state = "complete" if metrics["complete"] else f"INCOMPLETE ({reason[0] if reason else '?'})"
-    print(
+    from deploy.ui import say
+
+    say(
         f"swarm report {run_dir}: {state}; {metrics.get('ticks')} ticks, "
         f"{metrics['duration_s']:g} s simulated, {metrics['robots']} robots, "
         f"{metrics['collisions']} collisions"
     )
     if missing := unrecovered_keys(metrics):
-        print(f"  not recovered: {', '.join(missing)}")
+        say(f"  not recovered: {', '.join(missing)}")
     return 0
 
 

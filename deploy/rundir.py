@@ -238,8 +238,10 @@ def _finish(
         except (ValueError, OSError) as exc:
             print(f"swarm run: figures not written: {exc}", file=sys.stderr)
     if not quiet:
+        from deploy.ui import say
+
         print_summary(metrics)
-        print(f"run directory: {out}")
+        say(f"run directory: {out}")
 
 
 def failure_reason(exc: RunFailed) -> str:

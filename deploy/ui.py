@@ -17,9 +17,12 @@ shows neither (the caller passes ``enabled=False`` or does not print the summary
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import IO, Any
 
 from rich import box
@@ -37,6 +40,8 @@ from rich.progress import (
 )
 from rich.table import Table
 from rich.text import Text
+
+log = logging.getLogger("swarm.ui")
 
 __all__ = [
     "FAULT_KEYS",
@@ -92,9 +97,35 @@ def interactive(console: Console) -> bool:
 
 
 def _plain(console: Console, line: str) -> None:
-    out = console.file
-    out.write(line + "\n")
-    out.flush()
+    with shown(console):
+        out = console.file
+        out.write(line + "\n")
+        out.flush()
+
+
+@contextlib.contextmanager
+def shown(console: Console) -> Iterator[None]:
+    """What is drawn within never fails the command: a stream that is gone (a closed
+    pipe, `| head -1`, a full disk) ends the display; what it would have shown is in
+    the run's files. Its descriptor is pointed at /dev/null, so that later writes and
+    the interpreter's last flush do not fail either (Python exits 120 when that flush
+    fails)."""
+    try:
+        yield
+    except OSError as exc:
+        _lost(console.file, exc)
+
+
+def _lost(stream: IO[str], exc: OSError) -> None:
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, stream.fileno())
+        finally:
+            os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # no descriptor (a StringIO): nothing to do
+        pass
+    log.info("display stopped: %s", exc)
 
 
 # --------------------------------------------------------------------------- runs
@@ -180,6 +211,20 @@ class RunProgress:
     ) -> None:
         if not self.enabled or total <= 0 or self._closed:
             return
+        with shown(self.console):
+            self._show(k, total, wall, t_s, collisions, deadline_misses)
+            return
+        self.enabled = False  # the stream is gone
+
+    def _show(
+        self,
+        k: int,
+        total: int,
+        wall: float,
+        t_s: float | None,
+        collisions: int | None,
+        deadline_misses: int | None,
+    ) -> None:
         frac = min(1.0, k / total)
         if not self.tty:
             decile = int(frac * 10)
@@ -232,7 +277,8 @@ class RunProgress:
         """End the display (idempotent); later calls draw nothing."""
         self._closed = True
         if self._bar is not None:
-            self._bar.stop()
+            with shown(self.console):
+                self._bar.stop()
             self._bar = None
 
 
@@ -303,9 +349,10 @@ class StudyProgress:
         if not self.tty:
             _plain(self.console, self.plain_line(ok, label))
             return
-        bar = self._start()
-        bar.update(self._task, completed=self.done, failed=self.failed)
-        bar.refresh()
+        with shown(self.console):
+            bar = self._start()
+            bar.update(self._task, completed=self.done, failed=self.failed)
+            bar.refresh()
 
     def plain_line(self, ok: bool = True, label: str = "") -> str:
         """``[###---] 3/10 cases (1 failed), 12 s, eta 28 s  (label: ok)``."""
@@ -347,7 +394,8 @@ class StudyProgress:
     def close(self) -> None:
         """End the display (idempotent)."""
         if self._bar is not None:
-            self._bar.stop()
+            with shown(self.console):
+                self._bar.stop()
             self._bar = None
 
 
@@ -405,6 +453,17 @@ def print_summary(metrics: Mapping[str, Any], console: Console | None = None) ->
 
     console = console if console is not None else console_for(sys.stdout)
     if interactive(console):
-        console.print(summary_renderable(metrics))
+        with shown(console):
+            console.print(summary_renderable(metrics))
     else:
         _plain(console, summary_table(dict(metrics)))
+
+
+def say(line: str, stream: IO[str] | None = None) -> None:
+    """Print ``line`` to ``stream`` (default stdout) as :func:`shown` draws: a stream that
+    is gone does not fail the command."""
+    out = sys.stdout if stream is None else stream
+    try:
+        print(line, file=out, flush=True)
+    except OSError as exc:
+        _lost(out, exc)

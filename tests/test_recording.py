@@ -247,6 +247,36 @@ def test_swarm_report_cli(run: Run, tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "swarm report" in capsys.readouterr().err
 
 
+def test_swarm_report_leaves_a_run_in_progress_and_a_complete_run_alone(
+    run: Run, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A run still writing its directory (its lock held) is not reported on: the
+    incomplete metrics.json it left made `swarm inject` think the run had ended. A
+    complete run's outputs are not replaced by a damaged recording's, unless --force."""
+    from deploy.cli import claim_run_dir
+
+    parser = argparse.ArgumentParser()
+    add_report_parser(parser.add_subparsers(dest="command"))
+    (tmp_path / RECORDING_NAME).write_bytes(run.data)
+    args = parser.parse_args(["report", str(tmp_path), "--no-figures"])
+    with claim_run_dir(tmp_path, "run"):
+        assert args.func(args) == 2
+    assert "holds a run in progress" in capsys.readouterr().err
+    assert not (tmp_path / "metrics.json").exists()
+
+    data = bytearray(run.data)
+    data[len(data) // 2] ^= 0xFF  # inside a chunk: read up to there, no summary
+    (tmp_path / RECORDING_NAME).write_bytes(bytes(data))
+    whole = json.dumps({**run.metrics, "complete": True})
+    (tmp_path / "metrics.json").write_text(whole)
+    assert args.func(args) == 2
+    assert "gives an incomplete one" in capsys.readouterr().err
+    assert (tmp_path / "metrics.json").read_text() == whole
+    args = parser.parse_args(["report", str(tmp_path), "--no-figures", "--force"])
+    assert args.func(args) == 0
+    assert json.loads((tmp_path / "metrics.json").read_text())["complete"] is False
+
+
 # --------------------------------------------------------------------------- (b)
 
 

@@ -293,3 +293,24 @@ def test_swarm_run_piped_keeps_plain_progress_and_summary(tmp_path: Path) -> Non
     assert "\x1b" not in proc.stderr and "\x1b" not in proc.stdout
     assert proc.stdout.splitlines()[0].split() == ["run", "complete"]
     assert "collisions" in proc.stdout
+
+
+def test_a_closed_output_stream_does_not_fail_the_command() -> None:
+    """`swarm run | head -1`, `| true`, `> /dev/full`: the progress, the summary and the
+    last lines go nowhere, and the command goes on (it exited 1 with a BrokenPipeError
+    traceback after a complete run)."""
+    import os
+
+    from deploy.ui import RunProgress, console_for, say
+
+    read, write = os.pipe()
+    os.close(read)  # nobody reads: every write is EPIPE (Python ignores SIGPIPE)
+    stream = os.fdopen(write, "w")
+    console = console_for(stream)
+    progress = RunProgress(console=console, duration_s=1.0)
+    progress(1, 10, 0.1)  # a decile line, into the closed pipe
+    say("run directory: x", stream)
+    stream.write("and later writes succeed, into /dev/null\n")
+    stream.flush()
+    assert os.readlink(f"/proc/self/fd/{stream.fileno()}") == os.devnull
+    stream.close()
