@@ -473,6 +473,11 @@ def _stop_signals_as_sigint() -> Iterator[list[int]]:
     caught = (signal.SIGTERM, signal.SIGHUP)
     try:
         previous = {sig: signal.signal(sig, on_stop) for sig in caught}
+        if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+            # A job started with `&` by a script inherits SIGINT ignored: the SIGINT
+            # above would be thrown away and the study run on to its end. Python's own
+            # handler (asyncio's runner takes it over, as it does in a terminal).
+            previous[signal.SIGINT] = signal.signal(signal.SIGINT, signal.default_int_handler)
     except ValueError:  # not the main thread: leave them as they are
         yield got
         return

@@ -45,12 +45,19 @@ class RunResult:
 
 
 @contextlib.contextmanager
-def cli_process(args: list[str], *, capture: bool = True) -> Iterator[subprocess.Popen[str]]:
+def cli_process(
+    args: list[str], *, capture: bool = True, ignore_sigint: bool = False
+) -> Iterator[subprocess.Popen[str]]:
     """`python -m deploy.cli ARGS` in its own process group, for a test that signals or
-    kills it while it runs: stdout and stderr piped as text (``capture``) or discarded.
+    kills it while it runs: stdout and stderr piped as text (``capture``) or discarded;
+    ``ignore_sigint``: started with SIGINT ignored, as a script's `cmd &` starts it.
     Whatever the test does, the whole group is killed on the way out if the process still
     runs (no orphans)."""
     where = subprocess.PIPE if capture else subprocess.DEVNULL
+
+    def ignored() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # kept across exec
+
     proc = subprocess.Popen(
         [sys.executable, "-m", "deploy.cli", *args],
         cwd=REPO,
@@ -58,6 +65,7 @@ def cli_process(args: list[str], *, capture: bool = True) -> Iterator[subprocess
         stderr=where,
         text=True,
         start_new_session=True,
+        preexec_fn=ignored if ignore_sigint else None,
     )
     try:
         yield proc

@@ -338,18 +338,22 @@ def test_the_kept_study_file_is_replaced_whole(
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize(
+    "sig, background",
+    [(signal.SIGTERM, False), (signal.SIGHUP, False), (signal.SIGTERM, True)],
+)
 def test_sigterm_stops_the_study_as_ctrl_c_does_and_tabulates_what_finished(
-    tmp_path: Path, sig: signal.Signals
+    tmp_path: Path, sig: signal.Signals, background: bool
 ) -> None:
     """`kill PID` (or `timeout`, a batch system's stop), or a closed terminal (SIGHUP),
     once a case has finished: the running case is stopped and dropped, the tables say
     ok / not run, exit 128 + the signal (it died at once before, leaving no cases.csv
-    and its run to PR_SET_PDEATHSIG)."""
+    and its run to PR_SET_PDEATHSIG). Also for a study a script started with `&`, whose
+    SIGINT is ignored (it ran on to its end and exited 0)."""
     out = tmp_path / "out"
     argv = ["study", "--scenario", "paper", "--robots", "4", "--backend", "inproc"]
     argv += ["--duration", "20", "--seeds", "3", "--out", str(out), "--quiet"]
-    with cli_process(argv) as proc:
+    with cli_process(argv, ignore_sigint=background) as proc:
 
         def one_finished() -> bool:
             done = [p for p in (out / "cases").glob("*/case.json") if ".partial-" not in str(p)]
