@@ -430,10 +430,19 @@ def run_study(args: argparse.Namespace) -> int:
             except KeyboardInterrupt:
                 interrupted = 128 + (stopped_by[0] if stopped_by else signal.SIGINT)
                 print("swarm study: interrupted; finished cases are kept", file=sys.stderr)
-            rows, _ = write_outputs(out, plan, replot=args.replot)
+            except (OSError, ExceptionGroup) as exc:
+                interrupted = 1
+                print(
+                    f"swarm study: stopped: {_os_error(exc)}; finished cases are kept",
+                    file=sys.stderr,
+                )
+            rows, _ = write_outputs(out, plan, replot=args.replot)  # what finished, tabulated
     except StudyError as exc:
         print(f"swarm study: {exc}", file=sys.stderr)
         return 2
+    except (OSError, ExceptionGroup) as exc:  # a full disk, a directory gone
+        print(f"swarm study: {_os_error(exc)}", file=sys.stderr)
+        return 1
     print(f"table: {out / 'cases.csv'}")
     print(f"summary: {out / 'summary.csv'}")
     print(f"report: {out / 'report.md'}")
@@ -456,6 +465,19 @@ def run_study(args: argparse.Namespace) -> int:
             print(f"  … and {len(failed) - _FAILED_SHOWN} more", file=sys.stderr)
         return 1
     return 0
+
+
+def _os_error(exc: BaseException) -> OSError:
+    """The OSError that stopped the study: ``exc``, or the first one in the group the
+    cases' task group raised; any other exception goes on up (a bug, with its
+    traceback)."""
+    if isinstance(exc, OSError):
+        return exc
+    if isinstance(exc, BaseExceptionGroup):
+        matched, rest = exc.split(OSError)
+        if matched is not None and rest is None:
+            return _os_error(matched.exceptions[0])
+    raise exc
 
 
 @contextlib.contextmanager

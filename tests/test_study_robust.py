@@ -445,3 +445,30 @@ def test_a_dask_task_stops_a_case_over_its_time_limit() -> None:
     assert result["returncode"] != 0
     assert result["error"].startswith("timed out: still running after 2 s"), result["error"]
     assert result["wall_s"] < 2 + 15 + 10
+
+
+@pytest.mark.parametrize("grouped", [False, True])
+def test_a_full_disk_stops_the_study_in_one_line_and_tabulates_what_finished(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    grouped: bool,
+) -> None:
+    """ENOSPC while the cases run (from the cases' task group, or on its own): one line,
+    exit 1, and the tables are still written (it was a 60-line ExceptionGroup traceback
+    that left cases.csv as it was)."""
+    from deploy.cli import main
+
+    full = OSError(28, "No space left on device")
+
+    def execute(*_args: object) -> None:
+        raise ExceptionGroup("unhandled errors in a TaskGroup", [full]) if grouped else full
+
+    monkeypatch.setattr(study, "_execute", execute)
+    out = tmp_path / "out"
+    argv = ["study", "--backend", "inproc", "--robots", "3", "--duration", "1", "--quiet"]
+    assert main([*argv, "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "swarm study: stopped: [Errno 28] No space left on device; finished cases" in err
+    assert "Traceback" not in err
+    assert [r["status"] for r in _rows(out / "cases.csv")] == ["not run"]
