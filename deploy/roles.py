@@ -320,7 +320,13 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
         digest=role_digest(cfg),
     )
     # Streamed while the world runs, flushed every 0.5 s: what a dead world leaves.
-    recording = attach_recording(rt.core, out, cfg.to_json(), live_port=spec.live_port)
+    try:
+        recording = attach_recording(rt.core, out, cfg.to_json(), live_port=spec.live_port)
+    except OSError as exc:  # the live view's port taken meanwhile, the file not writable
+        events.log(0.0, "end", ok=False, reason=str(exc), wall_s=0.0)
+        events.close()
+        log.error("run aborted: %s", exc)
+        return 1
 
     def finished(metrics: dict) -> None:
         events.log(rt.core.t, "end", ok=True, wall_s=rt.wall_s)

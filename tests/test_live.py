@@ -404,3 +404,29 @@ def test_a_taken_port_stops_the_command_before_anything_starts(
     err = capsys.readouterr().err
     assert f"swarm {command}: --live {port}: 127.0.0.1:{port} is taken" in err
     assert not out.exists()
+
+
+def test_a_live_port_taken_after_the_check_ends_the_world_in_one_line(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The port is free when the command checks it and taken when the world binds it
+    (another program was quicker): the world ends with status 1, one error line and its
+    `end` event, not a traceback that metrics.json's incomplete_reason then quoted."""
+    from dataclasses import replace
+
+    from deploy import roles
+
+    cfg = resolve(config_from_dict(copy.deepcopy(DOC)))
+    (tmp_path / "config.json").write_text(cfg.to_json())
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        spec = RoleSpec.world(
+            cfg.run_id, str(tmp_path / "config.json"), ["tcp/127.0.0.1:7447"], str(tmp_path)
+        )
+        with caplog.at_level("ERROR"):
+            assert roles._run_world(replace(spec, live_port=port), cfg) == 1
+    assert f"run aborted: live view on 127.0.0.1:{port}" in caplog.text
+    end = json.loads((tmp_path / "events.jsonl").read_text().splitlines()[-1])
+    assert end["kind"] == "end" and end["ok"] is False and str(port) in end["reason"]
