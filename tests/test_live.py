@@ -14,6 +14,7 @@ from __future__ import annotations
 import base64
 import copy
 import json
+import logging
 import os
 import signal
 import socket
@@ -430,3 +431,23 @@ def test_a_live_port_taken_after_the_check_ends_the_world_in_one_line(
     assert f"run aborted: live view on 127.0.0.1:{port}" in caplog.text
     end = json.loads((tmp_path / "events.jsonl").read_text().splitlines()[-1])
     assert end["kind"] == "end" and end["ok"] is False and str(port) in end["reason"]
+
+
+def test_what_live_clients_make_foxglove_log_is_rate_limited() -> None:
+    """A client that repeats a bad request (foxglove-sdk logs each at ERROR) gets 5 lines
+    a logger and level every 10 s; the next line says how many were left out."""
+    from world.recording import RateLimited
+
+    now = [0.0]
+    limit = RateLimited(burst=5, period_s=10.0, clock=lambda: now[0])
+
+    def record(msg: str, level: int = 40) -> logging.LogRecord:
+        return logging.LogRecord("foxglove.x", level, __file__, 1, msg, (), None)
+
+    shown = [r for r in (record(f"bad {i}") for i in range(1000)) if limit.filter(r)]
+    assert [r.getMessage() for r in shown] == [f"bad {i}" for i in range(5)]
+    assert limit.filter(record("info", 20))  # another level: its own window
+    now[0] = 10.0
+    later = record("bad again")
+    assert limit.filter(later)
+    assert later.getMessage() == "bad again (995 more like it left out)"

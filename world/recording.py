@@ -1539,10 +1539,47 @@ def _stop_live(server: Any, timeout_s: float) -> bool:
     return True
 
 
+class RateLimited(logging.Filter):
+    """At most ``burst`` records of a logger and level every ``period_s`` (monotonic);
+    the next one let through says how many were left out. foxglove-sdk logs each bad
+    request of a client (a subscription to an unknown channel, ...) at ERROR: one client
+    in a loop wrote 33 MB of world.log in 15 s and slowed the world's tick."""
+
+    def __init__(self, burst: int = 5, period_s: float = 10.0, clock: Any = time.monotonic):
+        super().__init__()
+        self.burst, self.period_s, self._clock = burst, period_s, clock
+        self._windows: dict[tuple[str, int], list[float | int]] = {}  # start, shown, left out
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        now = self._clock()
+        window = self._windows.setdefault((record.name, record.levelno), [now, 0, 0])
+        if now - window[0] >= self.period_s:
+            window[0], window[1] = now, 0
+        if window[1] >= self.burst:
+            window[2] += 1
+            return False
+        window[1] += 1
+        if window[2]:
+            record.msg = f"{record.getMessage()} ({window[2]} more like it left out)"
+            record.args = ()
+            window[2] = 0
+        return True
+
+
+#: foxglove-sdk's loggers that a live client's requests write to
+_CLIENT_DRIVEN_LOGGERS = ("foxglove.websocket.connected_client", "foxglove.websocket.server")
+
+
 def _start_live(ctx: foxglove.Context, port: int, name: str) -> Any:
     """foxglove-sdk's WebSocket server on 127.0.0.1:``port`` for the channels of ``ctx``;
-    its clock (the Time capability) is the simulated time of the last tick."""
+    its clock (the Time capability) is the simulated time of the last tick. What its
+    clients make it log is rate limited (:class:`RateLimited`)."""
     from foxglove.websocket import Capability  # only when a live view is asked for
+
+    for name_ in _CLIENT_DRIVEN_LOGGERS:
+        logger = logging.getLogger(name_)
+        if not any(isinstance(f, RateLimited) for f in logger.filters):
+            logger.addFilter(RateLimited())
 
     return foxglove.start_server(
         name=f"lmst-swarm {name}",
