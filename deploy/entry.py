@@ -9,17 +9,32 @@ pairs). Only the standard library is imported until the zygote is up.
 
 from __future__ import annotations
 
+import re
 import sys
 
 #: arguments after which `swarm run` forks nothing (help, the in-process backend)
 _NO_ZYGOTE_ARGS = frozenset({"-h", "--help", "inproc", "--backend=inproc"})
 
 
+#: options whose value is a list of coordinates, which may start with a minus sign
+_COORDINATE_OPTIONS = frozenset({"--region"})
+_NUMBERS = re.compile(r"-?\.?[0-9]")
+
+
 def normalise_argv(argv: list[str]) -> list[str]:
-    """``argv`` with the default command: no command, or options only, is `swarm run`."""
+    """``argv`` with the default command: no command, or options only, is `swarm run`;
+    and ``--region -5,-5,5,5`` as ``--region=-5,-5,5,5`` (argparse takes a value that
+    starts with "-" and is not one number for an option, and says "expected one
+    argument")."""
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "-v", "--verbose")):
-        return ["run", *argv]
-    return argv
+        argv = ["run", *argv]
+    joined: list[str] = []
+    for arg in argv:
+        if joined and joined[-1] in _COORDINATE_OPTIONS and _NUMBERS.match(arg):
+            joined[-1] = f"{joined[-1]}={arg}"
+        else:
+            joined.append(arg)
+    return joined
 
 
 def wants_zygote(argv: list[str]) -> bool:

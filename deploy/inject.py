@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import threading
 import time
@@ -102,8 +103,8 @@ def _region(text: str) -> list[float]:
         values = [float(v) for v in text.split(",")]
     except ValueError:
         values = []
-    if len(values) != 4:
-        raise argparse.ArgumentTypeError(f"expected x0,y0,x1,y1 in m, got {text!r}")
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected x0,y0,x1,y1 (finite, in m), got {text!r}")
     return values
 
 

@@ -227,7 +227,28 @@ def _check_endpoints(endpoints: Sequence[str], name: str) -> list[str]:
     for endpoint in checked:
         if not isinstance(endpoint, str) or _ENDPOINT.fullmatch(endpoint) is None:
             raise ValueError(f"{name}: bad endpoint {endpoint!r} (expected e.g. tcp/HOST:PORT)")
+        if (why := _bad_address(endpoint)) is not None:
+            raise ValueError(f"{name}: bad endpoint {endpoint!r}: {why}")
     return checked
+
+
+#: HOST:PORT of an IP endpoint (a [bracketed] IPv6 host or any other), then #/? options
+_IP_LOCATOR = re.compile(r"(?:tcp|udp|tls|quic|ws)/(\[[^\]]*\]|[^:/#?\[\]]+):([^#?]*)(?:[#?].*)?")
+_IPV4_LIKE = re.compile(r"[0-9]+(\.[0-9]+){3}")
+
+
+def _bad_address(endpoint: str) -> str | None:
+    """Why an IP endpoint's address cannot be one (a port out of 0-65535, an IPv4 octet
+    above 255), else None: zenoh itself only fails to connect, after its timeout."""
+    m = _IP_LOCATOR.fullmatch(endpoint)
+    if m is None:
+        return None if endpoint.startswith("unixsock-stream/") else "expected HOST:PORT"
+    host, port = m.groups()
+    if not port.isdigit() or int(port) > 65535:
+        return f"port {port!r} is not in 0-65535"
+    if _IPV4_LIKE.fullmatch(host) and any(int(part) > 255 for part in host.split(".")):
+        return f"{host} is not an IPv4 address"
+    return None
 
 
 def _config(document: dict[str, Any]) -> zenoh.Config:

@@ -131,6 +131,7 @@ def test_parse_channel_file(tmp_path: Path) -> None:
         (["blackout", "--ids", "7-3"], "empty range"),
         (["blackout", "--ids", "1,1"], "repeat"),
         (["blackout", "--region", "0,0,1"], "x0,y0,x1,y1"),
+        (["blackout", "--region", "0,0,nan,5"], "finite"),
         (["blackout", "--ids", "1", "--for", "0"], "--for"),
         (["blackout", "--ids", "1", "--for", "nan"], "--for"),
         (["blackout", "--ids", "1", "--for", "inf"], "--for"),

@@ -81,11 +81,31 @@ def test_free_loopback_port_is_bindable() -> None:
 
 
 @pytest.mark.parametrize(
-    "endpoints", [[], ["bogus"], ["127.0.0.1:7447"], "tcp/127.0.0.1:7447", [7447]], ids=repr
+    "endpoints",
+    [
+        [],
+        ["bogus"],
+        ["127.0.0.1:7447"],
+        "tcp/127.0.0.1:7447",
+        [7447],
+        # Addresses that cannot be: zenoh accepted them and failed after its timeout.
+        ["tcp/127.0.0.1:99999"],
+        ["tcp/256.1.1.1:7447"],
+        ["tcp/127.0.0.1"],
+        ["tcp/127.0.0.1:x"],
+    ],
+    ids=repr,
 )
 def test_client_config_rejects_bad_endpoints(endpoints: Any) -> None:
     with pytest.raises(ValueError, match="connect"):
         client_config(endpoints)
+
+
+@pytest.mark.parametrize(
+    "endpoint", ["tcp/[::1]:7447", "tls/localhost:7447", "tcp/127.0.0.1:7447#iface=lo"]
+)
+def test_client_config_takes_ipv6_names_and_options(endpoint: str) -> None:
+    client_config([endpoint])
 
 
 def test_configs_turn_discovery_off_and_set_the_timeout() -> None:

@@ -88,6 +88,17 @@ def test_the_console_script_starts_the_zygote_before_any_heavy_import() -> None:
         (["run", "--help"], ["run", "--help"], False),
         (["study", "x.toml"], ["study", "x.toml"], False),
         (["-h"], ["-h"], False),
+        # A region with negative coordinates is the option's value, not an option.
+        (
+            ["inject", "blackout", "--region", "-5,-5,5,5"],
+            ["inject", "blackout", "--region=-5,-5,5,5"],
+            False,
+        ),
+        (
+            ["inject", "blackout", "--region", "--for"],
+            ["inject", "blackout", "--region", "--for"],
+            False,
+        ),
     ],
 )
 def test_which_commands_start_a_zygote(argv: list[str], run_argv: list[str], forks: bool) -> None:
