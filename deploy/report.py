@@ -141,15 +141,22 @@ class _Reader:
             rec = decode_tick(msg, setup.n, m)
             if c.final is not None or rec.k != len(c.ticks):
                 raise ValueError(f"tick {rec.k} out of order after {len(c.ticks)} ticks")
+            if not math.isfinite(rec.t) or (c.ticks and not rec.t > c.ticks[-1].t):
+                raise ValueError(f"tick {rec.k}: t = {rec.t!r} does not follow the tick before")
             if rec.final:
                 c.final = rec
             else:
                 c.ticks.append(rec)
             c.wall_s = float(msg["wall_s"])
         elif topic == TOPICS["events"]:
+            if not isinstance(msg, dict) or not isinstance(msg.get("kind"), str):
+                raise ValueError(f"an event that is not one: {str(msg)[:80]!r}")
             c.events.append(msg)
         elif topic == TOPICS["summary"]:
-            c.summary = msg["metrics"]
+            summary = msg["metrics"]
+            if not isinstance(summary, dict) or type(summary.get("complete", True)) is not bool:
+                raise ValueError(f"a summary that is not a metrics.json: {str(summary)[:80]!r}")
+            c.summary = summary
 
 
 _WANTED = frozenset(TOPICS[k] for k in ("config", "tick", "events", "summary"))

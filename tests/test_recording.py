@@ -277,6 +277,36 @@ def test_swarm_report_leaves_a_run_in_progress_and_a_complete_run_alone(
     assert json.loads((tmp_path / "metrics.json").read_text())["complete"] is False
 
 
+@pytest.mark.parametrize(
+    "damage",
+    [
+        ("events", '"hello"'),
+        ("summary", '{"metrics": [1, 2]}'),
+        ("summary", '{"metrics": {"complete": "no"}}'),
+    ],
+)
+def test_swarm_report_reads_up_to_a_record_that_is_not_what_it_should_be(
+    tmp_path: Path, capsys: pytest.CaptureFixture, damage: tuple[str, str]
+) -> None:
+    """An event that is not an object, a summary that is not a metrics.json: the report
+    reads up to it, as up to any other damage (it was an AttributeError or TypeError
+    traceback, and a summary whose `complete` was "no" read as complete)."""
+    cfg = _cfg()
+    with _recorded(tmp_path, cfg) as got:
+        core = inproc.run_inproc(cfg, None)
+    rec = got["recording"]
+    topic, data = damage
+    rec._ch[topic].log(data.encode(), log_time=10**12)  # past every tick
+    rec.close(None)
+    parser = argparse.ArgumentParser()
+    add_report_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["report", str(tmp_path), "--no-figures"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "INCOMPLETE" in out and f"{core.k} ticks" in out, out
+    assert json.loads((tmp_path / "metrics.json").read_text())["complete"] is False
+
+
 # --------------------------------------------------------------------------- (b)
 
 
