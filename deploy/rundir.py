@@ -183,6 +183,14 @@ def run_swarm(
             f"-> {out}",
             file=sys.stderr,
         )
+        if live_port:
+            from world.recording import LIVE_HOST
+
+            print(
+                f"live view: ws://{LIVE_HOST}:{live_port} (Foxglove: Open connection, "
+                "Foxglove WebSocket)",
+                file=sys.stderr,
+            )
     if cfg.agent.controller == "safe":
         # Compile the convex program once, here, so that no agent pays for cvxpy.
         from deploy.build import compiled_controller

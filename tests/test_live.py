@@ -222,6 +222,7 @@ def test_swarm_run_live_serves_the_scene(
     assert metrics and metrics[-1]["alive"] == 6
     assert client.times and client.times == sorted(client.times)  # the server's clock
     assert json.loads((out / "metrics.json").read_text())["complete"] is True
+    assert f"live view on ws://127.0.0.1:{port}" in (out / "logs" / "world.log").read_text()
 
 
 DOC = {

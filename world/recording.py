@@ -1580,6 +1580,7 @@ def _start_live(ctx: foxglove.Context, port: int, name: str) -> Any:
         logger = logging.getLogger(name_)
         if not any(isinstance(f, RateLimited) for f in logger.filters):
             logger.addFilter(RateLimited())
+    log.info("live view on ws://%s:%d", LIVE_HOST, port)
 
     return foxglove.start_server(
         name=f"lmst-swarm {name}",
