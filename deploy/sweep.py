@@ -462,8 +462,15 @@ def _flatten(table: Mapping[str, Any], where: str, *, lists: bool, prefix: str =
     for key, value in table.items():
         name = f"{prefix}{key}"
         if isinstance(value, Mapping):
-            out.update(_flatten(value, where, lists=lists, prefix=name + "."))
+            inner = _flatten(value, where, lists=lists, prefix=name + ".")
+            if twice := sorted(inner.keys() & out.keys()):
+                raise StudyError(
+                    f"[{where}] {twice[0]}: given twice (a quoted dotted key and a table)"
+                )
+            out.update(inner)
             continue
+        if name in out:
+            raise StudyError(f"[{where}] {name}: given twice (a quoted dotted key and a table)")
         check_key(name)
         if lists:
             if not isinstance(value, list) or not value:

@@ -472,3 +472,19 @@ def test_a_full_disk_stops_the_study_in_one_line_and_tabulates_what_finished(
     assert "swarm study: stopped: [Errno 28] No space left on device; finished cases" in err
     assert "Traceback" not in err
     assert [r["status"] for r in _rows(out / "cases.csv")] == ["not run"]
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        '[sweep]\n"agent.controller" = ["safe"]\n[sweep.agent]\ncontroller = ["consensus"]\n',
+        '[sweep.agent]\ncontroller = ["consensus"]\n[sweep]\n"agent.controller" = ["safe"]\n',
+        '[set]\n"agent.controller" = "flooding"\n[set.agent]\ncontroller = "consensus"\n',
+    ],
+)
+def test_a_key_given_twice_in_two_spellings_is_an_error(tmp_path: Path, text: str) -> None:
+    """A quoted dotted key and a table for the same key: one of them was dropped in
+    silence (the study ran only `consensus`)."""
+    (tmp_path / "s.toml").write_text(text)
+    with pytest.raises(StudyError, match=r"agent\.controller: given twice"):
+        load_study_file(tmp_path / "s.toml")
