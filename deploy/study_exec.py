@@ -471,8 +471,8 @@ def local_workers() -> int:
 def _local_cluster(say: Callable[[str], None], workers: int | None = None) -> Iterator[str]:
     """A Dask cluster on 127.0.0.1 for this study only (``--executor dask`` without
     ``--scheduler``): a scheduler and ``workers`` single-threaded worker processes
-    (default: one per core), no dashboard; its address. Closed (workers ended) when the
-    block exits, however."""
+    (default: one per core), its HTTP server on a free loopback port; its address.
+    Closed (workers ended) when the block exits, however."""
     from distributed import LocalCluster
 
     per_core = workers is None
@@ -484,7 +484,10 @@ def _local_cluster(say: Callable[[str], None], workers: int | None = None) -> It
             threads_per_worker=1,
             processes=True,
             host="127.0.0.1",
-            dashboard_address=None,
+            # Its HTTP server (health routes; the dashboard only with bokeh) on a free
+            # port: None still binds 8787, and a second study there got dask's "Port
+            # 8787 is already in use" warning on its stderr.
+            dashboard_address="127.0.0.1:0",
             silence_logs=logging.ERROR,
         )
     except (OSError, RuntimeError, TimeoutError) as exc:

@@ -203,7 +203,9 @@ def test_jobs_sets_the_workers_of_the_local_cluster() -> None:
         distributed.Client(address, timeout="30s") as client,
     ):
         workers = client.scheduler_info()["workers"]
+        http = client.scheduler_info()["services"].get("dashboard")
     assert len(workers) == 1
+    assert http is not None and http != 8787  # a free port: two studies do not collide
     assert said and "1 worker process(es) × 1 thread (--jobs)" in said[0]
 
 
