@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from deploy.sweep import SWEEPS, parse_sweeps
-from world.metric_table import STUDY_COLUMNS
+from world.metric_table import STUDY_COLUMNS, metric
 
 if TYPE_CHECKING:
     from deploy.sweep import Plan, StudySpec
@@ -228,7 +228,7 @@ def _rows(out: Path, plan: Plan) -> list[dict[str, Any]]:
         if row["status"] != "ok" and reason and reason not in row["status"]:
             row["reason"] = reason  # report.md's, not a column (an error: is its own reason)
         if row["status"] == "ok" and metrics is not None:
-            row.update({c: metric_value(metrics.get(c)) for c in STUDY_COLUMNS})
+            row.update({c: metric_value(metrics.get(c), metric(c).kind) for c in STUDY_COLUMNS})
         rows.append(row)
     return rows
 

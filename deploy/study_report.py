@@ -153,10 +153,14 @@ def identical_groups(summary: Sequence[Mapping[str, Any]], by: Sequence[str]) ->
     return out
 
 
-def metric_value(value: Any) -> int | float | bool | None:
+def metric_value(value: Any, kind: type | None = None) -> int | float | bool | None:
     """A metrics.json value as a study cell: a finite number (or a bool) as it is,
     anything else — None, NaN, ±Infinity, a string, a list — None (missing), so that no
-    table says NaN and no odd metrics.json stops the tables."""
+    table says NaN and no odd metrics.json stops the tables. With the metric's ``kind``
+    (world.metric_table), a bool where a number belongs, or a number where a bool
+    does, is missing too (``true`` counted as 1 collision)."""
+    if kind is not None and (kind is bool) != isinstance(value, bool):
+        return None
     if isinstance(value, bool):
         return value
     if isinstance(value, int | float):

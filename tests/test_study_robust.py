@@ -80,7 +80,8 @@ def test_a_metrics_value_that_is_not_a_number_is_missing_not_a_crash(tmp_path: P
     partial = study_exec._partial(tmp_path, case)
     (partial / "metrics.json").write_text(
         '{"complete": true, "collisions": "lots", "beacons_sent": [1, 2], '
-        '"min_separation_m": NaN, "observed_loss_rate": Infinity, "beacons_lost": 4}'
+        '"min_separation_m": NaN, "observed_loss_rate": Infinity, "beacons_lost": 4, '
+        '"deadline_misses": true}'
     )
     study_exec._commit(tmp_path, case, partial, study_exec.Outcome(0, 1.0, "h", "local"))
     study.write_outputs(tmp_path, plan)
@@ -88,6 +89,7 @@ def test_a_metrics_value_that_is_not_a_number_is_missing_not_a_crash(tmp_path: P
     assert row["status"] == "ok" and row["beacons_lost"] == "4"
     for key in ("collisions", "beacons_sent", "min_separation_m", "observed_loss_rate"):
         assert row[key] == "", key
+    assert row["deadline_misses"] == ""  # a bool where a count belongs
     (summary,) = _rows(tmp_path / "summary.csv")
     assert summary["collisions_n"] == "0" and summary["beacons_lost_n"] == "1"
     for name in ("cases.csv", "summary.csv", "report.md"):
