@@ -57,10 +57,12 @@ import numpy as np
 __all__ = [
     "MAX_BEACONS",
     "MAX_CHANNEL_ENTRIES",
+    "MAX_DISTANCE_M",
     "MAX_LMST",
     "MAX_PAYLOAD_BYTES",
     "MAX_REPORTED_REASONS",
     "MAX_SENSED",
+    "MAX_SOLVE_MS",
     "MESSAGES",
     "SCHEMA_VERSION",
     "SHUTDOWN_DONE",
@@ -110,6 +112,10 @@ MAX_KEY_CHARS: Final = 64  # map keys inside Inject.event, request ids
 MAX_REPORTED_REASONS: Final = 32  # drop reasons in one AgentReport (the rest as "other")
 MAX_INT: Final = (1 << 63) - 1  # any int field; keeps every message encodable
 GAIN_MAX: Final = 1.0 + 1e-6  # Command.gain = Σ b_ij <= 1, with solver tolerance
+#: Command.tx_radius bound: no two robots are farther apart (coordinates are within
+#: ±1e6 m, deploy.config.COORD); a robot's 1e308 overflowed the run's power ratio to null
+MAX_DISTANCE_M: Final = 1e7
+MAX_SOLVE_MS: Final = 3.6e6  # Command.solve_ms: an hour (1e308 made the p99 solve time 1e308)
 
 ROBOT: Final = "robot"
 OBSTACLE: Final = "obstacle"
@@ -1576,8 +1582,8 @@ class Command(Message):
     u: Vec2 = vec2_field(unit="m/s²")
     beacon_seq: int = int_field(low=-1, default=-1)
     lmst: tuple[int, ...] = ids_field(default=())
-    tx_radius: float = float_field(low=0.0, unit="m", default=0.0)
-    solve_ms: float = float_field(low=0.0, unit="ms", default=0.0)
+    tx_radius: float = float_field(low=0.0, high=MAX_DISTANCE_M, unit="m", default=0.0)
+    solve_ms: float = float_field(low=0.0, high=MAX_SOLVE_MS, unit="ms", default=0.0)
     slack_active: bool = bool_field(default=False)
     status: str = str_field(MAX_STATUS_CHARS, default="ok")
     gain: float = float_field(low=0.0, high=GAIN_MAX, default=0.0)
