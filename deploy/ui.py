@@ -142,10 +142,9 @@ class _Column(ProgressColumn):
         return self._render(task)
 
 
-def _count(name: str, danger: str) -> Callable[[Task], Text]:
+def _count(name: str, danger: str, label: str) -> Callable[[Task], Text]:
     def render(task: Task) -> Text:
         value = task.fields.get(name)
-        label = name.replace("_", " ")
         if value is None:
             return Text(f"{label} —", style="dim")
         return Text(f"{label} {value}", style=danger if value > 0 else "green")
@@ -163,7 +162,7 @@ def _sim_time(task: Task) -> Text:
 
 def _rate(task: Task) -> Text:
     rtf = task.fields.get("rtf")
-    return Text("× —" if rtf is None else f"×{rtf:.1f} real time", style="cyan")
+    return Text("× —" if rtf is None else f"×{rtf:.1f}", style="cyan")  # of real time
 
 
 class RunProgress:
@@ -252,14 +251,15 @@ class RunProgress:
     def _start(self, total: int) -> Progress:
         if self._bar is None:
             self._bar = Progress(
+                # One line of ~75 columns: it fits 80, where a bar of 40 columns,
+                # the elapsed time and longer labels made it wrap over 3 lines.
                 TextColumn("[bold]run"),
-                BarColumn(),
+                BarColumn(bar_width=12),
                 TaskProgressColumn(),
                 _Column(_sim_time),
                 _Column(_rate),
-                _Column(_count("collisions", "bold red")),
-                _Column(_count("deadline_misses", "bold yellow")),
-                TimeElapsedColumn(),
+                _Column(_count("collisions", "bold red", "collisions")),
+                _Column(_count("deadline_misses", "bold yellow", "misses")),
                 TextColumn("eta"),
                 TimeRemainingColumn(),
                 console=self.console,

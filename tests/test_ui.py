@@ -88,12 +88,21 @@ def test_run_progress_on_a_terminal_shows_time_rate_and_counts() -> None:
         bar(60, 120, 3.0, 30.0, collisions=2, deadline_misses=1)
         plain = ANSI.sub("", text_of(console))
         assert "t 30.0/60.0 s" in plain
-        assert "×10.0 real time" in plain
-        assert "collisions 2" in plain and "deadline misses 1" in plain
+        assert "×10.0 " in plain
+        assert "collisions 2" in plain and "misses 1" in plain
     assert "progress:" not in plain
     # Unsafe counts in red (bold), a zero in green.
     assert re.search(r"\x1b\[1;31mcollisions 2", text_of(console))
     assert re.search(r"\x1b\[32mcollisions 0|collisions —", text_of(console))
+
+
+def test_run_progress_fits_an_80_column_terminal_on_one_line() -> None:
+    """The bar of 40 columns, the elapsed time and long labels wrapped it over 3."""
+    console = Console(file=StringIO(), force_terminal=True, width=80, color_system=None)
+    with RunProgress(duration_s=600.0, console=console) as bar:
+        bar(3000, 6000, 123.4, 300.0, collisions=12, deadline_misses=345)
+    last = ANSI.sub("", text_of(console).split("\r")[-1]).strip("\n").splitlines()
+    assert len(last) == 1 and "misses 345" in last[0] and "t 300.0/600.0 s" in last[0], last
 
 
 def test_run_progress_without_sim_time_derives_it_from_the_ticks() -> None:
@@ -102,7 +111,7 @@ def test_run_progress_without_sim_time_derives_it_from_the_ticks() -> None:
     bar(20, 80, 2.0)
     bar.close()
     plain = ANSI.sub("", text_of(console))
-    assert "t 10.0/40.0 s" in plain and "×5.0 real time" in plain
+    assert "t 10.0/40.0 s" in plain and "×5.0 " in plain
     assert "collisions —" in plain  # unknown (the launcher gave no counts), not 0
 
 
