@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import logging
 import os
@@ -11,7 +10,6 @@ import signal
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
 from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -19,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from deploy import roles
 from deploy.roles import RoleSpec
+from deploy.runlock import RunInProgress, claim_run_dir, run_in_progress
 from protocol.files import read_text_file
 
 if TYPE_CHECKING:
@@ -378,55 +377,14 @@ def _tls_ca(path: str | None) -> None:
             raise UsageError(f"--tls-ca: {exc}") from None
 
 
-#: held (flock) in a run directory by the command writing it, while it runs
-RUN_LOCK = ".swarm-run.lock"
-
-
-@contextlib.contextmanager
-def claim_run_dir(out: Path, command: str) -> Iterator[None]:
-    """Hold ``out``/.swarm-run.lock while the run is written (an flock: released when
-    this process exits, however it ends): a second command into a directory whose run
-    is still going is refused (UsageError) instead of moving it aside, or mixing two
-    runs in it, under the first one's feet."""
-    import fcntl
-
-    with (out / RUN_LOCK).open("a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise _in_progress_error(out, command) from None
-        yield
-
-
-def _in_progress_error(out: Path, command: str) -> UsageError:
-    return UsageError(
-        f"{out} holds a run in progress (another `swarm {command}` is writing it): "
-        "give another --run-id or --out"
-    )
-
-
-def _in_progress(out: Path) -> bool:
-    """Is a command writing ``out`` now (its lock held)?"""
-    import fcntl
-
-    try:
-        with (out / RUN_LOCK).open("r") as fh:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    except OSError:  # no lock (no run there), or no directory: _writable_dir says
-        return False
-    return False
-
-
 def _move_earlier_run(out: Path, command: str, keep: tuple[str, ...] = ()) -> None:
     """An earlier run in ``out`` moved aside (deploy.rundir.set_aside), and said so;
     not when one of the files ``keep`` (the role's config, keys) lies inside it. A run
-    still in progress there is a UsageError."""
+    still in progress there is a RunInProgress (status 2, as a UsageError)."""
     from deploy.rundir import set_aside
 
-    if _in_progress(out):
-        raise _in_progress_error(out, command)
+    if run_in_progress(out):
+        raise RunInProgress(out, command)
     if (out / "study.toml").is_file():  # deploy.study.STUDY_FILE (not imported: heavy)
         raise UsageError(f"--out {out}: holds a study (study.toml); a run needs its own directory")
     inside = [f for f in keep if f and Path(f).resolve().is_relative_to(out.resolve())]
@@ -908,7 +866,7 @@ def _main(argv: list[str], zygote: Zygote | None) -> int:
     except ConfigError as exc:
         print(f"swarm {args.command}: invalid configuration: {exc}", file=sys.stderr)
         return 2
-    except UsageError as exc:
+    except (UsageError, RunInProgress) as exc:
         print(f"swarm {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -555,7 +555,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     a run still in progress, or its recording cannot be read or is not a recording: the
     CLI's convention for a file that is not what it should be, or would replace a
     complete run's outputs with less), 1 if the outputs cannot be written."""
-    from deploy.cli import UsageError, claim_run_dir
+    from deploy.runlock import RunInProgress, claim_run_dir
 
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
@@ -564,7 +564,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     try:
         with claim_run_dir(run_dir, "run"):  # a run still writing it is left alone
             metrics = rebuild(run_dir, figures=not args.no_figures, keep_complete=not args.force)
-    except UsageError:
+    except RunInProgress:
         print(
             f"swarm report: {run_dir} holds a run in progress: its outputs come at its end",
             file=sys.stderr,

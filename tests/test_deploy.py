@@ -352,7 +352,8 @@ def test_a_run_in_progress_is_not_moved_aside(
     """A second `swarm run` with the run id of one still going is refused (status 2);
     it moved the running run's directory aside under its feet. Once that run is over,
     its directory is an earlier run like any other."""
-    from deploy.cli import claim_run_dir, main
+    from deploy.cli import main
+    from deploy.runlock import claim_run_dir
 
     monkeypatch.chdir(tmp_path)
     argv = ["run", "--backend", "inproc", "--robots", "3", "--duration", "1"]

@@ -253,7 +253,7 @@ def test_swarm_report_leaves_a_run_in_progress_and_a_complete_run_alone(
     """A run still writing its directory (its lock held) is not reported on: the
     incomplete metrics.json it left made `swarm inject` think the run had ended. A
     complete run's outputs are not replaced by a damaged recording's, unless --force."""
-    from deploy.cli import claim_run_dir
+    from deploy.runlock import claim_run_dir
 
     parser = argparse.ArgumentParser()
     add_report_parser(parser.add_subparsers(dest="command"))
