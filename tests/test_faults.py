@@ -805,3 +805,45 @@ def test_a_router_lost_for_good_under_sim_fails_the_run_in_one_line(tmp_path: Pa
     assert "transport outage: the router not back after 5 s" in m["incomplete_reason"]
     assert "Traceback" not in m["incomplete_reason"]
     assert 'File "' not in m["incomplete_reason"]
+
+
+@pytest.mark.parametrize("policy", ["continue", "restart"])
+def test_an_agent_that_dies_while_a_kill_event_stops_its_robot(tmp_path: Path, policy: str) -> None:
+    """Robot 3 is stopped by a kill event at t = 1 s and restarted by the scenario at
+    t = 100 s; its agent process is SIGKILLed in between. That is an agent failure
+    (it was only an agent_exit), and the restart does not revive a robot that no
+    process runs: under `continue` it stays dead (restart_refused); under `restart`
+    the fresh agent waits for the event's restart, which revives the robot. It used to
+    come back with no agent and miss every deadline of the run, never failed."""
+    run_id = f"faults-killed-{policy}"
+    events = '\n[[events]]\ntype = "kill"\nt = 1.0\nrobot = 3\n'
+    events += '[[events]]\ntype = "restart"\nt = 100.0\nrobot = 3\n'
+    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=120.0) + events)
+    args = ["--scenario", str(sc), "--run-id", run_id, "--on-agent-failure", policy]
+    run = Run(args, tmp_path / "run")
+    log = tmp_path / "run" / "events.jsonl"
+
+    def killed() -> bool:
+        return log.exists() and '"event": "Kill"' in log.read_text()
+
+    wait_for(killed, 120.0, "the kill event")
+    os.kill(pid_of(f"swarm agent {run_id} 3"), signal.SIGKILL)
+    code, _, stderr = run.finish()
+    assert code == 0, stderr[-3000:]
+    lines = run.events()
+    (failed,) = [e for e in lines if e["kind"] == "agent_failed"]
+    assert failed["robot"] == 3 and "while a kill event had stopped its robot" in failed["reason"]
+    m = run.metrics
+    assert m["agents_failed"] == 1, m["agent_failures"]
+    traj = run.trajectory()
+    late = traj["t"] > 100.5
+    if policy == "continue":
+        assert any(e["kind"] == "restart_refused" and e["robot"] == 3 for e in lines)
+        assert not traj["alive"][late, 3].any()
+        assert m["deadline_misses"] == 0  # no live robot without an agent
+    else:
+        assert m["agent_restarts"] == 1
+        assert not any(e["kind"] == "restart_refused" for e in lines)
+        back = traj["alive"][:, 3] & (traj["t"] > 1.5)
+        assert traj["t"][back].min() > 99.9  # not revived by the fresh agent's arrival
+        assert traj["alive"][late, 3].all()

@@ -125,6 +125,9 @@ class WorldRuntime:
         self._tick_payloads: list[tuple[str, bytes]] = []  # this tick's, for a re-send
         self._missed: dict[int, int] = {}  # consecutive missed deadlines per robot
         self._failed: set[int] = set()  # robots whose agent failed (not scenario kills)
+        # ... of which the robot was dead by a kill event when its agent failed: a fresh
+        # agent does not revive it (the event's restart will), a restart with none fails
+        self._failed_while_killed: set[int] = set()
         self._gone_before_start: set[int] = set()  # failed before the start, no restart
         self._confirming: dict[int, asyncio.TimerHandle] = {}
         self._back_by: float | None = None  # realtime: agents must be back by then
@@ -215,7 +218,14 @@ class WorldRuntime:
         pending = self._confirming.pop(rid, None)
         if pending is not None:
             pending.cancel()
-        if rid in self._failed:
+        if rid in self._failed_while_killed:
+            self._failed.discard(rid)  # it waits, dead, for the kill event's restart
+            self._failed_while_killed.discard(rid)
+            self.faults.agent_restarted(rid)
+            log.info("robot %d: a fresh agent waits for the event's restart", rid)
+            if self.events is not None:
+                self.events.log(self.core.t, "agent_restarted", robot=rid, tick=self.core.k)
+        elif rid in self._failed:
             self._revive(rid)
         if not self._started:
             self._check_ready()
@@ -264,8 +274,14 @@ class WorldRuntime:
                     reason=exit_reason(msg.status),
                     restarting=msg.restarting,
                 )
-            if self._started and not self._over and core.alive[rid] and rid not in self._failed:
-                failure = self._agent_failed(rid, f"agent process {exit_reason(msg.status)}")
+            if self._started and not self._over and rid not in self._failed:
+                # A robot a kill event has stopped still has its agent process: the
+                # process failed as any other does (the event's restart would otherwise
+                # revive the robot with no process to run it).
+                killed = "" if core.alive[rid] else " while a kill event had stopped its robot"
+                failure = self._agent_failed(
+                    rid, f"agent process {exit_reason(msg.status)}{killed}"
+                )
                 failure.status = msg.status
             elif not self._started and rid not in self._failed:
                 # Died before the run started: failed at tick 0. The start waits for a
@@ -480,6 +496,8 @@ class WorldRuntime:
 
     def _agent_failed(self, rid: int, reason: str, missed_deadline: bool = False) -> AgentFailure:
         core = self.core
+        if not core.alive[rid]:
+            self._failed_while_killed.add(rid)
         failure = self.faults.agent_failed(rid, core.t, core.k, reason)
         log.warning("robot %d failed at tick %d (t = %.2f s): %s", rid, core.k, core.t, reason)
         if self.events is not None:
@@ -500,12 +518,28 @@ class WorldRuntime:
     def _revive(self, rid: int) -> None:
         core = self.core
         self._failed.discard(rid)
+        self._failed_while_killed.discard(rid)
         self._gone_before_start.discard(rid)
         core.revive_robot(rid)
         self.faults.agent_restarted(rid)
         log.info("robot %d: a fresh agent took over at tick %d", rid, core.k)
         if self.events is not None:
             self.events.log(core.t, "agent_restarted", robot=rid, tick=core.k)
+
+    def _restart_refused(self, rid: int) -> None:
+        """A scenario's restart event came for robot ``rid``, whose agent failed while a
+        kill event had it stopped: no process runs it (a live injection is refused, see
+        world.inject), so it stays dead, and the run says so."""
+        core = self.core
+        core.fail_robot(rid)
+        log.warning(
+            "robot %d: the restart event at t = %.2f s is not applied: its agent failed "
+            "and no process runs it",
+            rid,
+            core.t,
+        )
+        if self.events is not None:
+            self.events.log(core.t, "restart_refused", robot=rid, tick=core.k)
 
     def _away(self) -> list[int]:
         """Live robots whose agent is not (yet) present."""
@@ -535,6 +569,9 @@ class WorldRuntime:
         # A kill event silences the robot's agent (it forgets and waits for odometry);
         # a restart starts it afresh. Both go before the tick's states.
         for i, reason in core.take_resets():
+            if reason == "restart" and i in self._failed:
+                self._restart_refused(i)
+                continue
             tr.publish(keys.ctl(self.run_id, f"restart/{i}"), encode(Shutdown(reason=reason)))
         observations = core.observe()
         self._owed = {i for i in observations if i in self.agents_alive}
