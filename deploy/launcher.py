@@ -321,6 +321,28 @@ def _record_agent_failure(sup: Supervisor, events: Path, at: tuple[int, float]) 
             lines.log(t, "agent_failed", robot=rid, tick=k, reason=reason)
 
 
+def _record_hung_at_shutdown(metrics: dict, hung: list[Any], events: Path) -> None:
+    """Agents that did not exit EXIT_TIMEOUT_S after the world's shutdown (hung,
+    stopped) and are killed: the run's data is complete, but each of their robots is an
+    agent failure, in ``metrics`` (agents_failed, agent_failures, degraded) and in
+    events.jsonl, at the run's end. They were killed without a word, in a run that said
+    complete and not degraded."""
+    from world.recorder import EventLog
+
+    t, k = float(metrics.get("duration_s") or 0.0), int(metrics.get("ticks") or 0)
+    reason = f"agent process did not exit {EXIT_TIMEOUT_S:g} s after the run's end: killed"
+    robots = [rid for child in hung for rid in child.spec.ids]
+    log.warning("robot(s) %s: %s", robots, reason)
+    failures = list(metrics.get("agent_failures") or [])
+    with EventLog(events) as lines:
+        for rid in robots:
+            lines.log(t, "agent_failed", robot=rid, tick=k, reason=reason)
+            failures.append({"robot": rid, "t": t, "tick": k, "reason": reason, "status": None})
+    metrics["agent_failures"] = failures
+    metrics["agents_failed"] = int(metrics.get("agents_failed") or 0) + len(robots)
+    metrics["degraded"] = True
+
+
 async def _collect(
     sup: Supervisor,
     d: Done,
@@ -349,6 +371,9 @@ async def _collect(
     if failed:
         raise RunFailed(f"children failed at shutdown: {failed} (logs in {log_dir})")
     metrics = json.loads((out_dir / "metrics.json").read_text())
+    hung = [c for c in stuck if c.role == "agent" and c.spec is not None and c not in sup.late]
+    if hung:
+        _record_hung_at_shutdown(metrics, hung, out_dir / "events.jsonl")
     metrics["wall_total_s"] = time.perf_counter() - t_start
     if dropped:
         by_reason = dict(metrics.get("bad_messages_by_reason") or {})

@@ -847,3 +847,29 @@ def test_an_agent_that_dies_while_a_kill_event_stops_its_robot(tmp_path: Path, p
         back = traj["alive"][:, 3] & (traj["t"] > 1.5)
         assert traj["t"][back].min() > 99.9  # not revived by the fresh agent's arrival
         assert traj["alive"][late, 3].all()
+
+
+def test_an_agent_hung_at_the_end_of_the_run_is_a_failure_not_silence(tmp_path: Path) -> None:
+    """SIGSTOP an agent 1 s before the end of a realtime run (its deadline is 10 s, so
+    the run does not fail it): it cannot exit after the shutdown and is killed 15 s
+    later. The data is complete, but the robot's agent failed: agent_failed in
+    events.jsonl, agents_failed and degraded in metrics.json (it was exit 0, complete,
+    not degraded, and nothing in events.jsonl)."""
+    run_id = "faults-hung-at-end"
+    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=10.0))
+    run = Run(["--scenario", str(sc), "--run-id", run_id, "--clock", "realtime"], tmp_path / "run")
+    run.wait_progress(0.9)
+    victim = pid_of(f"swarm agent {run_id} 2")
+    os.kill(victim, signal.SIGSTOP)
+    try:
+        code, _, stderr = run.finish()
+    finally:
+        with suppress(ProcessLookupError):
+            os.kill(victim, signal.SIGCONT)
+    assert code == 0, stderr[-3000:]
+    m = run.metrics
+    assert m["complete"] is True and m["degraded"] is True
+    assert m["agents_failed"] == 1 and m["agent_failures"][-1]["robot"] == 2, m["agent_failures"]
+    assert "after the run's end: killed" in m["agent_failures"][-1]["reason"]
+    assert any(e["kind"] == "agent_failed" and e["robot"] == 2 for e in run.events())
+    assert processes_mentioning(f"swarm agent {run_id}") == []
