@@ -873,3 +873,23 @@ def test_an_agent_hung_at_the_end_of_the_run_is_a_failure_not_silence(tmp_path: 
     assert "after the run's end: killed" in m["agent_failures"][-1]["reason"]
     assert any(e["kind"] == "agent_failed" and e["robot"] == 2 for e in run.events())
     assert processes_mentioning(f"swarm agent {run_id}") == []
+
+
+def test_the_lockstep_waits_while_a_lost_token_is_confirmed(tmp_path: Path) -> None:
+    """SIGSTOP an agent under the sim clock with the default 10 s deadline: its token
+    lapses about when the deadline passes. While the loss is confirmed (0.25 s) the
+    world waits for the robot as for any other, so it fails one or two ticks after its
+    first miss; it ran 26 ticks ahead at wall speed on the robot's held command, a
+    number that depended on the host's speed."""
+    run_id = "faults-confirm-holds"
+    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=200.0))
+    run = Run(["--scenario", str(sc), "--run-id", run_id], tmp_path / "run")
+    run.wait_progress(0.2)
+    with stopped(pid_of(f"swarm agent {run_id} 3")):
+        run.wait_line(lambda line: "the world failed robot(s) 3" in line, 120.0)
+        code, _, stderr = run.finish()
+    assert code == 0, stderr[-3000:]
+    m = run.metrics
+    (failure,) = m["agent_failures"]
+    assert failure["robot"] == 3, failure
+    assert m["deadline_misses"] <= 2, (m["deadline_misses"], failure)

@@ -249,11 +249,15 @@ class WorldRuntime:
     def _confirm_loss(self, rid: int) -> None:
         self._confirming.pop(rid, None)
         tr = self._tr
-        if self.faults.in_outage or rid in self.agents_alive or tr is None or not tr.connected:
-            return
-        if self._over or not self.core.alive[rid] or rid in self._failed:
-            return  # failed meanwhile (the supervisor's word came first), or the run is over
-        self._agent_lost(rid, "liveliness token lost")
+        lost = not (
+            self.faults.in_outage or rid in self.agents_alive or tr is None or not tr.connected
+        )
+        # Not when failed meanwhile (the supervisor's word came first) or the run is over.
+        if lost and not (self._over or not self.core.alive[rid] or rid in self._failed):
+            self._agent_lost(rid, "liveliness token lost")
+        elif rid not in self.agents_alive:
+            self._owed.discard(rid)  # waited for while it was being confirmed
+            self._check_answered()
 
     def _on_agent_exit(self, _key: str, payload: bytes) -> None:
         msg = decode_or_count(payload, AgentExit, self.bad, log)
@@ -574,7 +578,11 @@ class WorldRuntime:
                 continue
             tr.publish(keys.ctl(self.run_id, f"restart/{i}"), encode(Shutdown(reason=reason)))
         observations = core.observe()
-        self._owed = {i for i in observations if i in self.agents_alive}
+        # A robot whose token is gone but not yet confirmed lost (``confirm_s``) is waited
+        # for too: the lockstep holds until it answers, comes back or is failed, instead
+        # of running ahead at wall speed on its held command (26 ticks of misses at 30
+        # robots), which made the tick it fails at depend on the host's speed.
+        self._owed = {i for i in observations if i in self.agents_alive or i in self._confirming}
         self._beacon_owed = {}
         payloads = self._tick_payloads = self._ordered(observations)
         clock = Clock(k=core.k, t=core.t, dt=core.setup.dt)
