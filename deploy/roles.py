@@ -198,10 +198,15 @@ def watch_parent() -> None:
         sys.exit(f"parent {parent} is gone")
 
 
+#: the signal that is ending this process (install_sigterm's handler), if one is
+_terminated_by: list[int] = []
+
+
 def install_sigterm() -> None:
     """SIGTERM ends the process through the normal path (sessions get closed)."""
 
     def handler(signum: int, _frame: object) -> None:
+        _terminated_by.append(signum)
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, handler)
@@ -337,7 +342,10 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
         try:
             await rt.run(list(spec.connect), ready_timeout=spec.ready_timeout, on_finished=finished)
         except BaseException as exc:
-            reason = f"{type(exc).__name__}: {exc}"
+            if _terminated_by:  # the launcher's teardown, a user's kill: not the exception
+                reason = f"terminated by {signal.Signals(_terminated_by[0]).name}"
+            else:
+                reason = f"{type(exc).__name__}: {exc}"
             events.log(rt.core.t, "end", ok=False, reason=reason, wall_s=rt.wall_s)
             raise
         finally:

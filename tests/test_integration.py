@@ -339,6 +339,10 @@ def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str, backend: s
     assert run_processes(tag, run_id_for(tag)) == []
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["complete"] is False and metrics["incomplete_reason"] == f"interrupted by {sig}"
+    if backend == "zenoh":  # the world's own end line says what ended it (not CancelledError)
+        lines = (tmp_path / "run" / "events.jsonl").read_text().splitlines()
+        end = [json.loads(line) for line in lines if '"kind": "end"' in line]
+        assert end and end[-1]["reason"] == "terminated by SIGTERM", end
 
 
 def test_killed_zygote_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> None:
