@@ -337,6 +337,15 @@ def test_an_agent_that_dies_before_the_start_does_not_hold_the_run(
         assert np.abs(traj["u"][:, 3]).max() > 0.0
 
 
+def _hung_until_failed(run: Run, run_id: str, robot: int, timeout: float) -> tuple[int, str, str]:
+    """Once a fifth of ``run`` is done, SIGSTOP the agent of ``robot`` until the world
+    fails the robot (within ``timeout`` s); the run's (status, stdout, stderr)."""
+    run.wait_progress(0.2)
+    with stopped(pid_of(f"swarm agent {run_id} {robot}")):
+        run.wait_line(lambda line: f"the world failed robot(s) {robot}" in line, timeout)
+        return run.finish()
+
+
 @pytest.mark.parametrize("policy", ["continue", "restart"])
 def test_a_hung_agent_is_ended_and_its_policy_applies(tmp_path: Path, policy: str) -> None:
     """SIGSTOP, not SIGKILL: the process lives on but answers nothing. The world fails
@@ -351,10 +360,7 @@ def test_a_hung_agent_is_ended_and_its_policy_applies(tmp_path: Path, policy: st
         ],
         tmp_path / "run",
     )
-    run.wait_progress(0.2)
-    with stopped(pid_of(f"swarm agent {run_id} 2")):
-        run.wait_line(lambda line: "the world failed robot(s) 2" in line, 60.0)
-        code, stdout, stderr = run.finish()
+    code, stdout, stderr = _hung_until_failed(run, run_id, 2, 60.0)
     assert code == 0, stderr[-3000:]
     m = run.metrics
     assert m["degraded"] is True and "DEGRADED" in stdout
@@ -884,10 +890,7 @@ def test_the_lockstep_waits_while_a_lost_token_is_confirmed(tmp_path: Path) -> N
     run_id = "faults-confirm-holds"
     sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=200.0))
     run = Run(["--scenario", str(sc), "--run-id", run_id], tmp_path / "run")
-    run.wait_progress(0.2)
-    with stopped(pid_of(f"swarm agent {run_id} 3")):
-        run.wait_line(lambda line: "the world failed robot(s) 3" in line, 120.0)
-        code, _, stderr = run.finish()
+    code, _, stderr = _hung_until_failed(run, run_id, 3, 120.0)
     assert code == 0, stderr[-3000:]
     m = run.metrics
     (failure,) = m["agent_failures"]
