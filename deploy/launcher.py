@@ -327,6 +327,7 @@ def _record_hung_at_shutdown(metrics: dict, hung: list[Any], events: Path) -> No
     agent failure, in ``metrics`` (agents_failed, agent_failures, degraded) and in
     events.jsonl, at the run's end. They were killed without a word, in a run that said
     complete and not degraded."""
+    from world.faults import AgentFailure
     from world.recorder import EventLog
 
     t, k = float(metrics.get("duration_s") or 0.0), int(metrics.get("ticks") or 0)
@@ -337,7 +338,7 @@ def _record_hung_at_shutdown(metrics: dict, hung: list[Any], events: Path) -> No
     with EventLog(events) as lines:
         for rid in robots:
             lines.log(t, "agent_failed", robot=rid, tick=k, reason=reason)
-            failures.append({"robot": rid, "t": t, "tick": k, "reason": reason, "status": None})
+            failures.append(AgentFailure(rid, t, k, reason).as_dict())
     metrics["agent_failures"] = failures
     metrics["agents_failed"] = int(metrics.get("agents_failed") or 0) + len(robots)
     metrics["degraded"] = True

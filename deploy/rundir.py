@@ -177,20 +177,7 @@ def run_swarm(
     (out / "config.json").write_text(cfg.to_json())
     t0 = time.perf_counter()
     if not quiet:
-        print(
-            f"swarm run {cfg.run_id}: {len(cfg.robots)} robots, {cfg.world.duration:g} s, "
-            f"{cfg.clock} clock, {cfg.backend} backend, controller {cfg.agent.controller} "
-            f"-> {out}",
-            file=sys.stderr,
-        )
-        if live_port:
-            from world.recording import LIVE_HOST
-
-            print(
-                f"live view: ws://{LIVE_HOST}:{live_port} (Foxglove: Open connection, "
-                "Foxglove WebSocket)",
-                file=sys.stderr,
-            )
+        _say_start(cfg, out, live_port)
     if cfg.agent.controller == "safe":
         # Compile the convex program once, here, so that no agent pays for cvxpy.
         from deploy.build import compiled_controller
@@ -228,6 +215,24 @@ def run_swarm(
         return 1
     _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
     return 0
+
+
+def _say_start(cfg: SwarmConfig, out: Path, live_port: int) -> None:
+    """The run's first lines on stderr: what runs, where it goes, its live view."""
+    print(
+        f"swarm run {cfg.run_id}: {len(cfg.robots)} robots, {cfg.world.duration:g} s, "
+        f"{cfg.clock} clock, {cfg.backend} backend, controller {cfg.agent.controller} "
+        f"-> {out}",
+        file=sys.stderr,
+    )
+    if live_port:
+        from world.recording import LIVE_HOST
+
+        print(
+            f"live view: ws://{LIVE_HOST}:{live_port} (Foxglove: Open connection, "
+            "Foxglove WebSocket)",
+            file=sys.stderr,
+        )
 
 
 def _finish(

@@ -492,7 +492,9 @@ def _stop_signals_as_sigint() -> Iterator[list[int]]:
         got.append(sig)
         os.kill(os.getpid(), signal.SIGINT)  # asyncio's and KeyboardInterrupt's path
 
-    caught = (signal.SIGTERM, signal.SIGHUP)
+    from deploy.supervisor import STOP_SIGNALS
+
+    caught = [sig for sig in STOP_SIGNALS if sig != signal.SIGINT]
     try:
         previous = {sig: signal.signal(sig, on_stop) for sig in caught}
         if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:

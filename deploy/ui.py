@@ -97,14 +97,11 @@ def interactive(console: Console) -> bool:
 
 
 def _plain(console: Console, line: str) -> None:
-    with shown(console):
-        out = console.file
-        out.write(line + "\n")
-        out.flush()
+    say(line, console.file)
 
 
 @contextlib.contextmanager
-def shown(console: Console) -> Iterator[None]:
+def shown(console: Console | IO[str]) -> Iterator[None]:
     """What is drawn within never fails the command: a stream that is gone (a closed
     pipe, `| head -1`, a full disk) ends the display; what it would have shown is in
     the run's files. Its descriptor is pointed at /dev/null, so that later writes and
@@ -113,19 +110,16 @@ def shown(console: Console) -> Iterator[None]:
     try:
         yield
     except OSError as exc:
-        _lost(console.file, exc)
-
-
-def _lost(stream: IO[str], exc: OSError) -> None:
-    try:
-        devnull = os.open(os.devnull, os.O_WRONLY)
+        stream = console.file if isinstance(console, Console) else console
         try:
-            os.dup2(devnull, stream.fileno())
-        finally:
-            os.close(devnull)
-    except (OSError, ValueError, AttributeError):  # no descriptor (a StringIO): nothing to do
-        pass
-    log.info("display stopped: %s", exc)
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            try:
+                os.dup2(devnull, stream.fileno())
+            finally:
+                os.close(devnull)
+        except (OSError, ValueError, AttributeError):  # no descriptor (a StringIO)
+            pass
+        log.info("display stopped: %s", exc)
 
 
 # --------------------------------------------------------------------------- runs
@@ -463,7 +457,5 @@ def say(line: str, stream: IO[str] | None = None) -> None:
     """Print ``line`` to ``stream`` (default stdout) as :func:`shown` draws: a stream that
     is gone does not fail the command."""
     out = sys.stdout if stream is None else stream
-    try:
+    with shown(out):
         print(line, file=out, flush=True)
-    except OSError as exc:
-        _lost(out, exc)

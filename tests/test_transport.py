@@ -7,6 +7,7 @@ sleeps; every close is wrapped in a timeout so a hang fails instead of stalling.
 from __future__ import annotations
 
 import asyncio
+import json
 import queue
 import socket
 import sys
@@ -105,7 +106,7 @@ def test_client_config_rejects_bad_endpoints(endpoints: Any) -> None:
     "endpoint", ["tcp/[::1]:7447", "tls/localhost:7447", "tcp/127.0.0.1:7447#iface=lo"]
 )
 def test_client_config_takes_ipv6_names_and_options(endpoint: str) -> None:
-    client_config([endpoint])
+    assert json.loads(client_config([endpoint]).get_json("connect/endpoints")) == [endpoint]
 
 
 def test_configs_turn_discovery_off_and_set_the_timeout() -> None:

@@ -14,9 +14,10 @@ the receiver's batch of the first tick k' > k with k'·ΔT_c >= t + delay.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +37,8 @@ from world.physics import step, step_obstacles
 from world.recorder import EventLog
 from world.sensing import Sensors
 from world.tick import CommandStats, RunRecord, TickRecord
+
+log = logging.getLogger("swarm.world")
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,10 @@ class WorldCore:
         #: robot -> why its agent must forget everything before the next tick ("kill":
         #: killed by an event, its process runs on and must fall silent; "restart": back)
         self._resets: dict[int, str] = {}
+        #: robots no agent process runs (their agent failed; the world runtime's set): a
+        #: restart event leaves them dead, with a ``restart_refused`` line, instead of
+        #: reviving a robot that would miss every deadline of the run
+        self.agentless: Collection[int] = ()
         # Beacons in flight: one _Flight per transmitting tick (what is left of it).
         self._pending: list[_Flight] = []
         self._beacons: dict[int, Beacon] = {}
@@ -426,10 +433,19 @@ class WorldCore:
         elif isinstance(ev, Kill):
             self.fail_robot(ev.robot)
             self._resets[ev.robot] = "kill"
-        elif isinstance(ev, Restart):
+        elif isinstance(ev, Restart) and ev.robot not in self.agentless:
             self.revive_robot(ev.robot)
         if self.log is not None:
             self.log.log(t_now, "event", event=type(ev).__name__, tick=self.k, detail=repr(ev))
+        if isinstance(ev, Restart) and ev.robot in self.agentless:
+            log.warning(
+                "robot %d: the restart event at t = %.2f s is not applied: its agent "
+                "failed and no process runs it",
+                ev.robot,
+                t_now,
+            )
+            if self.log is not None:
+                self.log.log(t_now, "restart_refused", robot=ev.robot, tick=self.k)
 
     def take_resets(self) -> list[tuple[int, str]]:
         """(robot, why) of the agents to reset since the last call, by robot: "restart"

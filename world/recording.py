@@ -1519,10 +1519,10 @@ _WARNINGS = frozenset({"deadline_miss", "agent_left", "agent_failed", "transport
 LIVE_STOP_TIMEOUT_S = 2.0
 
 
-def _stop_live(server: Any, timeout_s: float) -> bool:
-    """Stop the live view's ``server`` within ``timeout_s``: True if it stopped, else
-    False, with a warning, its last client left to a daemon thread (the process can
-    still exit: the thread is not waited for)."""
+def _stop_live(server: Any, timeout_s: float) -> None:
+    """Stop the live view's ``server`` within ``timeout_s``; past it, a warning, and its
+    last client left to a daemon thread (the process can still exit: the thread is not
+    waited for)."""
     port = server.port  # read before the stop, which holds the server
     done = threading.Thread(target=server.stop, name="live-view-stop", daemon=True)
     done.start()
@@ -1535,8 +1535,6 @@ def _stop_live(server: Any, timeout_s: float) -> bool:
             port,
             timeout_s,
         )
-        return False
-    return True
 
 
 class RateLimited(logging.Filter):
@@ -1576,19 +1574,19 @@ def _start_live(ctx: foxglove.Context, port: int, name: str) -> Any:
     clients make it log is rate limited (:class:`RateLimited`)."""
     from foxglove.websocket import Capability  # only when a live view is asked for
 
-    for name_ in _CLIENT_DRIVEN_LOGGERS:
-        logger = logging.getLogger(name_)
+    for logger_name in _CLIENT_DRIVEN_LOGGERS:
+        logger = logging.getLogger(logger_name)
         if not any(isinstance(f, RateLimited) for f in logger.filters):
             logger.addFilter(RateLimited())
-    log.info("live view on ws://%s:%d", LIVE_HOST, port)
-
-    return foxglove.start_server(
+    server = foxglove.start_server(
         name=f"lmst-swarm {name}",
         host=LIVE_HOST,
         port=port,
         capabilities=[Capability.Time],
         context=ctx,
     )
+    log.info("live view on ws://%s:%d", LIVE_HOST, server.port)
+    return server
 
 
 def attach_recording(

@@ -125,6 +125,7 @@ class WorldRuntime:
         self._tick_payloads: list[tuple[str, bytes]] = []  # this tick's, for a re-send
         self._missed: dict[int, int] = {}  # consecutive missed deadlines per robot
         self._failed: set[int] = set()  # robots whose agent failed (not scenario kills)
+        self.core.agentless = self._failed  # no restart event revives them
         # ... of which the robot was dead by a kill event when its agent failed: a fresh
         # agent does not revive it (the event's restart will), a restart with none fails
         self._failed_while_killed: set[int] = set()
@@ -218,14 +219,7 @@ class WorldRuntime:
         pending = self._confirming.pop(rid, None)
         if pending is not None:
             pending.cancel()
-        if rid in self._failed_while_killed:
-            self._failed.discard(rid)  # it waits, dead, for the kill event's restart
-            self._failed_while_killed.discard(rid)
-            self.faults.agent_restarted(rid)
-            log.info("robot %d: a fresh agent waits for the event's restart", rid)
-            if self.events is not None:
-                self.events.log(self.core.t, "agent_restarted", robot=rid, tick=self.core.k)
-        elif rid in self._failed:
+        if rid in self._failed:
             self._revive(rid)
         if not self._started:
             self._check_ready()
@@ -520,30 +514,20 @@ class WorldRuntime:
         return failure
 
     def _revive(self, rid: int) -> None:
+        """A fresh agent for robot ``rid``, whose agent failed: it takes the robot over,
+        or, if a kill event had stopped the robot, waits for the event's restart."""
         core = self.core
         self._failed.discard(rid)
-        self._failed_while_killed.discard(rid)
         self._gone_before_start.discard(rid)
-        core.revive_robot(rid)
+        if rid in self._failed_while_killed:
+            self._failed_while_killed.discard(rid)
+            log.info("robot %d: a fresh agent waits for the kill event's restart", rid)
+        else:
+            core.revive_robot(rid)
+            log.info("robot %d: a fresh agent took over at tick %d", rid, core.k)
         self.faults.agent_restarted(rid)
-        log.info("robot %d: a fresh agent took over at tick %d", rid, core.k)
         if self.events is not None:
             self.events.log(core.t, "agent_restarted", robot=rid, tick=core.k)
-
-    def _restart_refused(self, rid: int) -> None:
-        """A scenario's restart event came for robot ``rid``, whose agent failed while a
-        kill event had it stopped: no process runs it (a live injection is refused, see
-        world.inject), so it stays dead, and the run says so."""
-        core = self.core
-        core.fail_robot(rid)
-        log.warning(
-            "robot %d: the restart event at t = %.2f s is not applied: its agent failed "
-            "and no process runs it",
-            rid,
-            core.t,
-        )
-        if self.events is not None:
-            self.events.log(core.t, "restart_refused", robot=rid, tick=core.k)
 
     def _away(self) -> list[int]:
         """Live robots whose agent is not (yet) present."""
@@ -573,9 +557,6 @@ class WorldRuntime:
         # A kill event silences the robot's agent (it forgets and waits for odometry);
         # a restart starts it afresh. Both go before the tick's states.
         for i, reason in core.take_resets():
-            if reason == "restart" and i in self._failed:
-                self._restart_refused(i)
-                continue
             tr.publish(keys.ctl(self.run_id, f"restart/{i}"), encode(Shutdown(reason=reason)))
         observations = core.observe()
         # A robot whose token is gone but not yet confirmed lost (``confirm_s``) is waited
