@@ -240,12 +240,15 @@ def test_malformed_and_foreign_envelopes_are_each_counted_and_logged_without_a_t
             for line in proc.stderr:
                 if line.startswith("progress:"):
                     break
+            # The client stays open until the run has ended: closing it right after
+            # its last put could lose what its tx queue still held on a loaded host
+            # (seen once: 1 of the 5 oversize puts, the last ones, counted).
             with SyncTransport.open([router.endpoint]) as tr:
                 for key, payload, _ in forged:
                     tr.wait_matching(key)  # the world's subscriber is known: the puts go out
                     for _ in range(copies):
                         tr.publish(key, payload)
-            _, stderr = proc.communicate(timeout=240)
+                _, stderr = proc.communicate(timeout=240)
         finally:
             if proc.poll() is None:
                 proc.kill()
