@@ -344,6 +344,19 @@ def _record_hung_at_shutdown(metrics: dict, hung: list[Any], events: Path) -> No
     metrics["degraded"] = True
 
 
+def _shutdown_failures(failed: list[tuple[str, int]], log_dir: Path) -> list[dict]:
+    """metrics.json's ``shutdown_failures``: the processes that failed after the world
+    had written the run's outputs (the world killed while it closed its session, an
+    agent that crashed on its way out), each with how it ended. The data is complete;
+    the run is degraded and `swarm run` exits 1. It used to exit 1 with a metrics.json
+    that said complete and nothing else."""
+    from world.faults import exit_reason
+
+    if failed:
+        log.warning("children failed at shutdown: %s (logs in %s)", failed, log_dir)
+    return [{"process": name, "status": rc, "reason": exit_reason(rc)} for name, rc in failed]
+
+
 async def _collect(
     sup: Supervisor,
     d: Done,
@@ -369,12 +382,15 @@ async def _collect(
     if stuck:
         log.warning("killing children that did not exit after shutdown: %s", stuck)
     failed = sup.failed_at_shutdown()
-    if failed:
+    if failed and not (out_dir / "metrics.json").exists():
         raise RunFailed(f"children failed at shutdown: {failed} (logs in {log_dir})")
     metrics = json.loads((out_dir / "metrics.json").read_text())
+    metrics["shutdown_failures"] = _shutdown_failures(failed, log_dir)
     hung = [c for c in stuck if c.role == "agent" and c.spec is not None and c not in sup.late]
     if hung:
         _record_hung_at_shutdown(metrics, hung, out_dir / "events.jsonl")
+    if metrics["shutdown_failures"]:
+        metrics["degraded"] = True
     metrics["wall_total_s"] = time.perf_counter() - t_start
     if dropped:
         by_reason = dict(metrics.get("bad_messages_by_reason") or {})

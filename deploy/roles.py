@@ -359,6 +359,8 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
         # line, no traceback; the launcher reads the reason from the `end` event.
         log.error("run aborted: RunAborted: %s", exc)
         return 1
+    if os.environ.get("LMST_SWARM_FAULT") == "world:killed-after-outputs":  # tests
+        os.kill(os.getpid(), signal.SIGKILL)
     return 0
 
 

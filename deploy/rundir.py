@@ -214,6 +214,14 @@ def run_swarm(
             write_partial_outputs(cfg, out, failure_reason(exc), figures, quiet)
         return 1
     _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
+    if metrics.get("shutdown_failures"):
+        failed = ", ".join(f"{f['process']} {f['reason']}" for f in metrics["shutdown_failures"])
+        print(
+            f"swarm run: FAILED at shutdown, after the outputs were written: {failed} "
+            f"(shutdown_failures in {out / 'metrics.json'}; logs in {out / 'logs'})",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -881,6 +881,29 @@ def test_an_agent_hung_at_the_end_of_the_run_is_a_failure_not_silence(tmp_path: 
     assert processes_mentioning(f"swarm agent {run_id}") == []
 
 
+def test_a_world_killed_after_writing_the_outputs_is_a_degraded_run_that_exits_1(
+    tmp_path: Path,
+) -> None:
+    """The world is SIGKILLed once its outputs are written (LMST_SWARM_FAULT). The data
+    is complete, so metrics.json is the world's, with the launcher's keys added; the
+    kill is in it (shutdown_failures, degraded), on stderr and in the exit status. It
+    exited 1 with a metrics.json that said complete and named nothing."""
+    run_id = "faults-world-killed-at-exit"
+    sc = six_robots(tmp_path / "six.toml", 3, 5.0)
+    env = {"LMST_SWARM_FAULT": "world:killed-after-outputs"}
+    run = Run(["--scenario", str(sc), "--run-id", run_id], tmp_path / "run", env)
+    code, _, stderr = run.finish()
+    assert code == 1, stderr[-3000:]
+    assert "FAILED at shutdown, after the outputs were written: world killed by SIGKILL" in stderr
+    m = run.metrics
+    assert m["complete"] is True and m["degraded"] is True, m
+    assert m["shutdown_failures"] == [
+        {"process": "world", "status": -signal.SIGKILL, "reason": "killed by SIGKILL"}
+    ], m["shutdown_failures"]
+    assert m["wall_total_s"] > 0 and m["agents_failed"] == 0
+    assert processes_mentioning(f"swarm agent {run_id}") == []
+
+
 def test_the_lockstep_waits_while_a_lost_token_is_confirmed(tmp_path: Path) -> None:
     """SIGSTOP an agent under the sim clock with the default 10 s deadline: its token
     lapses about when the deadline passes. While the loss is confirmed (0.25 s) the

@@ -1014,6 +1014,16 @@ METRICS: tuple[Metric, ...] = (
         description="One entry per failure: robot, t, reason.",
     ),
     Metric(
+        name="shutdown_failures",
+        kind=list,
+        label="processes failed at shutdown",
+        origin=_L,
+        presence=_ZENOH,
+        description="Processes that failed after the world had written the run's "
+        "outputs (the data is complete; degraded is true and `swarm run` exits 1): one "
+        "entry per process: process, status, reason.",
+    ),
+    Metric(
         name="agent_restarts",
         kind=int,
         label="agent restarts",
