@@ -554,16 +554,20 @@ def cmd_report(args: argparse.Namespace) -> int:
     """Rebuild RUN_DIR's outputs; 0, 2 for a user error (RUN_DIR is not a directory, holds
     a run still in progress, or its recording cannot be read or is not a recording: the
     CLI's convention for a file that is not what it should be, or would replace a
-    complete run's outputs with less), 1 if the outputs cannot be written."""
+    complete run's outputs with less), 1 if the outputs or the figures cannot be written
+    (the figures after the rest: metrics.json and trajectory.npz are then written)."""
     from deploy.runlock import RunInProgress, claim_run_dir
 
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         print(f"swarm report: {run_dir}: no such run directory", file=sys.stderr)
         return 2
+    figures_error = None
     try:
         with claim_run_dir(run_dir, "run"):  # a run still writing it is left alone
-            metrics = rebuild(run_dir, figures=not args.no_figures, keep_complete=not args.force)
+            metrics = rebuild(run_dir, figures=False, keep_complete=not args.force)
+            if not args.no_figures:
+                figures_error = _draw_figures(run_dir)
     except RunInProgress:
         print(
             f"swarm report: {run_dir} holds a run in progress: its outputs come at its end",
@@ -587,7 +591,21 @@ def cmd_report(args: argparse.Namespace) -> int:
     )
     if missing := unrecovered_keys(metrics):
         say(f"  not recovered: {', '.join(missing)}")
+    if figures_error is not None:
+        print(f"swarm report: figures not written: {figures_error}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _draw_figures(run_dir: Path) -> Exception | None:
+    """The run's figures, from the outputs just rebuilt; why they could not be drawn."""
+    from deploy.figures import IDLE_JOBS, make_run_figures
+
+    try:
+        make_run_figures(run_dir, jobs=IDLE_JOBS)
+    except (ValueError, OSError) as exc:
+        return exc
+    return None
 
 
 def unrecovered_keys(metrics: Mapping[str, Any]) -> list[str]:

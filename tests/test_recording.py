@@ -247,6 +247,24 @@ def test_swarm_report_cli(run: Run, tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "swarm report" in capsys.readouterr().err
 
 
+def test_swarm_report_fails_when_the_figures_cannot_be_drawn(
+    run: Run, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """figures/ is a file: the figures cannot be written. metrics.json and
+    trajectory.npz are (they come first), and the command exits 1 with one line; it
+    exited 0 with a warning in the log."""
+    parser = argparse.ArgumentParser()
+    add_report_parser(parser.add_subparsers(dest="command"))
+    (tmp_path / RECORDING_NAME).write_bytes(run.data)
+    (tmp_path / "figures").write_text("in the way")
+    args = parser.parse_args(["report", str(tmp_path)])
+    assert args.func(args) == 1
+    err = capsys.readouterr().err
+    assert "swarm report: figures not written:" in err and "Traceback" not in err, err
+    assert json.loads((tmp_path / "metrics.json").read_text())["complete"] is True
+    assert (tmp_path / "trajectory.npz").is_file()
+
+
 def test_swarm_report_leaves_a_run_in_progress_and_a_complete_run_alone(
     run: Run, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
