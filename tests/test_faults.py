@@ -580,6 +580,33 @@ def test_a_world_paused_for_less_than_its_lease_is_not_taken_for_hung(tmp_path: 
     assert run.metrics["complete"] is True
 
 
+def test_a_stalled_realtime_world_says_it_is_behind_and_when_it_has_caught_up(
+    tmp_path: Path,
+) -> None:
+    """Under the wall clock a world stopped for 1.5 s runs the ticks it missed back to
+    back on the agents' held commands. It says so (world_behind, then world_caught_up
+    with the ticks it ran, in events.jsonl and world.log): that used to show only in
+    deadline misses and the overrun fraction."""
+    run_id = "world-behind"
+    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=8.0))
+    run = Run(["--scenario", str(sc), "--run-id", run_id, "--clock", "realtime"], tmp_path / "run")
+    run.wait_progress(0.3)
+    with stopped(pid_of(f"swarm world {run_id}")):
+        stopped_at = time.monotonic()
+        wait_for(lambda: time.monotonic() - stopped_at > 1.5, 10.0, "1.5 s of a stopped world")
+    code, _, stderr = run.finish()
+    assert code == 0, stderr[-3000:]
+    notes = [e for e in run.events() if e["kind"] in ("world_behind", "world_caught_up")]
+    # A loaded host may add a short stall of its own: the stopped one is >= 1 s behind.
+    stall = next(n for n, e in enumerate(notes) if e.get("behind_s", 0.0) >= 1.0)
+    caught = notes[stall + 1]  # each notice is followed by its catch-up
+    assert caught["kind"] == "world_caught_up", notes
+    assert caught["tick"] - notes[stall]["tick"] == caught["ticks"] >= 10, notes  # 1.5 s of 0.1 s
+    world_log = (tmp_path / "run" / "logs" / "world.log").read_text()
+    assert "behind the wall clock" in world_log and "has caught up" in world_log
+    assert run.metrics["complete"] is True
+
+
 # --- live injection ----------------------------------------------------------------------------
 
 TEN = """

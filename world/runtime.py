@@ -70,6 +70,10 @@ log = logging.getLogger("swarm.world")
 REPORT_TIMEOUT_S = 2.0
 #: how long every agent may be present with some not having announced their config, s
 READY_GRACE_S = 5.0
+#: realtime: the world this far behind the wall clock (s, and at least two periods) is
+#: stalled (stopped, starved of CPU), not jittering: it says so, then runs the missed
+#: ticks back to back on the agents' held commands, and says when it has caught up
+BEHIND_NOTICE_S = 0.5
 
 
 class RunAborted(RuntimeError):
@@ -148,6 +152,7 @@ class WorldRuntime:
         #: realtime: where the world's wall time goes (s, summed over ticks)
         self.rt_phase_s = {"observe_publish": 0.0, "advance": 0.0, "receive_idle": 0.0}
         self.rt_overruns = 0  # periods whose work left no time to wait: the loop is behind
+        self._behind: tuple[int, float] | None = None  # realtime stall: (k, wall s) at its notice
         self.wall_s = 0.0
         self._t0: float | None = None  # perf_counter at the first tick
         self._started = False  # every agent was ready once: losses are failures now
@@ -923,6 +928,7 @@ class WorldRuntime:
             target = start + (core.k + 1) * dt
             wait = target - clock()
             self.rt_overruns += wait <= 0.0
+            self._note_behind(-wait, dt)
             await asyncio.sleep(max(0.0, wait))  # the wall clock itself
             t2 = clock()
             core.advance(stale_after=3)
@@ -930,6 +936,29 @@ class WorldRuntime:
             phases["observe_publish"] += t1 - t0
             phases["receive_idle"] += t2 - t1
             phases["advance"] += clock() - t2
+
+    def _note_behind(self, late_s: float, dt: float) -> None:
+        """Realtime: a stalled world (``late_s`` behind the wall clock, more than
+        :data:`BEHIND_NOTICE_S` and two periods) logs it and a ``world_behind`` event;
+        once it is on time again, ``world_caught_up`` with the ticks it ran back to back.
+        Those ticks used to show only in deadline misses and the overrun fraction."""
+        core = self.core
+        if self._behind is None and late_s > max(BEHIND_NOTICE_S, 2 * dt):
+            self._behind = (core.k, late_s)
+            log.warning(
+                "the world is %.2f s (%d periods) behind the wall clock at t = %.2f s "
+                "(stopped or starved of CPU?): running the missed ticks back to back on "
+                "the agents' held commands",
+                late_s,
+                int(late_s / dt),
+                core.t,
+            )
+            self.events.log(core.t, "world_behind", tick=core.k, behind_s=late_s)
+        elif self._behind is not None and late_s <= 0.0:
+            ticks = core.k - self._behind[0]
+            log.info("the world has caught up with the wall clock after %d ticks", ticks)
+            self.events.log(core.t, "world_caught_up", tick=core.k, ticks=ticks)
+            self._behind = None
 
     def _check_back(self) -> None:
         """Realtime: agents not back ``outage_timeout_s`` after the link are failed."""
