@@ -907,6 +907,24 @@ def check_channel_and_events(cfg: SwarmConfig) -> None:
             "(backend zenoh for the wall clock)"
         )
     _check_events(cfg.events, cfg.world.robots, cfg.channel)
+    _check_event_ticks(cfg)
+
+
+def _check_event_ticks(cfg: SwarmConfig) -> None:
+    """ConfigError naming the first of ``cfg``'s (valid) events that no tick of its
+    ΔT_c can apply (world.events.without_a_tick): a blackout between two ticks did
+    nothing, and events.jsonl logged it as applied."""
+    from world.channel import ChannelConfig
+    from world.events import resolve_events, without_a_tick
+
+    events = resolve_events(cfg.events, channel=ChannelConfig.from_dict(cfg.channel))
+    found = without_a_tick(events, cfg.world.control_period)
+    if found:
+        i, why = found[0]
+        more = f" ({len(found) - 1} more like it)" if len(found) > 1 else ""
+        raise ConfigError(
+            f"[[events]][{i}] ({events[i].type}): {why}; put it on the tick grid{more}"
+        )
 
 
 def warn_late_events(cfg: SwarmConfig) -> list[int]:
@@ -1014,6 +1032,11 @@ def config_from_json(text: str) -> SwarmConfig:
     top = {
         k: d[k] for k in ("run_id", "clock", "backend", "agents_per_process", "deadline_s", "name")
     }
+    if not _tables(d, "robots"):
+        raise ConfigError(
+            "config: robots: a resolved config lists every robot (as the run's config.json "
+            "does), got none"
+        )
     cfg = SwarmConfig(
         world=_build(WorldConfig, _table(d, "world"), "[world]"),
         agent=_build(AgentConfig, _table(d, "agent"), "[agent]"),
@@ -1030,6 +1053,9 @@ def config_from_json(text: str) -> SwarmConfig:
         **top,
     )
     check_channel_and_events(cfg)
+    if cfg.agents_per_process == "auto":  # edited in by hand: what resolve() makes of it
+        packing = auto_packing(len(cfg.robots), clock=cfg.clock)
+        cfg = replace(cfg, agents_per_process=packing)
     return cfg
 
 

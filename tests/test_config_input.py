@@ -22,6 +22,7 @@ from deploy.config import (
     MAX_TICKS,
     ConfigError,
     SwarmConfig,
+    auto_packing,
     config_from_dict,
     config_from_json,
     load_scenario,
@@ -446,11 +447,47 @@ def _broken(edit: object) -> str:
             lambda d: d["obstacles"].append({"id": 0, "pos": [1, 1]}),
             r"\[\[obstacles\]\]\[0\]: missing",
         ),
+        # no robots: a traceback from the channel (in process), an empty run (zenoh)
+        (lambda d: d.update(robots=[]), r"config: robots: a resolved config lists every robot"),
     ],
 )
 def test_config_from_json_checks_what_resolve_checks(edit: object, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         config_from_json(_broken(edit))
+
+
+@pytest.mark.parametrize(
+    ("events", "message"),
+    [
+        (
+            '[[events]]\ntype = "blackout"\nt_start = 0.51\nt_end = 0.59\nrobots = [0]\n',
+            r"\[\[events\]\]\[0\] \(blackout\): \[0.51, 0.59\) s holds no tick",
+        ),
+        (
+            '[[events]]\ntype = "kill"\nt = 0.21\nrobot = 1\n'
+            '[[events]]\ntype = "restart"\nt = 0.25\nrobot = 1\n',
+            r"\[\[events\]\]\[0\] \(kill\): robot 1 is restarted at 0.25 s, before",
+        ),
+    ],
+)
+def test_events_that_no_tick_applies_are_refused(events: str, message: str) -> None:
+    """They did nothing, and events.jsonl logged them as applied. With a coarser
+    ΔT_c than the scenario's, a blackout that held a tick may hold none."""
+    with pytest.raises(ConfigError, match=message):
+        _resolved(SMALL + events)
+    on_grid = SMALL + '[[events]]\ntype = "blackout"\nt_start = 0.6\nt_end = 0.7\nrobots = [0]\n'
+    assert _resolved(on_grid).events
+    with pytest.raises(ConfigError, match="holds no tick"):
+        resolve(with_overrides(_cfg(on_grid), control_period=0.25, beacon_period=0.25))
+
+
+def test_config_from_json_resolves_auto_packing() -> None:
+    """agents_per_process = "auto" edited into a config.json: what resolve() makes of
+    it (the launcher's arithmetic raised a TypeError on the string)."""
+    d = _resolved_json()
+    d["agents_per_process"] = "auto"
+    cfg = config_from_json(json.dumps(d))
+    assert cfg.agents_per_process == auto_packing(len(cfg.robots), clock=cfg.clock)
 
 
 def test_config_from_json_keeps_a_config_without_faults() -> None:

@@ -19,7 +19,9 @@ from world.events import (
     Partition,
     Restart,
     event_to_dict,
+    first_tick_from,
     parse_events,
+    without_a_tick,
 )
 
 SCENARIO = """
@@ -253,3 +255,33 @@ def test_channel_changes_patch_the_channel_in_force_in_time_order() -> None:
     ]
     last = parse_events(tied, channel=run).events[-1]
     assert isinstance(last, ChannelChange) and last.channel["p"] == 0.25
+
+
+def test_events_that_no_tick_can_apply_are_found() -> None:
+    """A blackout or partition between two ticks, and a kill undone before the next
+    tick, do nothing (the world applies events at its ticks): each is named. Intervals
+    that hold a tick, even only at their start (t_start on the grid), are not."""
+    dt = 0.1
+    events = [
+        Blackout(1.01, 1.09, robots=(0,)),  # between the ticks 1.0 and 1.1
+        Blackout(1.0, 1.01, robots=(0,)),  # holds the tick 1.0
+        Partition(2.05, 2.1, groups=((0,), (1,))),  # t_end is the next tick: excluded
+        Partition(0.3, 0.35, groups=((0,), (1,))),  # 3 * 0.1 = 0.30000000000000004 >= 0.3
+        Kill(3.01, 1),
+        Restart(3.05, 1),  # before the tick 3.1
+        Kill(4.0, 1),
+        Restart(4.1, 1),  # dead at the tick 4.0
+        Kill(5.0, 2),
+        Restart(5.0, 2),  # the same time: never dead
+    ]
+    found = without_a_tick(events, dt)
+    assert [i for i, _ in found] == [0, 2, 4, 8], found
+    assert "[1.01, 1.09) s holds no tick (ΔT_c = 0.1 s, the next at 1.1 s)" in found[0][1]
+    assert "robot 1 is restarted at 3.05 s, before the next tick" in found[2][1]
+    # The first tick at or after t, as the world computes tick times (k * dt).
+    assert first_tick_from(0.3, dt) == 3 * dt and first_tick_from(0.0, dt) == 0.0
+    assert first_tick_from(1.01, dt) == 11 * dt
+    for t in np.linspace(0.0, 7.0, 701):
+        tick = first_tick_from(float(t), dt)
+        k = round(tick / dt)
+        assert k * dt == tick >= t and (k == 0 or (k - 1) * dt < t), t

@@ -26,8 +26,10 @@ __all__ = [
     "Kill",
     "Partition",
     "Restart",
+    "first_tick_from",
     "parse_events",
     "resolve_events",
+    "without_a_tick",
 ]
 
 
@@ -490,6 +492,50 @@ def resolve_events(
         in_force = change.config
         events[i] = change
     return [e for e in events if e is not None]
+
+
+def first_tick_from(t: float, dt: float) -> float:
+    """The first tick time at or after ``t``, as the world computes tick times (k·dt)."""
+    k = max(0, math.ceil(t / dt) - 1)
+    while k * dt < t:
+        k += 1
+    return k * dt
+
+
+def without_a_tick(events: Sequence[Event], dt: float) -> list[tuple[int, str]]:
+    """(index, why) of each of ``events`` (table order) that would do nothing because
+    no tick (k·dt) falls where it acts: a blackout or partition whose [t_start, t_end)
+    holds no tick, a kill whose robot is restarted before the next tick. The world
+    applies events at its ticks only; these were logged as if they had happened."""
+    found: list[tuple[int, str]] = []
+    kills: dict[int, tuple[int, Kill]] = {}
+    for i in sorted(range(len(events)), key=lambda i: events[i].time):  # ties: table order
+        event = events[i]
+        if isinstance(event, Blackout | Partition):
+            tick = first_tick_from(event.t_start, dt)
+            if not tick < event.t_end:
+                found.append(
+                    (
+                        i,
+                        f"[{event.t_start:g}, {event.t_end:g}) s holds no tick (ΔT_c = "
+                        f"{dt:g} s, the next at {tick:g} s): it would do nothing",
+                    )
+                )
+        elif isinstance(event, Kill):
+            kills[event.robot] = (i, event)
+        elif isinstance(event, Restart) and event.robot in kills:
+            j, kill = kills.pop(event.robot)
+            tick = first_tick_from(kill.t, dt)
+            if not tick < event.t:
+                found.append(
+                    (
+                        j,
+                        f"robot {event.robot} is restarted at {event.t:g} s, before the "
+                        f"next tick (ΔT_c = {dt:g} s, at {tick:g} s): the kill would do "
+                        "nothing",
+                    )
+                )
+    return sorted(found)
 
 
 def _kind(table: object) -> str:
