@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -118,24 +119,44 @@ def place_robots(
         obstacle_radius=obstacle_radius,
         batch=batch,
     )
-    placed, count = _place(n, area, **kw)
-    if placed is not None:
-        return placed
     w, h = float(area[0]), float(area[1])
+    pitch = max(min_spacing, 2.0 * radius)
+    most = most_that_fit(w, h, pitch)
+    if n > most:  # no placement exists: say so now, not after max_candidates(n) tries
+        count = most
+        why = (
+            f"cannot hold {n} robots: centres at least {pitch:g} m apart fit at most "
+            f"{most} in {w:g} m × {h:g} m"
+        )
+    else:
+        placed, count = _place(n, area, **kw)
+        if placed is not None:
+            return placed
+        why = (
+            f"placed only {count} of {n} robots in {w:g} m × {h:g} m after "
+            f"{max_candidates(n)} random candidates (every pair must start inside the "
+            f"safety region X^S of eqs. 10–14, centres at least {min_spacing:g} m apart, "
+            "clear of the obstacles)"
+        )
     # Grow the area by the share of robots that did not fit, and at least to what N
     # bodies min_spacing (or 2 s) apart need when dropped at random (~1.2·sqrt(N)·d per
     # side at the random packing limit); suggest it only if this seed fills it.
-    pitch = max(min_spacing, 2.0 * radius)
     scale = max(1.25 * math.sqrt(n / max(count, 1)), 1.5 * math.sqrt(n) * pitch / min(w, h))
     bigger = (float(math.ceil(w * scale)), float(math.ceil(h * scale)))
     fits = _place(n, bigger, **kw)[0] is not None
     suggestion = f"e.g. --area {bigger[0]:g},{bigger[1]:g}, " if fits else ""
-    raise ConfigError(
-        f"world.area: placed only {count} of {n} robots in {w:g} m × {h:g} m after "
-        f"{max_candidates(n)} random candidates (every pair must start inside the safety "
-        f"region X^S of eqs. 10–14, centres at least {min_spacing:g} m apart, clear of the "
-        f"obstacles); use a larger area, {suggestion}or fewer robots"
-    )
+    raise ConfigError(f"world.area: {why}; use a larger area, {suggestion}or fewer robots")
+
+
+def most_that_fit(w: float, h: float, spacing: float) -> int:
+    """An upper bound on how many points at least ``spacing`` m apart a W × H rectangle
+    holds: Oler's inequality, N ≤ (2/√3)·A/d² + P/(2d) + 1 for a convex region of area
+    A and perimeter P (the hexagonal packing plus its boundary). A swarm larger than
+    this cannot be placed, whatever the seed."""
+    if spacing <= 0.0:
+        return sys.maxsize
+    d = spacing
+    return math.floor(2.0 / math.sqrt(3.0) * w * h / d**2 + (w + h) / d + 1.0)
 
 
 def _place(

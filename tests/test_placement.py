@@ -21,7 +21,13 @@ from deploy.config import (
     resolve,
     with_overrides,
 )
-from deploy.placement import place_robots, unsafe_starts, warn_short_sensing, warn_unsafe_starts
+from deploy.placement import (
+    most_that_fit,
+    place_robots,
+    unsafe_starts,
+    warn_short_sensing,
+    warn_unsafe_starts,
+)
 from world.initial import sensing_needed, unsafe_pairs
 
 PAPER = load_scenario(None)
@@ -163,14 +169,61 @@ def test_no_robot_starts_in_an_obstacles_safety_region() -> None:
 
 
 def test_too_small_an_area_is_a_clear_error() -> None:
+    # 1500 would fit (at most 1928 points 0.5 m apart, most_that_fit), but random
+    # rejection does not find room for them.
     with pytest.raises(ConfigError) as err:
-        _place(2000, (20.0, 20.0))
+        _place(1500, (20.0, 20.0))
     msg = str(err.value)
-    assert "world.area" in msg and "of 2000 robots" in msg and "safety region" in msg
+    assert "world.area" in msg and "of 1500 robots" in msg and "safety region" in msg
     placed = int(msg.split("placed only ")[1].split(" ")[0])
-    assert 500 < placed < 2000
+    assert 500 < placed < 1500
     suggested = msg.split("--area ")[1].split(",")
-    assert float(suggested[0]) > 20.0 * math.sqrt(2000 / placed)
+    assert float(suggested[0]) > 20.0 * math.sqrt(1500 / placed)
+
+
+def test_a_swarm_that_cannot_fit_is_refused_at_once() -> None:
+    """More robots than points min_spacing apart can fit (Oler's bound): refused before
+    any candidate is drawn, with an area that does fit. 5000 robots in 1 m × 1 m took
+    65 s to fail."""
+    assert most_that_fit(20.0, 20.0, 0.5) == 1928
+    with pytest.raises(ConfigError) as err:
+        _place(5000, (1.0, 1.0))
+    msg = str(err.value)
+    assert "cannot hold 5000 robots: centres at least 0.5 m apart fit at most 9" in msg, msg
+    w, h = (float(v) for v in msg.split("--area ")[1].split(",")[:2])
+    assert most_that_fit(w, h, 0.5) >= 5000
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.floats(0.5, 30.0),
+    st.floats(0.5, 30.0),
+    st.floats(0.3, 3.0),
+    st.booleans(),
+    st.integers(0, 9),
+)
+def test_most_that_fit_bounds_dense_packings(
+    w: float, h: float, d: float, hexagonal: bool, seed: int
+) -> None:
+    """Neither a hexagonal lattice (the densest packing) at any offset nor greedy
+    random points at least d apart ever exceed the bound."""
+    rng = np.random.default_rng(seed)
+    if hexagonal:
+        x0, y0 = rng.uniform(0.0, d, 2)
+        rows = np.arange(y0, h + 1e-12, d * math.sqrt(3) / 2)
+        pts = [
+            (x, y)
+            for r, y in enumerate(rows)
+            for x in np.arange((x0 + (d / 2 if r % 2 else 0.0)) % d, w + 1e-12, d)
+        ]
+        n = len(pts)
+    else:
+        kept = np.empty((0, 2))
+        for p in rng.uniform((0.0, 0.0), (w, h), (1500, 2)):
+            if (np.hypot(*(kept - p).T) >= d).all():
+                kept = np.vstack([kept, p])
+        n = len(kept)
+    assert n <= most_that_fit(w, h, d)
 
 
 def test_placement_is_fast_at_scale() -> None:
