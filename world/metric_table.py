@@ -679,7 +679,9 @@ METRICS: tuple[Metric, ...] = (
         summary=True,
         study=True,
         plot=True,
-        description="(beacon, receiver) pairs in range and not lost.",
+        description="(beacon, receiver) pairs in range and not lost, counted when the "
+        "beacon is sent: one that the delay model still holds when the run ends counts "
+        "(a delay longer than the run gives deliveries that no agent heard).",
     ),
     Metric(
         name="beacons_lost",
