@@ -36,7 +36,7 @@ from mcap.stream_reader import StreamReader
 from deploy.config import config_from_json
 from world.core import WorldSetup, setup_from_config
 from world.faults import FaultRecord
-from world.metric_table import LAUNCHER_KEYS, METRICS, NOT_RECORDED, Presence
+from world.metric_table import LAUNCHER_KEYS, METRICS, NOT_RECORDED, Presence, misfit
 from world.recorder import read_event_log
 from world.recording import RECORDING_NAME, TOPICS
 from world.tick import RunRecord, TickRecord, tick_from_plain
@@ -156,6 +156,8 @@ class _Reader:
             summary = msg["metrics"]
             if not isinstance(summary, dict) or type(summary.get("complete", True)) is not bool:
                 raise ValueError(f"a summary that is not a metrics.json: {str(summary)[:80]!r}")
+            if (why := misfit(summary)) is not None:
+                raise ValueError(f"a summary that is not a run's metrics.json ({why})")
             c.summary = summary
 
 

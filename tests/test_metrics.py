@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
 
 import networkx as nx
 import numpy as np
@@ -950,6 +951,61 @@ def test_command_stats_plain_form_round_trips() -> None:
     assert old.solver_called == () and old.solves_ms() == ()
     with pytest.raises(ValueError, match="solver_called"):
         CommandStats(solve_ms=(1.0, 2.0), solver_called=(True,))
+
+
+def _plain_tick() -> dict:
+    from world.tick import TickRecord, tick_to_plain
+
+    zeros = np.zeros((2, 2))
+    rec = TickRecord(3, 0.3, zeros, zeros, zeros, [{1}, {0}], zeros[:0], zeros[:0],
+                     np.ones(2, bool), beacons_sent=2, power_ratio=0.5)  # fmt: skip
+    return json.loads(json.dumps(tick_to_plain(rec)))
+
+
+def _nan_pos(d: dict) -> None:
+    import base64
+
+    pos = np.zeros(4)
+    pos[1] = np.nan
+    d["pos"] = base64.b64encode(pos.astype("<f8").tobytes()).decode()
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (_nan_pos, "pos: a value is NaN or infinite"),
+        (lambda d: d.update(beacons_lost=-1000), "beacons_lost: expected a count"),
+        (lambda d: d.update(beacons_sent=2.5), "beacons_sent: expected a count"),
+        (lambda d: d.update(deadline_misses=True), "deadline_misses: expected a count"),
+        (lambda d: d.update(logical=[[99], [0]]), "logical: robot 0's neighbours"),
+        (lambda d: d.update(logical=[[0], [0]]), "logical: robot 0's neighbours"),
+        (lambda d: d.update(alive=[1, 1]), "alive: expected 2 booleans"),
+        (lambda d: d.update(t=-0.5), "t: expected a finite number >= 0"),
+        (lambda d: d.update(power_ratio="x"), "power_ratio: expected a finite number"),
+        (lambda d: d["commands"].update(applied=-1), "commands.applied: expected a count"),
+    ],
+)
+def test_a_recorded_tick_that_no_world_writes_is_refused(damage, message: str) -> None:  # type: ignore[no-untyped-def]
+    """swarm report reads a recording up to a tick that is not what a world records (a
+    ValueError there is damage): a NaN position gave a traceback at the end, negative
+    or fractional counts gave a loss rate of -0.02 and 5982.5 beacons."""
+    from world.tick import tick_from_plain
+
+    assert tick_from_plain(_plain_tick(), 2, 0).beacons_sent == 2  # the untouched one
+    doc = _plain_tick()
+    damage(doc)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        tick_from_plain(doc, 2, 0)
+
+
+def test_misfit_names_a_value_no_run_writes() -> None:
+    from world.metric_table import misfit
+
+    good = {"collisions": 0, "bad_messages": None, "min_separation_m": 0.3, "complete": True}
+    assert misfit(good) is None and misfit({"not_a_metric": -1}) is None
+    assert "bad_messages: -3 where a run writes a count" in str(misfit({"bad_messages": -3}))
+    assert misfit({"collisions": True}) and misfit({"min_separation_m": float("nan")})
+    assert misfit({"complete": "no"}) and misfit({"collisions": None})  # not nullable
 
 
 @pytest.mark.parametrize("seed", range(4))

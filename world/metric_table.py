@@ -13,6 +13,7 @@ This module is pure data: it imports nothing beyond the standard library.
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -37,6 +38,7 @@ __all__ = [
     "Presence",
     "markdown_table",
     "metric",
+    "misfit",
 ]
 
 
@@ -1067,6 +1069,28 @@ if len(_BY_NAME) != len(METRICS):
 def metric(name: str) -> Metric:
     """The declaration of ``name`` (KeyError if there is none)."""
     return _BY_NAME[name]
+
+
+def misfit(metrics: Mapping[str, Any]) -> str | None:
+    """The first declared key of ``metrics`` whose value is not of its declared kind
+    (a count an integer >= 0, a float finite, null only where nullable), or None. For
+    metrics.json read back (a recording's summary): a value no run writes is damage."""
+    for name, value in metrics.items():
+        m = _BY_NAME.get(name)
+        if m is None or (value is None and m.nullable):
+            continue
+        if m.kind is int:
+            ok = type(value) is int and value >= 0
+        elif m.kind is float:
+            ok = type(value) in (int, float) and math.isfinite(value)
+        else:
+            ok = isinstance(value, m.kind)
+        if not ok:
+            want = "a count" if m.kind is int else f"a finite {m.kind.__name__}"
+            if m.kind not in (int, float):
+                want = f"a {m.kind.__name__}"
+            return f"{name}: {value!r:.40} where a run writes {want}"
+    return None
 
 
 def _names(keep: Any) -> tuple[str, ...]:

@@ -16,6 +16,7 @@ Units: m, m/s, m/s² in the navigation frame; t in s; solve times in ms.
 from __future__ import annotations
 
 import base64
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import MISSING, dataclass, field, fields
 from typing import TYPE_CHECKING, Any
@@ -301,7 +302,29 @@ def _f64(text: str, rows: int, name: str) -> NDArray[np.float64]:
     arr = np.frombuffer(base64.b64decode(text, validate=True), dtype="<f8")
     if arr.size != 2 * rows:
         raise ValueError(f"{name}: expected {rows} rows of 2 values, got {arr.size} values")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: a value is NaN or infinite")
     return arr.reshape(rows, 2).astype(np.float64)  # a writable native-endian copy
+
+
+def _count(value: Any, name: str) -> int:
+    if type(value) is not int or value < 0:
+        raise ValueError(f"{name}: expected a count (an integer >= 0), got {value!r}")
+    return value
+
+
+def _number(value: Any, name: str, *, nonneg: bool = False) -> float:
+    if type(value) not in (int, float) or not math.isfinite(value) or (nonneg and value < 0):
+        kind = "a finite number >= 0" if nonneg else "a finite number"
+        raise ValueError(f"{name}: expected {kind}, got {value!r}")
+    return float(value)
+
+
+def _ids(value: Any, own: int, n: int) -> set[int]:
+    ids = {_count(j, "logical") for j in value}
+    if any(j >= n or j == own for j in ids):
+        raise ValueError(f"logical: robot {own}'s neighbours {sorted(ids)} name no other robot")
+    return ids
 
 
 def tick_to_plain(rec: TickRecord) -> dict[str, Any]:
@@ -339,18 +362,40 @@ def tick_from_plain(doc: Mapping[str, Any], n_robots: int, n_obstacles: int) -> 
             rows = n_obstacles if f.name in _OBSTACLE_FIELDS else n_robots
             kw[f.name] = _f64(value, rows, f.name)
         elif f.name == "alive":
+            if len(value) != n_robots or any(type(a) is not bool for a in value):
+                raise ValueError(f"alive: expected {n_robots} booleans")
             kw[f.name] = np.array(value, dtype=bool)
-            if kw[f.name].shape != (n_robots,):
-                raise ValueError(f"alive: expected {n_robots} robots")
         elif f.name == "logical":
             if len(value) != n_robots:
                 raise ValueError(f"logical: expected {n_robots} robots")
-            kw[f.name] = [set(int(i) for i in ids) for ids in value]
+            kw[f.name] = [_ids(ids, i, n_robots) for i, ids in enumerate(value)]
         elif f.name == "commands":
             kw[f.name] = _commands_from_plain(value)
+        elif f.name in ("k", *_TICK_COUNTS):
+            kw[f.name] = _count(value, f.name)
+        elif f.name == "t":
+            kw[f.name] = _number(value, "t", nonneg=True)
+        elif f.name == "power_ratio":
+            kw[f.name] = None if value is None else _number(value, f.name, nonneg=True)
+        elif f.name == "final":
+            if type(value) is not bool:
+                raise ValueError(f"final: expected a boolean, got {value!r}")
+            kw[f.name] = value
         else:
             kw[f.name] = value
     return TickRecord(**kw)
+
+
+#: TickRecord's counters: what a recorded tick must hold as counts
+_TICK_COUNTS = (
+    "beacons_sent",
+    "beacons_in_range",
+    "beacons_delivered",
+    "beacons_lost",
+    "deadline_misses",
+    "failed_for_miss",
+    "sensed_truncated",
+)
 
 
 #: CommandStats fields that are tuples (JSON lists), and the type of their items
@@ -369,9 +414,17 @@ _COMMAND_FIELDS = fields(CommandStats)
 
 
 def _commands_from_plain(doc: Mapping[str, Any]) -> CommandStats:
-    """Every field present in ``doc`` (a missing one takes its default)."""
+    """Every field present in ``doc`` (a missing one takes its default), checked."""
     kw = {f.name: doc[f.name] for f in fields(CommandStats) if f.name in doc}
-    for name, item in _COMMAND_TUPLES.items():
+    for name in ("applied", "slack_active", "nominal", "fail_safe"):
         if name in kw:
-            kw[name] = tuple(item(x) for x in kw[name])
+            kw[name] = _count(kw[name], f"commands.{name}")
+    if "net_change_sum" in kw:
+        kw["net_change_sum"] = _number(kw["net_change_sum"], "commands.net_change_sum")
+    if "solve_ms" in kw:
+        kw["solve_ms"] = tuple(_number(x, "commands.solve_ms", nonneg=True) for x in kw["solve_ms"])
+    if "solver_called" in kw:
+        if any(type(x) is not bool for x in kw["solver_called"]):
+            raise ValueError("commands.solver_called: expected booleans")
+        kw["solver_called"] = tuple(kw["solver_called"])
     return CommandStats(**kw)
