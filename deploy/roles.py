@@ -368,7 +368,7 @@ def _run_agents(spec: RoleSpec, cfg: SwarmConfig) -> int:
     """The agents of robots ``spec.ids``, one asyncio agent each, until shutdown."""
     import asyncio
 
-    from agents.runtime import run_agents
+    from agents.runtime import RunEndedEarly, WorldLost, run_agents
     from deploy.build import agent_program, make_agent
     from deploy.config import role_digest
     from protocol.transport import agent_runtime_env
@@ -381,18 +381,24 @@ def _run_agents(spec: RoleSpec, cfg: SwarmConfig) -> int:
         raise ValueError(f"ids: no such robot(s) {missing} (the swarm has {n})")
     compiled = agent_program(cfg) if cfg.agent.controller == "safe" else None
     agents = [make_agent(cfg, i, compiled) for i in spec.ids]
-    bad = asyncio.run(
-        run_agents(
-            agents,
-            list(spec.connect),
-            cfg.run_id,
-            cfg.clock,
-            world_timeout=spec.world_timeout,
-            outage_timeout=cfg.faults.outage_timeout_s,
-            keyring=_keyring(spec),
-            digest=role_digest(cfg),
+    try:
+        bad = asyncio.run(
+            run_agents(
+                agents,
+                list(spec.connect),
+                cfg.run_id,
+                cfg.clock,
+                world_timeout=spec.world_timeout,
+                outage_timeout=cfg.faults.outage_timeout_s,
+                keyring=_keyring(spec),
+                digest=role_digest(cfg),
+            )
         )
-    )
+    except (WorldLost, RunEndedEarly) as exc:
+        # The run's end as these agents saw it (the world gone, a run that failed): one
+        # line and status 1, as the world's RunAborted; it was a traceback in each log.
+        log.error("agents %s: %s", compact_ids(spec.ids), exc)
+        return 1
     if bad:
         log.warning("bad messages dropped: %s", bad)
     return 0

@@ -212,6 +212,7 @@ def run_swarm(
         print(f"swarm run: FAILED: {exc}", file=sys.stderr)
         if exc.role == "world" or not (out / "metrics.json").exists():
             write_partial_outputs(cfg, out, failure_reason(exc), figures, quiet)
+        _log_run_failed(out, exc)
         return 1
     _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
     if metrics.get("shutdown_failures"):
@@ -263,6 +264,24 @@ def _finish(
 
         print_summary(metrics)
         say(f"run directory: {out}")
+
+
+def _log_run_failed(out: Path, exc: RunFailed) -> None:
+    """events.jsonl's last line: ``run_failed`` with the process that ended the run and
+    why, at the end of what was recorded. A world or zygote that died wrote no line of
+    its own: events.jsonl said nothing of the failure that metrics.json reports."""
+    from world.recorder import EventLog
+
+    try:
+        t = float(json.loads((out / "metrics.json").read_text()).get("duration_s") or 0.0)
+    except (OSError, ValueError, TypeError, AttributeError):
+        t = 0.0
+    try:
+        with EventLog(out / "events.jsonl") as lines:
+            process = exc.name or exc.role or "a process"
+            lines.log(t, "run_failed", process=process, reason=failure_reason(exc))
+    except (OSError, ValueError) as err:
+        print(f"swarm run: events.jsonl not updated: {err}", file=sys.stderr)
 
 
 def failure_reason(exc: RunFailed) -> str:

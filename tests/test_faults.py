@@ -434,14 +434,18 @@ def test_an_agent_that_dies_while_the_router_is_down_fails_its_robot(
     tmp_path: Path, clock: str
 ) -> None:
     """The supervisor's word of an agent's death, given while the router is down, is
-    held until the world is back: the robot fails (continue), the run completes."""
+    held until the world is back: the robot fails (continue), the run completes. Under
+    the sim clock the held lockstep goes on once the robot has failed: it waited out
+    outage_timeout_s (600 s here) for a robot that was no longer away."""
     port = free_loopback_port()
     run_id = f"outage-death-{clock}"
+    sc = scenario(tmp_path, 25.0 if clock == "realtime" else 300.0)
+    sc.write_text(sc.read_text() + "\n[faults]\noutage_timeout_s = 600.0\n")
     with external_router(port) as start_router:
         router = start_router()
         run = Run(
             [
-                *("--scenario", str(scenario(tmp_path, 25.0 if clock == "realtime" else 300.0))),
+                *("--scenario", str(sc)),
                 *("--clock", clock, "--run-id", run_id, "--connect", f"tcp/127.0.0.1:{port}"),
             ],
             tmp_path / "run",
@@ -539,6 +543,10 @@ def test_killed_world_leaves_a_readable_partial_record(tmp_path: Path) -> None:
             pass  # the chunk being written when the world died; what came before is intact
     assert last_tick_ns >= 6e9
     assert processes_mentioning(f"swarm agent {run_id}") == []
+    # events.jsonl says it too (the world wrote no line of its own as it died).
+    last = run.events()[-1]
+    assert last["kind"] == "run_failed" and last["process"] == "world", last
+    assert "status -9" in last["reason"] and 6.0 <= last["t"] <= 12.0, last
 
 
 # --- the world hangs --------------------------------------------------------------------------

@@ -516,6 +516,9 @@ class WorldRuntime:
             self._answered.set()  # wake the lockstep: the run ends now
         else:
             self._check_answered()
+        # An outage's recovery waits for the robots away: one fewer now (it waited out
+        # outage_timeout_s for a robot that had failed meanwhile).
+        self._link_changed.set()
         return failure
 
     def _revive(self, rid: int) -> None:
@@ -865,6 +868,7 @@ class WorldRuntime:
         loop = asyncio.get_running_loop()
         give_up = loop.time() + timeout
         while self.faults.in_outage or self._away():
+            self._raise_if_fatal()  # a robot failed meanwhile under `fail`
             self._link_changed.clear()
             remaining = give_up - loop.time()
             if remaining <= 0:
