@@ -44,13 +44,21 @@ def wants_zygote(argv: list[str]) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`swarm`: start the zygote if the command will fork, then run the command."""
+    """`swarm`: start the zygote if the command will fork, then run the command. A
+    Ctrl-C before the command has started (while the CLI is imported, ~1 s) is one line
+    and status 130, as later; it was a KeyboardInterrupt traceback."""
     argv = normalise_argv(list(sys.argv[1:] if argv is None else argv))
     proc = None
-    if wants_zygote(argv):
-        from deploy.zygote import spawn
+    try:
+        if wants_zygote(argv):
+            from deploy.zygote import spawn
 
-        proc = spawn()
-    from deploy.cli import run_command
-
+            proc = spawn()
+        from deploy.cli import run_command
+    except KeyboardInterrupt:
+        if proc is not None:
+            proc.kill()
+            proc.wait()
+        print("swarm: interrupted while starting", file=sys.stderr)
+        return 130
     return run_command(argv, proc)

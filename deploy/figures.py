@@ -1593,7 +1593,7 @@ def make_run_figures(
     # fork copies none of them but every lock they may hold.
     there = [name for name in _FIGURES if name in _SECOND]
     worker = subprocess.Popen(
-        [sys.executable, "-c", _WORKER, str(run_dir), json.dumps([there, times])],
+        [sys.executable, "-c", _WORKER, str(run_dir), json.dumps([there, times]), str(os.getpid())],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -1602,16 +1602,25 @@ def make_run_figures(
     )
     try:
         here = _draw(run_dir, [name for name in _FIGURES if name not in _SECOND], times)
-    finally:
-        _, err = worker.communicate()
+    except BaseException:  # an error, a stop signal: the second interpreter ends too
+        worker.kill()
+        worker.communicate()
+        raise
+    _, err = worker.communicate()
     if worker.returncode != 0:
         raise ValueError(f"{', '.join(there)}: not drawn: {err.strip()[-2000:]}")
     drawn = {path.stem: path for path in here}
     return [drawn.get(name, run_dir / "figures" / f"{name}.png") for name in _FIGURES]
 
 
+#: the second interpreter's program; it dies with the process that started it (a
+#: SIGKILLed `swarm run` left it drawing, an orphan)
 _WORKER = (
-    "import json, sys\n"
+    "import ctypes, json, os, signal, sys\n"
+    "if sys.platform.startswith('linux'):\n"
+    "    ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG\n"
+    "    if os.getppid() != int(sys.argv[3]):\n"
+    "        sys.exit('the command that started it is gone')\n"
     "from pathlib import Path\n"
     "from deploy.figures import _draw\n"
     "names, times = json.loads(sys.argv[2])\n"

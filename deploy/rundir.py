@@ -214,7 +214,9 @@ def run_swarm(
             write_partial_outputs(cfg, out, failure_reason(exc), figures, quiet)
         _log_run_failed(out, exc)
         return 1
-    _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
+    stopped_by = _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
+    if stopped_by is not None:
+        return 128 + stopped_by
     if metrics.get("shutdown_failures"):
         failed = ", ".join(f"{f['process']} {f['reason']}" for f in metrics["shutdown_failures"])
         print(
@@ -246,24 +248,48 @@ def _say_start(cfg: SwarmConfig, out: Path, live_port: int) -> None:
 
 def _finish(
     cfg: SwarmConfig, out: Path, metrics: dict[str, Any], wall: float, figures: bool, quiet: bool
-) -> None:
-    """A complete run's last steps: the launcher's metrics, the figures, the summary."""
+) -> int | None:
+    """A complete run's last steps: the launcher's metrics, the figures, the summary.
+    Returns the stop signal (SIGINT, SIGTERM, SIGHUP) that came meanwhile, if one did:
+    metrics.json is written first whatever comes; a signal then ends the figures (their
+    second interpreter with them) and the command, after the summary. It used to end
+    the command with no word, leaving the second interpreter drawing on its own."""
     metrics["wall_total_s"] = wall
     metrics["real_time_factor"] = metrics["duration_s"] / wall if wall > 0 else None
     metrics.update(density_metrics(cfg))
-    _write_json(out / "metrics.json", metrics)
-    if figures:
-        try:
-            from deploy.figures import IDLE_JOBS, make_run_figures
-
-            make_run_figures(out, jobs=IDLE_JOBS)
-        except (ValueError, OSError) as exc:
-            print(f"swarm run: figures not written: {exc}", file=sys.stderr)
+    with _signals_held() as held:
+        _write_json(out / "metrics.json", metrics)
+    stopped_by = held.signum
+    if figures and stopped_by is None:
+        stopped_by = draw_figures(out, "swarm run")
     if not quiet:
         from deploy.ui import say
 
         print_summary(metrics)
         say(f"run directory: {out}")
+    return stopped_by
+
+
+def draw_figures(out: Path, command: str) -> int | None:
+    """The run's figures in ``out/figures``, or one line saying why not: they cannot be
+    drawn, or a stop signal came (returned; the drawing and its second interpreter are
+    ended, and ``swarm report`` draws them later)."""
+    from deploy.figures import IDLE_JOBS, make_run_figures
+    from deploy.supervisor import Interrupted
+
+    try:
+        with _signals_interrupt():
+            make_run_figures(out, jobs=IDLE_JOBS)
+    except (ValueError, OSError) as exc:
+        print(f"{command}: figures not written: {exc}", file=sys.stderr)
+    except Interrupted as exc:
+        print(
+            f"{command}: {exc} while drawing the figures; the run's outputs are written "
+            f"(`swarm report {out}` draws them)",
+            file=sys.stderr,
+        )
+        return exc.signum
+    return None
 
 
 def _log_run_failed(out: Path, exc: RunFailed) -> None:
@@ -321,24 +347,32 @@ def write_partial_outputs(
     the lines it prints."""
     from deploy.report import read_events, salvage, unrecorded_metrics
 
-    metrics = salvage(out, reason, figures=figures)
-    if metrics is not None:
-        print(
-            f"{command}: partial results written to {out} "
-            f"({metrics.get('duration_s', 0.0):.1f} s simulated, complete: false)",
-            file=sys.stderr,
-        )
-    else:
-        metrics = unrecorded_metrics(cfg, reason, read_events(out / "events.jsonl"))
-        try:
-            _write_json(out / "metrics.json", metrics)
-        except (OSError, ValueError) as exc:  # ValueError: a value JSON cannot hold
-            print(f"{command}: metrics.json not written: {exc}", file=sys.stderr)
+    # A second Ctrl-C (or SIGTERM) while the outputs are written waits for them: it left
+    # no metrics.json, so that `swarm inject` took the run for one still going. It ends
+    # the figures, which come after.
+    with _signals_held() as held:
+        metrics = salvage(out, reason, figures=False)
+        if metrics is None:
+            metrics = unrecorded_metrics(cfg, reason, read_events(out / "events.jsonl"))
+            try:
+                _write_json(out / "metrics.json", metrics)
+            except (OSError, ValueError) as exc:  # ValueError: a value JSON cannot hold
+                print(f"{command}: metrics.json not written: {exc}", file=sys.stderr)
+            else:
+                print(
+                    f"{command}: nothing recorded in {out}; metrics.json says why "
+                    "(complete: false)",
+                    file=sys.stderr,
+                )
         else:
             print(
-                f"{command}: nothing recorded in {out}; metrics.json says why (complete: false)",
+                f"{command}: partial results written to {out} "
+                f"({metrics.get('duration_s', 0.0):.1f} s simulated, complete: false)",
                 file=sys.stderr,
             )
+    recorded = (out / "trajectory.npz").exists()
+    if figures and recorded and held.signum is None:
+        draw_figures(out, command)
     if not quiet:
         print_summary(metrics)
 
@@ -348,6 +382,32 @@ def print_summary(metrics: dict[str, Any]) -> None:
     from deploy.ui import print_summary as show
 
     show(metrics)
+
+
+class _Held:
+    """The first stop signal that :func:`_signals_held` held back, if one came."""
+
+    signum: int | None = None
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[_Held]:
+    """Within: SIGINT, SIGTERM and SIGHUP are noted, not acted on (the block writes what
+    must not be cut short); the caller reads ``held.signum`` after."""
+    from deploy.supervisor import STOP_SIGNALS
+
+    held = _Held()
+
+    def note(signum: int, _frame: object) -> None:
+        if held.signum is None:
+            held.signum = signum
+
+    before = {sig: signal.signal(sig, note) for sig in STOP_SIGNALS}
+    try:
+        yield held
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
 
 
 @contextlib.contextmanager

@@ -345,6 +345,54 @@ def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str, backend: s
         assert end and end[-1]["reason"] == "terminated by SIGTERM", end
 
 
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_a_stop_signal_while_the_figures_are_drawn_ends_them_with_a_word(
+    tmp_path: Path, sig: str
+) -> None:
+    """SIGTERM or SIGHUP once the run is done and its figures are being drawn: the
+    figures stop, with their second interpreter, one line says so, the run's outputs
+    stay complete and the status is 128 + the signal. The command used to die with no
+    word and leave the second interpreter drawing as an orphan."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from tests.integration_util import REPO, wait_for
+
+    tag = str(tmp_path)
+    run_id = run_id_for(tag)
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "deploy.cli", "run"),
+            *("--scenario", str(_small(tmp_path, 4, 3.0))),
+            *("--out", str(tmp_path / "run"), "--run-id", run_id),
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "LMST_SWARM_TEST_TAG": tag},
+    )
+
+    def drawing() -> list[int]:
+        return [pid for pid, cmd in run_processes(tag, run_id) if "import _draw" in cmd]
+
+    try:
+        wait_for(drawing, 180.0, "the figures' second interpreter")
+        proc.send_signal(getattr(signal, sig))
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=30)
+    assert proc.returncode == 128 + getattr(signal, sig), stderr[-3000:]
+    assert f"interrupted by {sig} while drawing the figures" in stderr, stderr[-3000:]
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["complete"] is True
+    wait_for(lambda: run_processes(tag, run_id) == [], 10.0, "no process of the run left")
+
+
 def test_killed_zygote_fails_the_run_and_leaves_no_orphans(tmp_path: Path) -> None:
     """SIGKILL the zygote mid-run: the launcher names it, ends its children, exits 1."""
     import os

@@ -273,6 +273,33 @@ def test_nothing_recorded_still_leaves_metrics(
     assert "metrics.json not written" in capsys.readouterr().err
 
 
+def test_a_second_stop_signal_waits_for_the_partial_outputs(
+    recorded: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A second Ctrl-C while a stopped run's outputs are written (here: SIGINT sent to
+    this process from inside the salvage) waits for them: it used to leave no
+    metrics.json, so that `swarm inject` took the run for one still going."""
+    import os
+    import signal
+
+    import deploy.report
+    from deploy.rundir import write_partial_outputs
+
+    cfg = _config(recorded)
+    run = tmp_path / "run"
+    run.mkdir()
+
+    def salvage(out: Path, reason: str, figures: bool = True) -> None:
+        os.kill(os.getpid(), signal.SIGINT)  # handled before the next bytecode: mid-write
+        return None  # nothing recorded: the unrecorded metrics are written next
+
+    monkeypatch.setattr(deploy.report, "salvage", salvage)
+    write_partial_outputs(cfg, run, "interrupted by SIGINT", figures=True, quiet=True)
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["complete"] is False and m["incomplete_reason"] == "interrupted by SIGINT"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
 def test_json_infinity_and_nan_in_events_are_skipped(recorded: Path, tmp_path: Path) -> None:
     """json reads NaN and Infinity: a damaged events.jsonl with them had the replay
     raise OverflowError (int(Infinity)) out of the salvage and `swarm report`, or write

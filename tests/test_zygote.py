@@ -106,3 +106,22 @@ def test_which_commands_start_a_zygote(argv: list[str], run_argv: list[str], for
 
     assert normalise_argv(argv) == run_argv
     assert wants_zygote(run_argv) is forks
+
+
+def test_a_ctrl_c_while_the_cli_is_imported_is_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """Ctrl-C in the first second of `swarm ...` lands while deploy.cli is imported:
+    one line and status 130 (it was a KeyboardInterrupt traceback)."""
+    import sys
+    import types
+
+    from deploy.entry import main
+
+    class Importing(types.ModuleType):
+        def __getattr__(self, name: str) -> object:
+            raise KeyboardInterrupt
+
+    monkeypatch.setitem(sys.modules, "deploy.cli", Importing("deploy.cli"))
+    assert main(["report", "somewhere"]) == 130
+    assert capsys.readouterr().err == "swarm: interrupted while starting\n"
