@@ -81,7 +81,12 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
         "processes per core)",
     )
     g.add_argument("--run-id", dest="run_id", help="run id: keys swarm/<run-id>/**")
-    g.add_argument("--deadline", type=float, dest="deadline_s", help="sim: command deadline, s")
+    g.add_argument(
+        "--deadline",
+        type=float,
+        dest="deadline_s",
+        help="command deadline, s (sim: per tick; realtime: the longest silence)",
+    )
     g.add_argument(
         "--on-agent-failure",
         choices=("continue", "restart", "fail"),

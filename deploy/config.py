@@ -422,7 +422,7 @@ class SwarmConfig:
     clock: str = "sim"
     backend: str = "zenoh"
     agents_per_process: int | str = "auto"  # K, or "auto" (resolve: auto_packing)
-    deadline_s: float = 10.0  # sim: how long the world waits for a command
+    deadline_s: float = 10.0  # how long the world waits for a command (sim: each tick's)
     name: str = "paper"
 
     def __post_init__(self) -> None:

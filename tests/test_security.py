@@ -265,7 +265,10 @@ def test_malformed_and_foreign_envelopes_are_each_counted_and_logged_without_a_t
 
 
 @pytest.mark.integration
-def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(tmp_path: Path) -> None:
+@pytest.mark.parametrize("clock", ["sim", "realtime"])
+def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(
+    tmp_path: Path, clock: str
+) -> None:
     """A real router, a world with swarm key A, robot 0's agent with robot keys of A and
     robot 1's with robot keys derived from another swarm key B. Robot 1's agent is
     present (liveliness carries no MAC) but can verify nothing, so it never answers: it
@@ -282,10 +285,11 @@ def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(tmp_path:
     for name, source, ids in (("r0.keys", "a.key", "0"), ("r1.keys", "b.key", "1")):
         made = [*cli, "keygen", "--from", str(tmp_path / source), "--ids", ids]
         assert subprocess.run([*made, str(tmp_path / name)], cwd=REPO).returncode == 0
-    run = ["--run-id", "wrongkeys", "--robots", "2", "--duration", "1", "--seed", "1"]
+    duration = "1" if clock == "sim" else "6"
+    run = ["--run-id", "wrongkeys", "--robots", "2", "--duration", duration, "--seed", "1"]
     out = tmp_path / "run"
     with EmbeddedRouter() as router:
-        common = ["--connect", router.endpoint, *run, "--swarm-key"]
+        common = ["--connect", router.endpoint, *run, "--clock", clock, "--swarm-key"]
         world_args = [str(tmp_path / "a.key"), "--deadline", "0.5", "--out", str(out)]
         roles = [
             [*cli, "world", *common, *world_args],
@@ -308,5 +312,9 @@ def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(tmp_path:
     metrics = json.loads((out / "metrics.json").read_text())
     (failure,) = metrics["agent_failures"]
     assert failure["robot"] == 1, failure
-    assert "missed 3 consecutive deadlines" in failure["reason"]
+    if clock == "sim":
+        assert "missed 3 consecutive deadlines" in failure["reason"]
+    else:  # under the wall clock it was never failed: a run complete and not degraded
+        assert "sent no command for 0.5 s (the deadline, wall clock)" in failure["reason"]
+        assert metrics["degraded"] is True and failure["t"] < 2.0, failure
     assert "another swarm key" in failure["reason"], failure

@@ -34,6 +34,8 @@ import time
 from collections import Counter
 from collections.abc import Callable
 
+import numpy as np
+
 from protocol import keys
 from protocol.auth import Keyring, SecureTransport, counting
 from protocol.messages import (
@@ -122,6 +124,10 @@ class WorldRuntime:
         self._link_changed = asyncio.Event()
         self._tr: Transport | SecureTransport | None = None
         self._heard: set[int] = set()
+        #: realtime: when each robot's newest command arrived (perf_counter s), and which
+        #: robots were alive at the last look (a robot back to life starts its clock anew)
+        self._cmd_wall = np.zeros(setup.n)
+        self._alive_before = np.zeros(setup.n, dtype=bool)
         # Sim clock: who still owes this tick's command, and whose announced beacon
         # (cmd.beacon_seq) has not arrived yet — kept up to date per message, O(1).
         self._owed: set[int] = set()
@@ -198,6 +204,7 @@ class WorldRuntime:
             self._heard.add(c.id)
             log.info("first command from robot %d at tick %d (for tick %d)", c.id, self.core.k, c.k)
         self.core.submit_command(c, strict=self.clock == "sim")
+        self._cmd_wall[c.id] = time.perf_counter()
         self._missed.pop(c.id, None)
         if c.id in self._owed:
             self._owed.discard(c.id)
@@ -936,10 +943,32 @@ class WorldRuntime:
             await asyncio.sleep(max(0.0, wait))  # the wall clock itself
             t2 = clock()
             core.advance(stale_after=3)
+            self._fail_silent()
             self._progress(every)
             phases["observe_publish"] += t1 - t0
             phases["receive_idle"] += t2 - t1
             phases["advance"] += clock() - t2
+
+    def _fail_silent(self) -> None:
+        """Realtime: a live robot whose agent has sent no command for ``deadline_s`` of
+        wall time is failed, as ``missed_deadlines`` misses fail one under the sim clock
+        (the hint included when it never sent one: robot keys of another swarm key?).
+        Its stale commands were only counted as deadline misses, in a run that said
+        complete and not degraded. Not while the router link is down or its agents
+        are coming back (``outage_timeout_s`` rules then)."""
+        core, now = self.core, time.perf_counter()
+        back = core.alive & ~self._alive_before  # the start, a restart, a fresh agent
+        self._cmd_wall[back] = now
+        self._alive_before = core.alive.copy()
+        if self.faults.in_outage or self._back_by is not None:
+            self._cmd_wall[:] = now  # nothing can arrive: each clock starts when it can
+            return
+        silent = np.flatnonzero(core.alive & (now - self._cmd_wall > self.deadline_s))
+        for rid in silent.tolist():
+            reason = f"sent no command for {self.deadline_s:g} s (the deadline, wall clock)"
+            if rid not in self._heard:
+                reason += self._never_heard_hint()
+            self._agent_lost(rid, reason)
 
     def _note_behind(self, late_s: float, dt: float) -> None:
         """Realtime: a stalled world (``late_s`` behind the wall clock, more than
