@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import socket
 import threading
@@ -217,8 +218,8 @@ class AgentRunner:
         n = 0
         while True:
             await asyncio.sleep(max(0.0, start + n * p.beacon_period - loop.time()))
-            n += 1
             self._beacon_due()
+            n = next_period(start, p.beacon_period, n, loop.time())
 
     def _beacon_due(self) -> None:
         """The beacon timer fired: a beacon, once there is odometry (the lock is never
@@ -234,11 +235,11 @@ class AgentRunner:
         p = self.agent.params
         loop = asyncio.get_running_loop()
         start = loop.time()
-        n = 0
+        n = 1
         while True:
-            n += 1
             await asyncio.sleep(max(0.0, start + n * p.control_period - loop.time()))
             self._control_due()
+            n = next_period(start, p.control_period, n, loop.time())
 
     def _control_due(self) -> None:
         """The control timer fired: a command, once there is odometry."""
@@ -407,6 +408,15 @@ def _report(
 
 class WorldLost(RuntimeError):
     """The world did not come back after a transport outage."""
+
+
+def next_period(start: float, period: float, n: int, now: float) -> int:
+    """The wall-clock timers' next period index after ``n`` (its time start + k·period)
+    that is not already past at ``now``: the periods a stall missed (a stopped
+    process, a starved core) are skipped, phase kept. They used to fire back to back: an
+    agent stopped for 6 s sent 68 beacons and 68 commands within a second, each stamped
+    with odometry as old as the stall."""
+    return max(n + 1, math.floor((now - start) / period) + 1)
 
 
 class RunEndedEarly(RuntimeError):

@@ -48,3 +48,19 @@ def test_every_lmst_variant_links_a_robot_pair(variant: str, expected: int) -> N
         assert agent.tree == {1 - i}
         assert len(agent.logical) == expected
         assert agent.logical == {1 - i}
+
+
+def test_the_wall_clock_timers_skip_the_periods_a_stall_missed() -> None:
+    """After a stall the timers go on at the next period still to come, phase kept: an
+    agent stopped for 6 s sent 68 beacons and 68 commands within a second."""
+    from agents.runtime import next_period
+
+    period, start = 0.1, 100.05
+    # On time (or a little late): simply the next period.
+    assert next_period(start, period, 0, start + 0.01) == 1
+    assert next_period(start, period, 7, start + 0.7 + 0.09) == 8
+    # 6 s late after period 10: the 60 periods missed are skipped, not fired.
+    n = next_period(start, period, 10, start + 1.0 + 6.0 + 0.03)
+    assert n == 71 and start + n * period > start + 7.03
+    # Never backwards, and never the period just fired again.
+    assert next_period(start, period, 5, start) == 6
