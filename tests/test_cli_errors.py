@@ -201,6 +201,33 @@ def test_world_and_agent_refuse_bad_arguments(
     assert not Path("runs").exists()
 
 
+@pytest.mark.parametrize(
+    ("role", "user", "ids", "words"),
+    [
+        ("agent", "agent-0-2", "3-4", "acts for robots 0-2 only, not for 3-4 of --ids 3-4"),
+        ("agent", "agent-0-2", "1-3", "acts for robots 0-2 only, not for 3 of --ids 1-3"),
+        ("agent", "world", "0", "user 'world' is not an agent process's"),
+        ("world", "agent-0-2", "", "user 'agent-0-2' is not the world's"),
+    ],
+)
+def test_credentials_of_another_process_are_refused_before_anything_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], role: str, user: str, ids: str, words: str
+) -> None:
+    """Under the swarm's naming (swarm users) the router's --acl would let such a role
+    do nothing it must: agent-0-2's credentials for robots 3-4 made the world wait for
+    robots "not present", with no word of the credentials."""
+    from protocol.access import Credentials, write_credentials
+
+    cred = write_credentials(tmp_path / "c.cred", Credentials.generate(user))
+    argv = [role, "--insecure", "--connect", CONNECT, "--credentials", str(cred)]
+    argv += ["--robots", "5", "--duration", "1"]
+    if role == "agent":
+        argv += ["--ids", ids]
+    else:
+        argv += ["--out", str(tmp_path / "out")]
+    assert words in _fails(argv, capsys)
+
+
 def test_a_scenario_directory_and_empty_ids_are_named(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
