@@ -6,6 +6,7 @@ import argparse
 import importlib
 import logging
 import os
+import re
 import signal
 import sys
 import tempfile
@@ -337,9 +338,12 @@ def config_from_args(args: argparse.Namespace) -> SwarmConfig:
             )
         return cfg
     cfg = load_scenario(args.scenario)
-    run_id = args.run_id or f"{cfg.name}-{datetime.now(UTC):%Y%m%d-%H%M%S}-{os.getpid()}"
     overrides = {dest: getattr(args, dest) for dest in _OVERRIDES}
-    overrides["run_id"] = run_id.replace(".", "_")[:64]
+    # A --run-id is taken as given (checked by the config: `tf-dot.x` was made `tf-dot_x`
+    # without a word, and `swarm inject --run-id tf-dot.x` then found no run); the
+    # default, from the scenario's name, is made a valid id.
+    default = f"{cfg.name}-{datetime.now(UTC):%Y%m%d-%H%M%S}-{os.getpid()}"
+    overrides["run_id"] = args.run_id or re.sub(r"[^A-Za-z0-9_-]", "_", default)[:64]
     return resolve(with_overrides(cfg, **overrides))
 
 

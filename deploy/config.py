@@ -429,7 +429,7 @@ class SwarmConfig:
         _check(
             isinstance(self.run_id, str) and bool(_RUN_ID.match(self.run_id)),
             "run_id",
-            "must match [A-Za-z0-9_-]{1,64}",
+            f"must match [A-Za-z0-9_-]{{1,64}}, got {self.run_id!r:.80}",
         )
         _check(isinstance(self.name, str), "name", f"expected a string, got {self.name!r}")
         _check(self.clock in CLOCKS, "clock", f"must be one of {CLOCKS}, got {self.clock!r}")

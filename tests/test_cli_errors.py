@@ -228,6 +228,17 @@ def test_credentials_of_another_process_are_refused_before_anything_starts(
     assert words in _fails(argv, capsys)
 
 
+@pytest.mark.parametrize("run_id", ["tf-dot.x", "x" * 65, "a b"])
+def test_a_run_id_is_taken_as_given_or_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], run_id: str
+) -> None:
+    """`--run-id tf-dot.x` became `tf-dot_x` (and 65 characters were cut to 64) without a
+    word; `swarm inject --run-id tf-dot.x` then found no run."""
+    err = _fails([*RUN, "--run-id", run_id, "--out", str(tmp_path / "o")], capsys)
+    assert f"run_id: must match [A-Za-z0-9_-]{{1,64}}, got {run_id!r}"[:70] in err, err
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_scenario_directory_and_empty_ids_are_named(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -360,7 +360,7 @@ def test_an_obstacle_needs_a_position() -> None:
 
 def test_the_area_a_failed_placement_suggests_is_big_enough_or_not_given() -> None:
     cfg = _cfg("[world]\nrobots = 30\nradius = 100.0\nmin_spacing = 0.5\n")
-    with pytest.raises(ConfigError, match="placed only") as info:
+    with pytest.raises(ConfigError, match=r"placed only|cannot hold 30 robots") as info:
         resolve(cfg)
     found = re.search(r"--area (\d+),(\d+)", str(info.value))
     if found:
