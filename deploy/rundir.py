@@ -214,6 +214,10 @@ def run_swarm(
             write_partial_outputs(cfg, out, failure_reason(exc), figures, quiet)
         _log_run_failed(out, exc)
         return 1
+    except OSError as exc:  # the run directory: a full disk, a file that cannot be written
+        print(f"swarm run: FAILED: {out}: {exc}", file=sys.stderr)
+        write_partial_outputs(cfg, out, f"{out}: {exc}", figures, quiet)
+        return 1
     stopped_by = _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
     if stopped_by is not None:
         return 128 + stopped_by

@@ -239,6 +239,23 @@ def test_a_run_id_is_taken_as_given_or_refused(
     assert not (tmp_path / "o").exists()
 
 
+def test_a_run_directory_that_cannot_be_written_is_one_line_and_status_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The run's key cannot be written (here swarm.key is a directory; a full disk did
+    the same): one line, status 1 and a metrics.json that says why. It was a 30-line
+    traceback from write_key_file, with no metrics.json."""
+    import json
+
+    out = tmp_path / "run"
+    (out / "swarm.key").mkdir(parents=True)
+    argv = ["run", "--no-figures", "--quiet", *SMALL, "--out", str(out)]
+    err = _fails(argv, capsys, code=1)
+    assert f"swarm run: FAILED: {out}: [Errno 21] Is a directory" in err, err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["complete"] is False and "Is a directory" in metrics["incomplete_reason"]
+
+
 def test_a_scenario_directory_and_empty_ids_are_named(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

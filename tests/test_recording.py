@@ -917,6 +917,45 @@ def test_scene_encoding_matches_the_foxglove_schema() -> None:
 # --------------------------------------------------------------------------- pieces
 
 
+def test_a_flush_that_fails_is_one_line_not_a_thread_traceback(
+    run: Run, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The flusher thread's write fails (a full disk): one error line, and the thread
+    ends; it died with "Exception in thread recording-flush" and a traceback."""
+    import threading
+
+    from world.core import setup_from_config
+
+    c = read_recording(run.out / RECORDING_NAME)
+    rec = Recording(
+        tmp_path / RECORDING_NAME,
+        run.cfg.to_json(),
+        setup_from_config(run.cfg),
+        flush_period_s=0.01,
+    )
+    hooked: list[object] = []
+    before = threading.excepthook
+    threading.excepthook = hooked.append
+    try:
+        rec.on_tick(c.ticks[0])
+
+        def full(*_args: object) -> None:
+            raise OSError(28, "No space left on device")
+
+        rec._flush_locked = full  # type: ignore[method-assign]
+        with caplog.at_level("ERROR", logger="swarm.recording"):
+            rec.on_tick(c.ticks[1])  # dirty: the flusher's next round fails
+            rec._flusher.join(timeout=10.0)
+        assert not rec._flusher.is_alive()
+        assert "flush failed, the recording stops here" in caplog.text
+        assert "No space left on device" in caplog.text
+        assert hooked == []
+    finally:
+        threading.excepthook = before
+        del rec._flush_locked
+        rec.close(None)
+
+
 def test_first_tick_is_flushed_at_once(run: Run, tmp_path: Path) -> None:
     c = read_recording(run.out / RECORDING_NAME)
     from world.core import setup_from_config

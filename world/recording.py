@@ -1481,7 +1481,11 @@ class Recording:
         while not self._stop.wait(period):
             with self._lock:
                 if self._dirty and not self._closed:
-                    self._flush_locked()
+                    try:
+                        self._flush_locked()
+                    except Exception as exc:  # a full disk: one line; the next write says so
+                        log.error("%s: flush failed, the recording stops here: %s", self.path, exc)
+                        return
 
     # --- the end -------------------------------------------------------------------
     def close(self, summary: dict[str, Any] | None = None) -> None:
