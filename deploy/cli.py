@@ -453,15 +453,22 @@ def cmd_world(args: argparse.Namespace) -> int:
     _writable_dir(out, "--out")
     if not args.config or not recorded.exists():
         _write_config(cfg, recorded)
-    with claim_run_dir(out, "world"):
-        status = _run_role(spec, "world")
-    if status != 0 and not (out / "metrics.json").exists():
-        # As `swarm run` does for its world: what was recorded, or why nothing was.
-        from deploy.report import world_end_reason
-        from deploy.rundir import write_partial_outputs
+    from deploy.rundir import signals_held, write_partial_outputs  # loaded before a signal
 
-        reason = world_end_reason(out / "events.jsonl") or "the world failed"
-        write_partial_outputs(cfg, out, reason, figures=False, quiet=True, command="swarm world")
+    with claim_run_dir(out, "world"):
+        try:
+            status = _run_role(spec, "world")
+        except SystemExit as exc:  # a stop signal (deploy.roles.install_sigterm)
+            status = exc.code if isinstance(exc.code, int) else 1
+    if status != 0 and not (out / "metrics.json").exists():
+        # As `swarm run` does for its world: what was recorded, or why nothing was; a
+        # second signal waits for it.
+        with signals_held():
+            from deploy.report import world_end_reason
+
+            ended = world_end_reason(out / "events.jsonl")
+            reason = ended or roles.terminated_by() or "the world failed"
+            write_partial_outputs(cfg, out, reason, False, quiet=True, command="swarm world")
     return status
 
 

@@ -202,14 +202,24 @@ def watch_parent() -> None:
 _terminated_by: list[int] = []
 
 
+def terminated_by() -> str | None:
+    """``terminated by SIGTERM`` (the first stop signal this process took), or None."""
+    return f"terminated by {signal.Signals(_terminated_by[0]).name}" if _terminated_by else None
+
+
 def install_sigterm() -> None:
-    """SIGTERM ends the process through the normal path (sessions get closed)."""
+    """SIGTERM, SIGHUP and SIGINT end the process through the normal path (sessions get
+    closed, the world's `end` line names the signal): SystemExit(128 + the signal). A
+    standalone `swarm world` stopped by SIGHUP (a closed terminal) died at once, and by
+    Ctrl-C ended as "CancelledError"."""
+    from deploy.supervisor import STOP_SIGNALS
 
     def handler(signum: int, _frame: object) -> None:
         _terminated_by.append(signum)
         raise SystemExit(128 + signum)
 
-    signal.signal(signal.SIGTERM, handler)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, handler)
 
 
 # --- running a role --------------------------------------------------------------------
@@ -342,10 +352,8 @@ def _run_world(spec: RoleSpec, cfg: SwarmConfig) -> int:
         try:
             await rt.run(list(spec.connect), ready_timeout=spec.ready_timeout, on_finished=finished)
         except BaseException as exc:
-            if _terminated_by:  # the launcher's teardown, a user's kill: not the exception
-                reason = f"terminated by {signal.Signals(_terminated_by[0]).name}"
-            else:
-                reason = f"{type(exc).__name__}: {exc}"
+            # the launcher's teardown, a user's kill: not the exception
+            reason = terminated_by() or f"{type(exc).__name__}: {exc}"
             events.log(rt.core.t, "end", ok=False, reason=reason, wall_s=rt.wall_s)
             raise
         finally:

@@ -261,7 +261,7 @@ def _finish(
     metrics["wall_total_s"] = wall
     metrics["real_time_factor"] = metrics["duration_s"] / wall if wall > 0 else None
     metrics.update(density_metrics(cfg))
-    with _signals_held() as held:
+    with signals_held() as held:
         _write_json(out / "metrics.json", metrics)
     stopped_by = held.signum
     if figures and stopped_by is None:
@@ -354,7 +354,7 @@ def write_partial_outputs(
     # A second Ctrl-C (or SIGTERM) while the outputs are written waits for them: it left
     # no metrics.json, so that `swarm inject` took the run for one still going. It ends
     # the figures, which come after.
-    with _signals_held() as held:
+    with signals_held() as held:
         metrics = salvage(out, reason, figures=False)
         if metrics is None:
             metrics = unrecorded_metrics(cfg, reason, read_events(out / "events.jsonl"))
@@ -389,15 +389,16 @@ def print_summary(metrics: dict[str, Any]) -> None:
 
 
 class _Held:
-    """The first stop signal that :func:`_signals_held` held back, if one came."""
+    """The first stop signal that :func:`signals_held` held back, if one came."""
 
     signum: int | None = None
 
 
 @contextlib.contextmanager
-def _signals_held() -> Iterator[_Held]:
+def signals_held() -> Iterator[_Held]:
     """Within: SIGINT, SIGTERM and SIGHUP are noted, not acted on (the block writes what
-    must not be cut short); the caller reads ``held.signum`` after."""
+    must not be cut short); the caller reads ``held.signum`` after. Nests (an inner
+    block notes into its own)."""
     from deploy.supervisor import STOP_SIGNALS
 
     held = _Held()

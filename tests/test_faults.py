@@ -615,6 +615,46 @@ def test_a_stalled_realtime_world_says_it_is_behind_and_when_it_has_caught_up(
     assert run.metrics["complete"] is True
 
 
+@pytest.mark.parametrize("sig", ["SIGHUP", "SIGINT", "SIGTERM"])
+def test_a_standalone_world_stopped_by_a_signal_leaves_metrics_saying_so(
+    tmp_path: Path, sig: str
+) -> None:
+    """`swarm world` alone (the multi-host case), stopped while it waits for its agents:
+    status 128 + the signal and a metrics.json that names it. SIGHUP (a closed terminal)
+    killed it at once, SIGINT ended it as "CancelledError", SIGTERM left no metrics.json
+    either."""
+    from protocol.transport import EmbeddedRouter
+
+    out = tmp_path / "world"
+    with EmbeddedRouter() as router:
+        proc = subprocess.Popen(
+            [
+                *(sys.executable, "-m", "deploy.cli", "world", "--connect", router.endpoint),
+                *("--insecure", "--robots", "2", "--duration", "1", "--run-id", "lone-world"),
+                *("--out", str(out), "--ready-timeout", "120"),
+            ],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert proc.stderr is not None
+            for line in proc.stderr:  # its first line: the world has started
+                if "authentication is OFF" in line:
+                    break
+            proc.send_signal(getattr(signal, sig))
+            _, rest = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate(timeout=30)
+    assert proc.returncode == 128 + getattr(signal, sig), rest[-3000:]
+    assert "Traceback" not in rest, rest[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] is False and m["incomplete_reason"] == f"terminated by {sig}", m
+
+
 # --- live injection ----------------------------------------------------------------------------
 
 TEN = """
