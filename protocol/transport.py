@@ -856,6 +856,14 @@ class _Session:
             self._tokens.append(token)
         return token
 
+    def alive_now(self, key_expr: str, timeout_s: float) -> list[str]:
+        self._check_open()
+        try:
+            replies = self.session.liveliness().get(key_expr, timeout=timeout_s)
+            return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot query liveliness {key_expr!r}: {exc}") from exc
+
     def mark_closed(self) -> None:
         with self._declare_lock:
             self.closed = True
@@ -1157,6 +1165,11 @@ class Transport:
         Tokens present at declaration are reported too (``alive=True``).
         """
         return self._core.watch_alive(key_expr, on_change, self._enqueue)
+
+    def alive_now(self, key_expr: str, timeout_s: float = 2.0) -> list[str]:
+        """The keys of the liveliness tokens on ``key_expr`` that the router knows now
+        (a blocking query, ``timeout_s`` at most; ~1 ms on loopback)."""
+        return self._core.alive_now(key_expr, timeout_s)
 
     def watch_link(self, on_change: Callable[[bool], None]) -> Subscription:
         """Call ``on_change(connected)`` on the loop when the session loses its last

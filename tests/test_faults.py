@@ -994,3 +994,34 @@ def test_the_lockstep_waits_while_a_lost_token_is_confirmed(tmp_path: Path) -> N
     (failure,) = m["agent_failures"]
     assert failure["robot"] == 3, failure
     assert m["deadline_misses"] <= 2, (m["deadline_misses"], failure)
+
+
+def test_a_second_world_on_a_running_run_id_is_refused_and_sends_nothing(
+    tmp_path: Path,
+) -> None:
+    """A world whose run id already has a world (its liveliness token is up on the
+    router) refuses at once, status 1, one line, and publishes nothing under the run:
+    a second world's `done` and `shutdown` ended the first world's agents, which then
+    ran on alone and said complete."""
+    from protocol.transport import EmbeddedRouter, SyncTransport
+
+    run_id = "two-worlds"
+    with EmbeddedRouter() as router, SyncTransport.open([router.endpoint]) as first:
+        first.declare_alive(f"swarm/{run_id}/ctl/alive/world/0")  # the world that runs
+        heard: list[str] = []
+        first.subscribe(f"swarm/{run_id}/**", lambda key, _payload: heard.append(key))
+        proc = subprocess.run(
+            [
+                *(sys.executable, "-m", "deploy.cli", "world", "--connect", router.endpoint),
+                *("--insecure", "--robots", "2", "--duration", "1", "--run-id", run_id),
+                *("--out", str(tmp_path / "second"), "--ready-timeout", "60"),
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert f"another world already runs '{run_id}' on this router" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert heard == [], heard

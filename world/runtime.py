@@ -641,6 +641,16 @@ class WorldRuntime:
         tr: Transport | SecureTransport = raw
         if self.keyring is not None:
             tr = SecureTransport(raw, self.keyring, counting(self.bad, log))
+        own = keys.alive(self.run_id, "world", 0)
+        if raw.alive_now(own):
+            # Another world runs this run id: said before anything is sent (its done and
+            # shutdown would end the other's agents, as a second world did).
+            await tr.close()
+            raise RunAborted(
+                f"another world already runs {self.run_id!r} on this router (its token "
+                f"{own} is up; a world that died holds it for its lease, ~10 s): a run "
+                "has one world; give this one another --run-id"
+            )
         self._tr = tr
         ok, reason = False, "aborted"
         try:
