@@ -615,6 +615,25 @@ def test_a_stalled_realtime_world_says_it_is_behind_and_when_it_has_caught_up(
     assert run.metrics["complete"] is True
 
 
+def test_a_realtime_world_that_ends_behind_the_wall_clock_says_so(tmp_path: Path) -> None:
+    """Stopped for 5 s with at most 3 s of the run left, the world cannot catch up before
+    the end: world_behind_at_end (behind_s) and a warning. A run that never caught up (a
+    host too slow for its ΔT_c) ended with a single world_behind and nothing after."""
+    run_id = "world-behind-at-end"
+    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=20.0))
+    run = Run(["--scenario", str(sc), "--run-id", run_id, "--clock", "realtime"], tmp_path / "run")
+    run.wait_progress(0.85)
+    with stopped(pid_of(f"swarm world {run_id}")):
+        stopped_at = time.monotonic()
+        wait_for(lambda: time.monotonic() - stopped_at > 5.0, 15.0, "5 s of a stopped world")
+    code, _, stderr = run.finish()
+    assert code == 0, stderr[-3000:]
+    (end,) = [e for e in run.events() if e["kind"] == "world_behind_at_end"]
+    assert end["behind_s"] >= 1.0 and end["tick"] == 200, end
+    world_log = (tmp_path / "run" / "logs" / "world.log").read_text()
+    assert "the run ended" in world_log and "behind the wall clock" in world_log
+
+
 @pytest.mark.parametrize("sig", ["SIGHUP", "SIGINT", "SIGTERM"])
 def test_a_standalone_world_stopped_by_a_signal_leaves_metrics_saying_so(
     tmp_path: Path, sig: str

@@ -958,6 +958,16 @@ class WorldRuntime:
             phases["observe_publish"] += t1 - t0
             phases["receive_idle"] += t2 - t1
             phases["advance"] += clock() - t2
+        if self._behind is not None:  # never caught up: the host cannot run it in real time
+            late_s = clock() - (start + core.k * dt)
+            log.warning(
+                "the run ended %.2f s behind the wall clock: this host could not keep up "
+                "with ΔT_c = %g s (world_tick_ms.overrun_fraction)",
+                late_s,
+                dt,
+            )
+            if self.events is not None:
+                self.events.log(core.t, "world_behind_at_end", tick=core.k, behind_s=late_s)
 
     def _fail_silent(self) -> None:
         """Realtime: a live robot whose agent has sent no command for ``deadline_s`` of
@@ -996,11 +1006,13 @@ class WorldRuntime:
                 int(late_s / dt),
                 core.t,
             )
-            self.events.log(core.t, "world_behind", tick=core.k, behind_s=late_s)
+            if self.events is not None:
+                self.events.log(core.t, "world_behind", tick=core.k, behind_s=late_s)
         elif self._behind is not None and late_s <= 0.0:
             ticks = core.k - self._behind[0]
             log.info("the world has caught up with the wall clock after %d ticks", ticks)
-            self.events.log(core.t, "world_caught_up", tick=core.k, ticks=ticks)
+            if self.events is not None:
+                self.events.log(core.t, "world_caught_up", tick=core.k, ticks=ticks)
             self._behind = None
 
     def _check_back(self) -> None:
