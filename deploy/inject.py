@@ -269,10 +269,14 @@ def _channel_file(path: Path) -> dict[str, Any]:
         raise ValueError(f"--file: {path} is not TOML: {exc}") from exc
     if isinstance(table.get("channel"), dict):
         table = table["channel"]
-    try:
-        ChannelConfig.from_dict(table)
-    except ValueError as exc:
-        raise ValueError(f"--file: {path}: channel.{exc}") from exc
+    if "loss" in table:  # a whole channel: checked here
+        try:
+            ChannelConfig.from_dict(table)
+        except ValueError as exc:
+            raise ValueError(f"--file: {path}: channel.{exc}") from exc
+    # Without `loss` it patches the model in force, which only the world knows: it checks
+    # the patch and answers (`p_gb = 0.5` for a Gilbert-Elliott run was refused here as
+    # a key the default model, none, does not have).
     return dict(table)
 
 

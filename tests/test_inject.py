@@ -115,6 +115,11 @@ def test_parse_channel_file(tmp_path: Path) -> None:
         "p_gb": 0.1,
         "p_bg": 0.3,
     }
+    # A patch of the model in force (no `loss`): only the world knows that model, and
+    # checks it; here it was refused as a key the default model does not have.
+    patch = tmp_path / "patch.toml"
+    patch.write_text("p_gb = 0.5\n")
+    assert parse_event_args(["channel", "--file", str(patch)])["channel"] == {"p_gb": 0.5}
 
 
 @pytest.mark.parametrize(
