@@ -889,7 +889,9 @@ def test_a_router_lost_for_good_under_realtime_still_completes_the_run(tmp_path:
     assert m["transport_outages"] >= 1
     assert "DEGRADED" in stdout and "transport outages" in stdout
     assert "cannot hear the shutdown (the router is gone)" in stderr
-    assert "children failed at shutdown" not in stderr
+    assert "children failed at shutdown" not in stderr and "FAILED at shutdown" not in stderr
+    # No agent could report: what they published is unknown, not "nothing lost".
+    assert m["agents_reported"] == 0 and m["commands_lost_in_transport"] is None, m
     assert elapsed < 20.0, f"the run ended {elapsed:.1f} s after the router's loss"
     assert processes_mentioning("swarm agent outage-for-good-realtime") == []
 

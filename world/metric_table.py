@@ -730,9 +730,13 @@ METRICS: tuple[Metric, ...] = (
         kind=int,
         label="commands lost in transport",
         fmt="{:d}",
+        nullable=True,
+        none_text="no agent reported",
         origin=_W,
         presence=_ZENOH,
-        description="Commands the agents published (their reports) that never reached the world.",
+        description="Commands the agents that reported published (their reports) that "
+        "never reached the world, robot by robot; null when no agent reported (the "
+        "router gone at the end, say): 0 claimed nothing was lost.",
     ),
     Metric(
         name="agents_reported",

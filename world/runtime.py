@@ -143,7 +143,7 @@ class WorldRuntime:
         self._confirming: dict[int, asyncio.TimerHandle] = {}
         self._back_by: float | None = None  # realtime: agents must be back by then
         self._fatal: RunAborted | None = None
-        self._commands_received = 0
+        self._commands_received: Counter[int] = Counter()  # by robot id
         self._reports: dict[int, AgentReport] = {}  # by robot id
         self._reported: set[int] = set()
         self._reports_in = asyncio.Event()
@@ -196,7 +196,7 @@ class WorldRuntime:
         if c.id != keys.id_from_key(key):
             self.bad.add("id_mismatch")
             return
-        self._commands_received += 1
+        self._commands_received[c.id] += 1
         if self.clock == "sim" and c.k != self.core.k:
             self.bad.add("stale_tick")
             return
@@ -778,12 +778,15 @@ class WorldRuntime:
         return lat
 
     def _summary(self) -> dict:
-        published = sum(r.commands for r in self._reports.values())
+        # What the robots that reported published and the world never got (a robot with
+        # no report says nothing: null when none reported, not 0).
+        received = self._commands_received
+        lost = [max(0, r.commands - received[i]) for i, r in self._reports.items()]
         metrics = self.core.summary(
             self.wall_s,
             dropped=self._dropped(),
             agents_reported=len(self._reported),
-            commands_lost_in_transport=max(0, published - self._commands_received),
+            commands_lost_in_transport=sum(lost) if lost else None,
             complete=True,
             authenticated=self.keyring is not None,
             **self._latency_metrics(),
