@@ -675,7 +675,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     def handler(signum: int, _frame: object) -> None:
         stop["now"] = True
 
-    from deploy.supervisor import STOP_SIGNALS
+    from deploy.roles import STOP_SIGNALS
 
     for sig in STOP_SIGNALS:
         signal.signal(sig, handler)

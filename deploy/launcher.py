@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from deploy.children import Starter, Zygote
-from deploy.roles import RoleSpec
+from deploy.roles import STOP_SIGNALS, RoleSpec
 from deploy.rundir import write_connect
-from deploy.supervisor import DONE_GRACE_S, STOP_SIGNALS, Interrupted, RunFailed, Supervisor
+from deploy.supervisor import DONE_GRACE_S, Interrupted, RunFailed, Supervisor
 
 if TYPE_CHECKING:
     from deploy.config import SwarmConfig

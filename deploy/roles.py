@@ -22,7 +22,7 @@ import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 from protocol.keys import compact_ids as compact_ids  # re-exported
 from protocol.keys import parse_ids as parse_ids  # re-exported
@@ -198,6 +198,12 @@ def watch_parent() -> None:
         sys.exit(f"parent {parent} is gone")
 
 
+#: The signals that stop a run, a study, a router or a role as Ctrl-C does: SIGTERM
+#: (``kill``, ``timeout``, a batch system) and SIGHUP (the terminal closed, the ssh link
+#: dropped), which would otherwise end the process before it writes what the run did.
+#: Exit 128 + the signal.
+STOP_SIGNALS: Final = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
 #: the signal that is ending this process (install_sigterm's handler), if one is
 _terminated_by: list[int] = []
 
@@ -212,7 +218,6 @@ def install_sigterm() -> None:
     closed, the world's `end` line names the signal): SystemExit(128 + the signal). A
     standalone `swarm world` stopped by SIGHUP (a closed terminal) died at once, and by
     Ctrl-C ended as "CancelledError"."""
-    from deploy.supervisor import STOP_SIGNALS
 
     def handler(signum: int, _frame: object) -> None:
         _terminated_by.append(signum)

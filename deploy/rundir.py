@@ -399,7 +399,7 @@ def signals_held() -> Iterator[_Held]:
     """Within: SIGINT, SIGTERM and SIGHUP are noted, not acted on (the block writes what
     must not be cut short); the caller reads ``held.signum`` after. Nests (an inner
     block notes into its own)."""
-    from deploy.supervisor import STOP_SIGNALS
+    from deploy.roles import STOP_SIGNALS
 
     held = _Held()
 
@@ -420,7 +420,8 @@ def _signals_interrupt() -> Iterator[None]:
     """Within: SIGINT, SIGTERM and SIGHUP raise :class:`deploy.launcher.Interrupted` in this
     (the main) thread, so that an in-process run stopped by either is salvaged as the
     distributed one is (its launcher turns them into Interrupted too)."""
-    from deploy.supervisor import STOP_SIGNALS, Interrupted
+    from deploy.roles import STOP_SIGNALS
+    from deploy.supervisor import Interrupted
 
     def stop(signum: int, _frame: object) -> None:
         raise Interrupted(signum)

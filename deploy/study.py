@@ -492,7 +492,7 @@ def _stop_signals_as_sigint() -> Iterator[list[int]]:
         got.append(sig)
         os.kill(os.getpid(), signal.SIGINT)  # asyncio's and KeyboardInterrupt's path
 
-    from deploy.supervisor import STOP_SIGNALS
+    from deploy.roles import STOP_SIGNALS
 
     caught = [sig for sig in STOP_SIGNALS if sig != signal.SIGINT]
     try:

@@ -45,7 +45,7 @@ import signal
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING, Any
 
 from deploy.children import Child, Starter, signal_child, terminate
 from deploy.roles import RoleSpec, compact_ids
@@ -75,13 +75,6 @@ class RunFailed(RuntimeError):
         super().__init__(message)
         self.role = role
         self.name = name
-
-
-#: The signals that stop a run, a study or a router as Ctrl-C does: SIGTERM (``kill``,
-#: ``timeout``, a batch system) and SIGHUP (the terminal closed, the ssh link dropped),
-#: which would otherwise end the process before it writes what the run did. Exit 128 +
-#: the signal.
-STOP_SIGNALS: Final = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class Interrupted(RunFailed):
