@@ -588,6 +588,22 @@ def test_a_world_paused_for_less_than_its_lease_is_not_taken_for_hung(tmp_path: 
     assert run.metrics["complete"] is True
 
 
+def _realtime_world_stopped(
+    tmp_path: Path, run_id: str, duration: float, *, at: float, for_s: float
+) -> Run:
+    """A realtime run of TEN whose world is SIGSTOPped for ``for_s`` s once ``at`` of the
+    run is done; the run, finished with status 0."""
+    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=duration))
+    run = Run(["--scenario", str(sc), "--run-id", run_id, "--clock", "realtime"], tmp_path / "run")
+    run.wait_progress(at)
+    with stopped(pid_of(f"swarm world {run_id}")):
+        stopped_at = time.monotonic()
+        wait_for(lambda: time.monotonic() - stopped_at > for_s, for_s + 10.0, "a stopped world")
+    code, _, stderr = run.finish()
+    assert code == 0, stderr[-3000:]
+    return run
+
+
 def test_a_stalled_realtime_world_says_it_is_behind_and_when_it_has_caught_up(
     tmp_path: Path,
 ) -> None:
@@ -595,15 +611,7 @@ def test_a_stalled_realtime_world_says_it_is_behind_and_when_it_has_caught_up(
     back on the agents' held commands. It says so (world_behind, then world_caught_up
     with the ticks it ran, in events.jsonl and world.log): that used to show only in
     deadline misses and the overrun fraction."""
-    run_id = "world-behind"
-    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=8.0))
-    run = Run(["--scenario", str(sc), "--run-id", run_id, "--clock", "realtime"], tmp_path / "run")
-    run.wait_progress(0.3)
-    with stopped(pid_of(f"swarm world {run_id}")):
-        stopped_at = time.monotonic()
-        wait_for(lambda: time.monotonic() - stopped_at > 1.5, 10.0, "1.5 s of a stopped world")
-    code, _, stderr = run.finish()
-    assert code == 0, stderr[-3000:]
+    run = _realtime_world_stopped(tmp_path, "world-behind", 8.0, at=0.3, for_s=1.5)
     notes = [e for e in run.events() if e["kind"] in ("world_behind", "world_caught_up")]
     # A loaded host may add a short stall of its own: the stopped one is >= 1 s behind.
     stall = next(n for n, e in enumerate(notes) if e.get("behind_s", 0.0) >= 1.0)
@@ -619,15 +627,7 @@ def test_a_realtime_world_that_ends_behind_the_wall_clock_says_so(tmp_path: Path
     """Stopped for 5 s with at most 3 s of the run left, the world cannot catch up before
     the end: world_behind_at_end (behind_s) and a warning. A run that never caught up (a
     host too slow for its ΔT_c) ended with a single world_behind and nothing after."""
-    run_id = "world-behind-at-end"
-    sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=20.0))
-    run = Run(["--scenario", str(sc), "--run-id", run_id, "--clock", "realtime"], tmp_path / "run")
-    run.wait_progress(0.85)
-    with stopped(pid_of(f"swarm world {run_id}")):
-        stopped_at = time.monotonic()
-        wait_for(lambda: time.monotonic() - stopped_at > 5.0, 15.0, "5 s of a stopped world")
-    code, _, stderr = run.finish()
-    assert code == 0, stderr[-3000:]
+    run = _realtime_world_stopped(tmp_path, "world-behind-at-end", 20.0, at=0.85, for_s=5.0)
     (end,) = [e for e in run.events() if e["kind"] == "world_behind_at_end"]
     assert end["behind_s"] >= 1.0 and end["tick"] == 200, end
     world_log = (tmp_path / "run" / "logs" / "world.log").read_text()
