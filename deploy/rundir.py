@@ -279,20 +279,23 @@ def draw_figures(out: Path, command: str) -> int | None:
     drawn, or a stop signal came (returned; the drawing and its second interpreter are
     ended, and ``swarm report`` draws them later)."""
     from deploy.figures import IDLE_JOBS, make_run_figures
-    from deploy.supervisor import Interrupted
 
+    fired = _Held()
     try:
-        with _signals_interrupt():
+        with _signals_interrupt(fired):
             make_run_figures(out, jobs=IDLE_JOBS)
-    except (ValueError, OSError) as exc:
-        print(f"{command}: figures not written: {exc}", file=sys.stderr)
-    except Interrupted as exc:
+    except Exception as exc:  # Interrupted, or what an import it hit made of it
+        if fired.signum is None:
+            if not isinstance(exc, ValueError | OSError):
+                raise
+            print(f"{command}: figures not written: {exc}", file=sys.stderr)
+            return None
         print(
-            f"{command}: {exc} while drawing the figures; the run's outputs are written "
-            f"(`swarm report {out}` draws them)",
+            f"{command}: interrupted by {signal.Signals(fired.signum).name} while drawing "
+            f"the figures; the run's outputs are written (`swarm report {out}` draws them)",
             file=sys.stderr,
         )
-        return exc.signum
+        return fired.signum
     return None
 
 
@@ -416,14 +419,18 @@ def signals_held() -> Iterator[_Held]:
 
 
 @contextlib.contextmanager
-def _signals_interrupt() -> Iterator[None]:
+def _signals_interrupt(fired: _Held | None = None) -> Iterator[None]:
     """Within: SIGINT, SIGTERM and SIGHUP raise :class:`deploy.launcher.Interrupted` in this
     (the main) thread, so that an in-process run stopped by either is salvaged as the
-    distributed one is (its launcher turns them into Interrupted too)."""
+    distributed one is (its launcher turns them into Interrupted too). ``fired`` notes
+    the signal too: raised inside a C extension's import, Interrupted comes out as
+    another exception (``ImportError: initialization failed``)."""
     from deploy.roles import STOP_SIGNALS
     from deploy.supervisor import Interrupted
 
     def stop(signum: int, _frame: object) -> None:
+        if fired is not None and fired.signum is None:
+            fired.signum = signum
         raise Interrupted(signum)
 
     before = {sig: signal.signal(sig, stop) for sig in STOP_SIGNALS}

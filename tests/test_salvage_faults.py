@@ -300,6 +300,41 @@ def test_a_second_stop_signal_waits_for_the_partial_outputs(
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
 
 
+def test_a_stop_signal_that_an_import_turned_into_another_error_still_stops_the_figures(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """SIGTERM while the figures import matplotlib: raised inside a C extension's
+    initialisation, the interruption came out as `ImportError: initialization failed`,
+    a traceback and status 1. It is the signal still: one line, its number returned."""
+    import os
+    import signal
+    import time
+
+    import deploy.figures
+    from deploy.rundir import draw_figures
+    from deploy.supervisor import Interrupted
+
+    def drawing(_out: Path, jobs: int = 1) -> None:
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5.0)  # the handler raises before this ends
+        except Interrupted:
+            raise ImportError("initialization failed") from None
+
+    monkeypatch.setattr(deploy.figures, "make_run_figures", drawing)
+    assert draw_figures(tmp_path, "swarm run") == signal.SIGTERM
+    err = capsys.readouterr().err
+    assert "swarm run: interrupted by SIGTERM while drawing the figures" in err, err
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+
+    def broken(_out: Path, jobs: int = 1) -> None:
+        raise ImportError("no matplotlib")  # no signal: a real error, not hidden
+
+    monkeypatch.setattr(deploy.figures, "make_run_figures", broken)
+    with pytest.raises(ImportError, match="no matplotlib"):
+        draw_figures(tmp_path, "swarm run")
+
+
 def test_json_infinity_and_nan_in_events_are_skipped(recorded: Path, tmp_path: Path) -> None:
     """json reads NaN and Infinity: a damaged events.jsonl with them had the replay
     raise OverflowError (int(Infinity)) out of the salvage and `swarm report`, or write

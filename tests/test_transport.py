@@ -627,11 +627,14 @@ async def test_connecting_to_a_port_without_router_fails_fast() -> None:
 async def test_close_is_bounded_idempotent_and_final(router: EmbeddedRouter) -> None:
     transport = await Transport.open([router.endpoint])
     observer = await Transport.open([router.endpoint])
-    gone = asyncio.Event()
-    observer.watch_alive("close/alive", lambda key, alive: None if alive else gone.set())
+    seen, gone = asyncio.Event(), asyncio.Event()
+    observer.watch_alive("close/alive", lambda key, alive: (seen if alive else gone).set())
     transport.subscribe("close/data", lambda key, payload: None)
     transport.declare_alive("close/alive")
     transport.publish("close/data", b"x")
+    # The observer has the token before it goes: a token declared and closed before the
+    # router had the observer's subscription was never reported gone (a loaded host).
+    await asyncio.wait_for(seen.wait(), WAIT_S)
     started = time.monotonic()
     await asyncio.wait_for(transport.close(timeout=WAIT_S), WAIT_S + 1.0)
     assert time.monotonic() - started < WAIT_S
