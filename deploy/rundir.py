@@ -218,18 +218,7 @@ def run_swarm(
         print(f"swarm run: FAILED: {out}: {exc}", file=sys.stderr)
         write_partial_outputs(cfg, out, f"{out}: {exc}", figures, quiet)
         return 1
-    stopped_by = _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
-    if stopped_by is not None:
-        return 128 + stopped_by
-    if metrics.get("shutdown_failures"):
-        failed = ", ".join(f"{f['process']} {f['reason']}" for f in metrics["shutdown_failures"])
-        print(
-            f"swarm run: FAILED at shutdown, after the outputs were written: {failed} "
-            f"(shutdown_failures in {out / 'metrics.json'}; logs in {out / 'logs'})",
-            file=sys.stderr,
-        )
-        return 1
-    return 0
+    return _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
 
 
 def _say_start(cfg: SwarmConfig, out: Path, live_port: int) -> None:
@@ -252,12 +241,13 @@ def _say_start(cfg: SwarmConfig, out: Path, live_port: int) -> None:
 
 def _finish(
     cfg: SwarmConfig, out: Path, metrics: dict[str, Any], wall: float, figures: bool, quiet: bool
-) -> int | None:
-    """A complete run's last steps: the launcher's metrics, the figures, the summary.
-    Returns the stop signal (SIGINT, SIGTERM, SIGHUP) that came meanwhile, if one did:
-    metrics.json is written first whatever comes; a signal then ends the figures (their
-    second interpreter with them) and the command, after the summary. It used to end
-    the command with no word, leaving the second interpreter drawing on its own."""
+) -> int:
+    """A complete run's last steps: the launcher's metrics, the figures, the summary;
+    the exit status. metrics.json is written first whatever comes; a stop signal
+    (SIGINT, SIGTERM, SIGHUP) then ends the figures (their second interpreter with them)
+    and the command, after the summary: 128 + the signal (it used to end the command
+    with no word, leaving the second interpreter drawing on its own). A process that
+    failed after the world's outputs (``shutdown_failures``): one line, 1."""
     metrics["wall_total_s"] = wall
     metrics["real_time_factor"] = metrics["duration_s"] / wall if wall > 0 else None
     metrics.update(density_metrics(cfg))
@@ -271,7 +261,17 @@ def _finish(
 
         print_summary(metrics)
         say(f"run directory: {out}")
-    return stopped_by
+    if stopped_by is not None:
+        return 128 + stopped_by
+    if metrics.get("shutdown_failures"):
+        failed = ", ".join(f"{f['process']} {f['reason']}" for f in metrics["shutdown_failures"])
+        print(
+            f"swarm run: FAILED at shutdown, after the outputs were written: {failed} "
+            f"(shutdown_failures in {out / 'metrics.json'}; logs in {out / 'logs'})",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
 
 
 def draw_figures(out: Path, command: str) -> int | None:
