@@ -396,7 +396,7 @@ def _snapshot(sched: EventSchedule) -> tuple[Any, ...]:
         (Restart(t=7.0, robot=3), "robot 3 restarted while alive at t = 7"),
         (Restart(t=7.0, robot=0), "robot 0 restarted while alive"),
         # Before the scheduled kill at 3 s: that kill would find the robot dead.
-        (Kill(t=2.0, robot=3), r"killed again before a restart at t = 3.0 \(scheduled"),
+        (Kill(t=2.0, robot=3), r"killed again before a restart at t = 3 s \(scheduled"),
         (Kill(t=2.0, robot=5), "id 5 in kill event >= n_robots 5"),
         (Blackout(t_start=2.0, t_end=3.0, robots=(9,)), "id 9 in blackout"),
         (Partition(t_start=2.0, t_end=3.0, groups=((7,),)), "id 7 in partition"),
@@ -421,6 +421,16 @@ def test_add_refuses_a_time_already_ticked() -> None:
     assert _snapshot(sched) == before
     sched.add(Kill(t=0.6, robot=0))
     assert sched.due(0.5, 0.6) == [Kill(t=0.6, robot=0)]
+
+
+def test_times_in_a_refusal_read_as_times() -> None:
+    """A tick's time is k·ΔT_c in floating point (112 × 0.1 = 11.200000000000001): the
+    refusal prints it as a time, with its unit."""
+    sched = _base()
+    sched.due(-math.inf, 112 * 0.1)
+    with pytest.raises(ValueError) as info:
+        sched.add(Kill(t=11.2, robot=0))
+    assert "(t = 11.2 s)" in str(info.value) and "0000" not in str(info.value)
 
 
 def test_apply_injection_adds_or_leaves_unchanged() -> None:

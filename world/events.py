@@ -312,8 +312,8 @@ class EventSchedule:
                     )
         if event.time <= self._horizon:
             raise ValueError(
-                f"time: {event.type} event at t = {event.time} is not after the last "
-                f"tick queried (t = {self._horizon}); it would never be due"
+                f"time: {event.type} event at t = {event.time:g} s is not after the last "
+                f"tick queried (t = {self._horizon:g} s); it would never be due"
             )
         life = self._life_with(event) if isinstance(event, Kill | Restart) else None
         # Validated: from here on nothing raises.
@@ -341,8 +341,8 @@ class EventSchedule:
                 why = ""
                 if j != at:
                     kind = "kill" if is_kill else "restart"
-                    why = f" (scheduled; conflicts with the {kind} at t = {event.time})"
-                raise ValueError(f"robot: robot {event.robot} {what} at t = {times[j]}{why}")
+                    why = f" (scheduled; conflicts with the {kind} at t = {event.time:g} s)"
+                raise ValueError(f"robot: robot {event.robot} {what} at t = {times[j]:g} s{why}")
         return times, kills
 
     @property
