@@ -436,7 +436,18 @@ def _open_client(
         how = f" as user {user!r}" if user else " without credentials"
         raise TransportError(
             f"could not connect to {', '.join(endpoints)}{how} within {timeout_s:g} s"
+            + _tls_hint(endpoints, access)
         ) from exc
+
+
+def _tls_hint(endpoints: list[str], access: ClientAccess | None) -> str:
+    """For a tls/ endpoint, the CA the router's certificate was checked against: a
+    handshake that fails on it looks to zenoh like a router that does not answer."""
+    if not any(e.startswith("tls/") for e in endpoints):
+        return ""
+    ca = access.tls.ca if access is not None and access.tls is not None else ""
+    trusted = f"the CA in {ca}" if ca else "the system's CAs (no --tls-ca)"
+    return f" (over TLS trusting {trusted}: is the router's certificate signed by it?)"
 
 
 def _open_client_bounded(

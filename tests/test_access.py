@@ -584,13 +584,14 @@ def test_tls_router_accepts_a_client_that_trusts_its_ca_only(tmp_path: Path) -> 
             a.publish("swarm/tls/x", b"marker")
             assert seen.until(b"marker") == [("swarm/tls/x", b"marker")]
         untrusting = ClientAccess(tls=TlsFiles(ca=str(other_ca)))
-        for endpoint, access in (
-            (f"tcp/127.0.0.1:{port}", None),  # plain TCP on the TLS port
-            (f"tls/localhost:{port}", untrusting),  # a CA that did not sign it
-            (f"tls/localhost:{port}", None),  # the system's CAs did not either
+        for endpoint, access, hint in (
+            (f"tcp/127.0.0.1:{port}", None, ""),  # plain TCP on the TLS port
+            (f"tls/localhost:{port}", untrusting, f"the CA in {other_ca}"),  # not its signer
+            (f"tls/localhost:{port}", None, "the system's CAs (no --tls-ca)"),  # nor these
         ):
-            with pytest.raises(TransportError, match="could not connect"):
+            with pytest.raises(TransportError, match="could not connect") as info:
                 SyncTransport.open([endpoint], timeout_s=1.0, access=access)
+            assert (f"over TLS trusting {hint}" in str(info.value)) == bool(hint), info.value
 
 
 def _until_delivered(tr, key: str, seen: Observer, timeout_s: float = WAIT_S) -> None:
