@@ -265,6 +265,44 @@ def test_recording_live_view_publishes_every_channel(tmp_path: Path) -> None:
     assert_refused(port)
 
 
+def test_a_client_that_joins_late_gets_the_configuration(tmp_path: Path) -> None:
+    """/swarm/config is recorded once at t = 0, before any client; a client subscribing
+    after 20 ticks still gets it, each of two clients does, and recording.mcap holds the
+    configuration once, on one channel."""
+    cfg = resolve(config_from_dict(copy.deepcopy(DOC)))
+    setup = setup_from_config(cfg)
+    port = free_port()
+    rec = Recording(tmp_path / "recording.mcap", cfg.to_json(), setup, live_port=port)
+    clients = []
+    try:
+        for k in range(20):
+            rec.on_tick(_tick(setup, k))
+        for _ in range(2):
+            client = Client(port, time.monotonic() + 30.0)
+            clients.append(client)
+            client.handshake({TOPICS["config"], TOPICS["tick"]})
+            advertised = [c for c in client.channels.values() if c["topic"] == TOPICS["config"]]
+            assert len(advertised) == 1, advertised
+            client.subscribe([TOPICS["config"]])
+            got = None
+            deadline = time.monotonic() + 30.0
+            while got is None and time.monotonic() < deadline:
+                got = _next_frame(client)
+            assert got is not None, "no configuration for a late client"
+            assert got[1] == 0 and json.loads(got[2]) == {"config_json": cfg.to_json()}
+    finally:
+        rec.close()
+        for client in clients:
+            client.close()
+    with open(tmp_path / "recording.mcap", "rb") as f:
+        reader = make_reader(f)
+        configs = [m for _, ch, m in reader.iter_messages() if ch.topic == TOPICS["config"]]
+        channels = [c for c in reader.get_summary().channels.values()]
+    assert [json.loads(m.data) for m in configs] == [{"config_json": cfg.to_json()}]
+    assert [c.topic for c in channels].count(TOPICS["config"]) == 1
+    assert all(not c.metadata for c in channels), [c.metadata for c in channels]
+
+
 def assert_refused(port: int, timeout_s: float = 10.0) -> None:
     """Nothing listens on ``port``: a connection is refused within ``timeout_s``. One
     accepted connection is not proof of a listener (loopback can connect a socket to

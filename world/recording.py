@@ -1342,7 +1342,11 @@ class Recording:
         self._t0 = time.perf_counter()
         self._ctx = foxglove.Context()
         self._writer: Any = foxglove.open_mcap(
-            self.path, allow_overwrite=True, context=self._ctx, writer_options=_write_options()
+            self.path,
+            allow_overwrite=True,
+            context=self._ctx,
+            channel_filter=_not_live_only,
+            writer_options=_write_options(),
         )
         ctx = self._ctx
         json_channels = {
@@ -1376,7 +1380,7 @@ class Recording:
         self._server: Any = None
         if live_port:
             try:
-                self._server = _start_live(ctx, live_port, self.path.parent.name)
+                self._server = _start_live(ctx, live_port, self.path.parent.name, config_json)
             except RuntimeError as exc:  # foxglove's FoxgloveError: the port is taken, ...
                 self._writer.close()
                 raise OSError(f"live view on {LIVE_HOST}:{live_port}: {exc}") from exc
@@ -1572,21 +1576,49 @@ class RateLimited(logging.Filter):
 _CLIENT_DRIVEN_LOGGERS = ("foxglove.websocket.connected_client", "foxglove.websocket.server")
 
 
-def _start_live(ctx: foxglove.Context, port: int, name: str) -> Any:
+#: metadata of a channel that only the live view serves (recording.mcap leaves it out)
+_LIVE_ONLY = {"lmst_swarm": "live"}
+
+
+def _not_live_only(channel: Any) -> bool:
+    """recording.mcap's channel filter: every channel but the live view's own."""
+    return channel.metadata.get("lmst_swarm") != _LIVE_ONLY["lmst_swarm"]
+
+
+def _start_live(ctx: foxglove.Context, port: int, name: str, config_json: str) -> Any:
     """foxglove-sdk's WebSocket server on 127.0.0.1:``port`` for the channels of ``ctx``;
     its clock (the Time capability) is the simulated time of the last tick. What its
-    clients make it log is rate limited (:class:`RateLimited`)."""
-    from foxglove.websocket import Capability  # only when a live view is asked for
+    clients make it log is rate limited (:class:`RateLimited`).
+
+    /swarm/config is logged once, at t = 0, before a client is likely to be there: the
+    server serves its own /swarm/config channel instead (not recorded), on which the
+    configuration is logged again each time a client subscribes to it."""
+    from foxglove.websocket import Capability, ServerListener  # only for a live view
 
     for logger_name in _CLIENT_DRIVEN_LOGGERS:
         logger = logging.getLogger(logger_name)
         if not any(isinstance(f, RateLimited) for f in logger.filters):
             logger.addFilter(RateLimited())
+    config = foxglove.Channel(
+        TOPICS["config"], schema=_CONFIG_SCHEMA, metadata=_LIVE_ONLY, context=ctx
+    )
+    payload = _dumps({"config_json": config_json})
+
+    class _ConfigOnSubscribe(ServerListener):  # type: ignore[misc]
+        def on_subscribe(self, client: Any, channel: Any) -> None:
+            if channel.id == config.id():
+                config.log(payload, log_time=0)
+
+    def serves(channel: Any) -> bool:  # the recorded /swarm/config is the live one's twin
+        return channel.topic != TOPICS["config"] or not _not_live_only(channel)
+
     server = foxglove.start_server(
         name=f"lmst-swarm {name}",
         host=LIVE_HOST,
         port=port,
         capabilities=[Capability.Time],
+        server_listener=_ConfigOnSubscribe(),
+        channel_filter=serves,
         context=ctx,
     )
     log.info("live view on ws://%s:%d", LIVE_HOST, server.port)
