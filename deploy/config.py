@@ -33,6 +33,8 @@ CLOCKS = ("sim", "realtime")
 FAILURE_POLICIES = ("continue", "restart", "fail")
 BACKENDS = ("zenoh", "inproc")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+#: the index that world.events' messages begin with: "[i] (kind): ..." once "events" is off
+_EVENT_AT = re.compile(r"^\[(\d+)\]")
 #: what a scenario name keeps (the CLI maps "." to "_" when it builds the run id)
 _NAME_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
 #: the longest scenario name: the default run id "<name>-<date>-<time>-<pid>" fits in 64
@@ -424,6 +426,10 @@ class SwarmConfig:
     agents_per_process: int | str = "auto"  # K, or "auto" (resolve: auto_packing)
     deadline_s: float = 10.0  # how long the world waits for a command (sim: each tick's)
     name: str = "paper"
+    #: the scenario file's [[events]] index of each of ``events`` (empty: its position),
+    #: which every message names: ``--robots`` may leave events out (:func:`events_within`).
+    #: Not part of the run: left out of :meth:`to_dict`, so of config.json and the digests.
+    event_numbers: tuple[int, ...] = field(default=(), compare=False)
 
     def __post_init__(self) -> None:
         _check(
@@ -455,9 +461,22 @@ class SwarmConfig:
                 "world.robots",
                 f"is {self.world.robots} but {len(self.robots)} [[robots]] are given",
             )
+        if self.event_numbers:
+            numbers = list(self.event_numbers)
+            _check(
+                len(numbers) == len(self.events) and numbers == sorted(set(numbers)),
+                "event_numbers",
+                f"expected {len(self.events)} increasing indices (one an event), got {numbers}",
+            )
+
+    def event_number(self, i: int) -> int:
+        """The scenario file's [[events]] index of ``events[i]``."""
+        return self.event_numbers[i] if self.event_numbers else i
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        del d["event_numbers"]
+        return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
@@ -666,8 +685,8 @@ def with_overrides(cfg: SwarmConfig, **over: Any) -> SwarmConfig:
         world = replace(world, **world_over)
         if world.robots < cfg.world.robots and cfg.events:
             # The scenario's own mistakes first.
-            _check_events(cfg.events, cfg.world.robots, cfg.channel)
-            cfg = replace(cfg, events=events_within(cfg.events, world.robots, cfg.name))
+            _check_events(cfg.events, cfg.world.robots, cfg.channel, cfg.event_numbers)
+            cfg = events_within(cfg, world.robots)
         if robots:
             # Limits given on the command line apply to explicit robots too.
             lim = {
@@ -841,11 +860,15 @@ def auto_packing(n_robots: int, cores: int | None = None, clock: str = "sim") ->
     return max(1, math.ceil(n_robots / processes))
 
 
-def _check_events(events: Any, n_robots: int, channel: Mapping[str, Any]) -> None:
+def _check_events(
+    events: Any, n_robots: int, channel: Mapping[str, Any], numbers: tuple[int, ...] = ()
+) -> None:
     """ConfigError "[channel]: ..." unless ``channel`` is valid, then "[[events]][i]
     (kind): ..." unless ``events`` are valid for ``n_robots`` robots over it (a channel
-    change patches the one in force). The channel comes first on every path, so a
-    scenario with both mistakes is told of the same one whatever its flags."""
+    change patches the one in force); ``i`` is the event's index in the scenario file,
+    ``numbers[i]`` if given (:attr:`SwarmConfig.event_numbers`). The channel comes first
+    on every path, so a scenario with both mistakes is told of the same one whatever its
+    flags."""
     from world.channel import ChannelConfig
     from world.events import parse_events
 
@@ -857,20 +880,25 @@ def _check_events(events: Any, n_robots: int, channel: Mapping[str, Any]) -> Non
         parse_events(list(events), n_robots=n_robots, channel=base)
     except ValueError as exc:
         # parse_events says "events[i] (kind): ..." or "events: ...": the scenario's [[events]]
-        raise ConfigError(f"[[events]]{str(exc).removeprefix('events')}") from exc
+        text = str(exc).removeprefix("events")
+        if numbers:
+            text = _EVENT_AT.sub(lambda m: f"[{numbers[int(m[1])]}]", text, count=1)
+        raise ConfigError(f"[[events]]{text}") from exc
 
 
-def events_within(events: Any, n_robots: int, scenario: str) -> tuple[dict[str, Any], ...]:
-    """A scenario's (valid) event tables for a swarm made smaller by ``--robots``: the
+def events_within(cfg: SwarmConfig, n_robots: int) -> SwarmConfig:
+    """``cfg`` with its (valid) event tables for a swarm made smaller by ``--robots``: the
     robots 0..n_robots-1 only. A kill or restart of a robot that is not there is left
     out, as is a blackout of listed robots none of which is there; a blackout's or a
     partition's robots beyond the swarm are dropped from its lists (a partition left
-    with one group cuts nothing: left out). Each change is logged as a warning."""
+    with one group cuts nothing: left out). Each change is logged as a warning; the
+    events kept keep their index in the scenario file (``event_numbers``)."""
     kept: list[dict[str, Any]] = []
-    for i, table in enumerate(events):
+    numbers: list[int] = []
+    for i, table in enumerate(cfg.events):
         event = dict(table)
         kind = event.get("type")
-        what = f"scenario {scenario}: [[events]][{i}] ({kind})"
+        what = f"scenario {cfg.name}: [[events]][{cfg.event_number(i)}] ({kind})"
         if kind in ("kill", "restart"):
             if event["robot"] >= n_robots:
                 _LOG.warning("%s of robot %d: left out (%d robots)", what, event["robot"], n_robots)
@@ -894,7 +922,8 @@ def events_within(events: Any, n_robots: int, scenario: str) -> tuple[dict[str, 
                 _LOG.warning("%s: robots >= %d dropped from its groups", what, n_robots)
                 event["groups"] = groups
         kept.append(event)
-    return tuple(kept)
+        numbers.append(cfg.event_number(i))
+    return replace(cfg, events=tuple(kept), event_numbers=tuple(numbers))
 
 
 def check_channel_and_events(cfg: SwarmConfig) -> None:
@@ -906,7 +935,7 @@ def check_channel_and_events(cfg: SwarmConfig) -> None:
             f"clock {cfg.clock}: the in-process backend runs the sim clock only "
             "(backend zenoh for the wall clock)"
         )
-    _check_events(cfg.events, cfg.world.robots, cfg.channel)
+    _check_events(cfg.events, cfg.world.robots, cfg.channel, cfg.event_numbers)
     _check_event_ticks(cfg)
 
 
@@ -923,13 +952,15 @@ def _check_event_ticks(cfg: SwarmConfig) -> None:
         i, why = found[0]
         more = f" ({len(found) - 1} more like it)" if len(found) > 1 else ""
         raise ConfigError(
-            f"[[events]][{i}] ({events[i].type}): {why}; put it on the tick grid{more}"
+            f"[[events]][{cfg.event_number(i)}] ({events[i].type}): {why}; "
+            f"put it on the tick grid{more}"
         )
 
 
 def warn_late_events(cfg: SwarmConfig) -> list[int]:
     """Log a warning naming the events of ``cfg`` (valid) that start after the end of the
-    run, which never happen; return their indices. The run goes on."""
+    run, which never happen, by their index in the scenario file; return their positions
+    in ``cfg.events``. The run goes on."""
     from world.channel import ChannelConfig
     from world.events import resolve_events
 
@@ -942,7 +973,7 @@ def warn_late_events(cfg: SwarmConfig) -> list[int]:
                 "changes only the final sample (a kill there leaves its robot out of the "
                 "final spread)",
                 cfg.name,
-                i,
+                cfg.event_number(i),
                 event.type,
                 event.time,
             )
@@ -952,7 +983,7 @@ def warn_late_events(cfg: SwarmConfig) -> list[int]:
                 "scenario %s: [[events]][%d] (%s) at t = %g s is after the end of the run "
                 "(duration %g s), so it never happens",
                 cfg.name,
-                i,
+                cfg.event_number(i),
                 event.type,
                 event.time,
                 cfg.world.duration,
@@ -976,6 +1007,51 @@ def warn_short_ttl(cfg: SwarmConfig) -> bool:
     return True
 
 
+#: what follows from a range below the closest two robots' centres can come, when every
+#: robot has it and when some do ({}: their ids). A beacon reaches as far as its sender's
+#: comm_range, a robot senses as far as its own sense_range, centre to centre.
+_OUT_OF_REACH = {
+    "comm_range": ("no robot can ever hear another", "no robot can ever hear robot(s) {}"),
+    "sense_range": ("no robot can ever sense another", "robot(s) {} can never sense another"),
+}
+
+
+def warn_ranges_below_contact(cfg: SwarmConfig) -> dict[str, list[int]]:
+    """Log a warning for comm_range, and one for sense_range, if robots of ``cfg``
+    (resolved) have it below the closest two robots' centres can come: the sum of the
+    two smallest radii (m). Return the robots each warning names. The run goes on: a
+    swarm that cannot hear or sense is a thing a user may study."""
+    from world.initial import listed
+
+    if len(cfg.robots) < 2:
+        return {}
+    small, next_small = sorted(r.radius for r in cfg.robots)[:2]
+    contact = small + next_small
+    found: dict[str, list[int]] = {}
+    for key, (everyone, some) in _OUT_OF_REACH.items():
+        short = [r for r in cfg.robots if getattr(r, key) < contact]
+        if not short:
+            continue
+        found[key] = [r.id for r in short]
+        lo, hi = min(getattr(r, key) for r in short), max(getattr(r, key) for r in short)
+        if len(short) == len(cfg.robots):
+            what = everyone
+        else:
+            what = some.format(listed([str(r.id) for r in short]))
+        _LOG.warning(
+            "scenario %s: %s = %s m is below %g m, the closest two robots' centres can "
+            "come (radii %g m + %g m), so %s",
+            cfg.name,
+            key,
+            f"{lo:g}" if lo == hi else f"{lo:g} to {hi:g}",
+            contact,
+            small,
+            next_small,
+            what,
+        )
+    return found
+
+
 def resolve(cfg: SwarmConfig) -> SwarmConfig:
     """Fill in random robots (if none are explicit) and check the whole scenario.
 
@@ -984,10 +1060,12 @@ def resolve(cfg: SwarmConfig) -> SwarmConfig:
     robots are placed.
 
     Explicit robots may start outside the safety region or far outside the area, any
-    robot may sense too short for eq. 11, and an event may come after the end of the
-    run: the run goes on, and a warning names the pairs, robots or events
+    robot may sense too short for eq. 11, a robot's comm_range or sense_range may not
+    reach the closest another robot can be, and an event may come after the end of the
+    run: the run goes on, and a warning names the pairs, robots, ranges or events
     (:func:`deploy.placement.warn_unsafe_starts`, :func:`~deploy.placement.warn_short_sensing`,
-    :func:`~deploy.placement.warn_outside_area`, :func:`warn_late_events`).
+    :func:`~deploy.placement.warn_outside_area`, :func:`warn_ranges_below_contact`,
+    :func:`warn_late_events`).
     """
     from deploy.placement import warn_outside_area, warn_short_sensing, warn_unsafe_starts
 
@@ -1000,12 +1078,13 @@ def resolve(cfg: SwarmConfig) -> SwarmConfig:
     warn_short_ttl(out)
     warn_unsafe_starts(out)
     warn_short_sensing(out)
+    warn_ranges_below_contact(out)
     warn_outside_area(out)
     return out
 
 
-#: the keys of a resolved config's JSON document (SwarmConfig.to_json)
-_JSON_KEYS = {f.name for f in fields(SwarmConfig)}
+#: the keys of a resolved config's JSON document (SwarmConfig.to_json: not event_numbers)
+_JSON_KEYS = {f.name for f in fields(SwarmConfig)} - {"event_numbers"}
 #: keys an older config.json may lack (they take their defaults)
 _JSON_OPTIONAL = {"faults"}
 

@@ -22,6 +22,7 @@ from deploy.config import (
     with_overrides,
 )
 from deploy.study import SWEEPS, parse_sweeps
+from deploy.sweep import StudySpec, plan_study
 
 PAPER = load_scenario(None)
 
@@ -178,6 +179,97 @@ def test_loss_override_errors() -> None:
         with_overrides(PAPER, loss=1.5)
     with pytest.raises(ConfigError, match="--delay"):
         with_overrides(PAPER, delay=-0.1)
+
+
+# -- what a scenario is told ----------------------------------------------------------------
+
+#: ten robots whose first event cuts nothing among eight ([[events]][0])
+EVENTS_OF_TEN = {
+    "world": {"robots": 10, "duration": 5.0},
+    "channel": {"loss": "gilbert_elliott", "p_gb": 0.05, "p_bg": 0.3},
+    "events": [
+        {"type": "partition", "t_start": 1.0, "t_end": 2.0, "groups": [list(range(8)), [8, 9]]},
+        {"type": "blackout", "t_start": 1.0, "t_end": 2.0, "robots": [1, 2]},
+        {"type": "kill", "t": 7.0, "robot": 3},
+    ],
+}
+
+
+def test_an_event_keeps_its_index_in_the_file_when_one_before_is_left_out(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """--robots 8 leaves [[events]][0] out: the warnings and errors about the others named
+    them by their position among the events kept ("[[events]][1] (kill)" for [2])."""
+    with caplog.at_level("WARNING", logger="deploy.config"):
+        cfg = resolve(with_overrides(config_from_dict(EVENTS_OF_TEN), robots=8))
+    assert [e["type"] for e in cfg.events] == ["blackout", "kill"]
+    assert "[[events]][0] (partition): cuts nothing among 8 robots" in caplog.text
+    assert "[[events]][2] (kill) at t = 7 s is after the end of the run" in caplog.text
+    assert "[[events]][1] (kill)" not in caplog.text
+    assert config_from_json(cfg.to_json()) == cfg  # config.json records no file indices
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="deploy.config"):
+        resolve(with_overrides(load_scenario("lossy"), robots=8, duration=20.0))
+    assert "[[events]][2] (channel_change) at t = 30 s is after the end" in caplog.text
+    # An event the smaller run refuses: off the tick grid, or a patch --loss unmakes.
+    doc = {**EVENTS_OF_TEN, "events": [*EVENTS_OF_TEN["events"]]}
+    doc["events"][2] = {"type": "blackout", "t_start": 1.02, "t_end": 1.04, "robots": [1]}
+    with pytest.raises(ConfigError, match=r"^\[\[events\]\]\[2\] \(blackout\): \[1.02, 1.04\) s"):
+        resolve(with_overrides(config_from_dict(doc), robots=8))
+    doc["events"][2] = {"type": "channel_change", "t": 1.0, "channel": {"p_gb": 0.1}}
+    with pytest.raises(
+        ConfigError, match=r"^\[\[events\]\]\[2\] \(channel_change\): channel\.p_gb"
+    ):
+        resolve(with_overrides(config_from_dict(doc), robots=8, loss=0.1))
+
+
+def test_a_range_below_the_closest_two_robots_can_come_is_a_warning(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Centres are never closer than the sum of two radii: a comm_range below it (no
+    beacon arrives) or a sense_range below it (nothing sensed) ran without a word."""
+    with caplog.at_level("WARNING", logger="deploy.config"):
+        cfg = resolve(with_overrides(PAPER, robots=8, comm_range=0.05))
+    assert cfg.world.comm_range == 0.05  # a warning, not an error
+    said = [r.getMessage() for r in caplog.records if r.name == "deploy.config"]
+    assert said == [
+        "scenario paper: comm_range = 0.05 m is below 0.2 m, the closest two robots' "
+        "centres can come (radii 0.1 m + 0.1 m), so no robot can ever hear another"
+    ]
+    caplog.clear()
+    big = {"world": {"robots": 4, "area": [100.0, 100.0], "radius": 5.0, "comm_range": 3.0}}
+    with caplog.at_level("WARNING", logger="deploy.config"):
+        resolve(config_from_dict(big))
+    assert "comm_range = 3 m is below 10 m" in caplog.text
+    assert "sense_range" not in caplog.text
+    caplog.clear()
+    # Explicit robots: those out of reach are named, sense_range apart.
+    robots = [{"pos": [0.0, 0.0], "sense_range": 0.1}, {"pos": [5.0, 0.0]}, {"pos": [0.0, 5.0]}]
+    with caplog.at_level("WARNING", logger="deploy.config"):
+        resolve(config_from_dict({"world": {"duration": 1.0}, "robots": robots}))
+    assert "sense_range = 0.1 m is below 0.2 m" in caplog.text
+    assert "so robot(s) 0 can never sense another" in caplog.text
+    assert "comm_range" not in caplog.text
+    # A study says it once, not once a case.
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="deploy.config"):
+        plan_study(StudySpec(fixed={"robots": 4, "duration": 1, "comm_range": 0.05}, seeds=3))
+    said = [r.getMessage() for r in caplog.records if "comm_range" in r.getMessage()]
+    assert len(said) == 1, said
+
+
+def test_a_typo_in_the_channel_is_told_before_the_keys_it_orphans() -> None:
+    """`los = "distance"` left the model "none", and the error blamed `exponent` (the
+    first of the distance model's keys, now unknown) with no word of `los`."""
+    channel = {"los": "distance", "p0": 0.0, "p1": 0.5, "exponent": 2.0}
+    with pytest.raises(
+        ConfigError,
+        match=r"^\[channel\]: los: unknown key for loss model 'none' \(did you mean 'loss'\?\)$",
+    ):
+        resolve(config_from_dict({"world": {"robots": 3, "duration": 1.0}, "channel": channel}))
+    # Alone, a key of another model still says which model it belongs to.
+    with pytest.raises(ConfigError, match=r"p0: .*set loss = \"distance\" too"):
+        resolve(config_from_dict({"channel": {"p0": 0.0, "p1": 0.5}}))
 
 
 # -- id ranges -----------------------------------------------------------------------------

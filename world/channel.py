@@ -226,15 +226,18 @@ class ChannelConfig:
         allowed = {"loss", *_DELAY_KEYS, *_REQUIRED[name], *_OPTIONAL[name]}
         unknown = sorted(str(k) for k in d if k not in allowed)
         if unknown:
-            owners = [m for m in sorted(_LOSS_MODELS) if unknown[0] in _REQUIRED[m] + _OPTIONAL[m]]
+            every = {"loss", *_DELAY_KEYS, *(k for m in _LOSS_MODELS for k in _REQUIRED[m])}
+            every |= {k for m in _LOSS_MODELS for k in _OPTIONAL[m]}
+            # A key no model has comes first: a typo of "loss" ("los") leaves the model
+            # "none", and the parameters meant for it are unknown too, but not the news.
+            key = next((k for k in unknown if k not in every), unknown[0])
+            owners = [m for m in sorted(_LOSS_MODELS) if key in _REQUIRED[m] + _OPTIONAL[m]]
             if owners:
                 hint = f' (a key of {owners[0]!r}: set loss = "{owners[0]}" too)'
             else:
-                every = {"loss", *_DELAY_KEYS, *(k for m in _LOSS_MODELS for k in _REQUIRED[m])}
-                every |= {k for m in _LOSS_MODELS for k in _OPTIONAL[m]}
-                near = difflib.get_close_matches(unknown[0], sorted(every), n=1)
+                near = difflib.get_close_matches(key, sorted(every), n=1)
                 hint = f" (did you mean {near[0]!r}?)" if near else ""
-            raise ValueError(f"{unknown[0]}: unknown key for loss model {name!r}{hint}")
+            raise ValueError(f"{key}: unknown key for loss model {name!r}{hint}")
         for key in _REQUIRED[name]:
             if key not in d:
                 raise ValueError(f"{key}: required by loss model {name!r}")
