@@ -272,7 +272,9 @@ def lmst_neighbors(
     Args:
         node_id: id of the robot computing its LMST.
         positions: id -> (x, y) in m, navigation frame; holds ``node_id`` and its
-            one-hop neighbours N_i. ``G_i`` is built on exactly these nodes.
+            one-hop neighbours N_i. ``G_i`` is built on ``node_id`` and the nodes
+            within its own range l_i (Definition 4, as :func:`lmst_topology`): a
+            mapping of the whole swarm gives the same answer as N_i alone.
         comm_range: maximum communication range l^R in m, one value for every node
             or a mapping id -> range covering every id of ``positions``.
 
@@ -302,7 +304,13 @@ def lmst_neighbors(
             f"comm_range: expected a number or a mapping id -> range, got {comm_range!r}"
         )
     centre = ids.index(centre_id)
-    return {ids[k] for k in _local_tree_neighbours(xy, ranges, centre)}
+    rows = np.arange(len(ids), dtype=np.intp)
+    near = _pair_distances(xy, rows, np.full(rows.size, centre, dtype=np.intp)) <= ranges[centre]
+    members = rows[near | (rows == centre)]  # N_i ∪ {i}
+    local = _local_tree_neighbours(
+        xy[members], ranges[members], int(np.flatnonzero(members == centre)[0])
+    )
+    return {ids[members[k]] for k in local}
 
 
 def lmst_topology(

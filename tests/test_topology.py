@@ -144,8 +144,9 @@ def test_matches_reference_kruskal_and_networkx(seed, n, hetero):
     ranges = {i: float(rng.uniform(1.0, 3.0)) if hetero else 2.0 for i in ids}
     node = ids[0]
     result = lmst_neighbors(node, pos, ranges)
-    assert result == reference_kruskal(node, pos, ranges)
-    assert result == networkx_lmst(node, pos, ranges)
+    hood = {k: p for k, p in pos.items() if math.dist(p, pos[node]) <= ranges[node]}
+    assert result == reference_kruskal(node, hood, ranges)
+    assert result == networkx_lmst(node, hood, ranges)
 
 
 @settings(max_examples=150, deadline=None)
@@ -155,8 +156,8 @@ def test_lattice_ties_follow_weight_triple(points, data):
     n = len(points)
     ids = data.draw(st.permutations(range(100, 100 + n)))
     pos = {ids[k]: (float(x), float(y)) for k, (x, y) in enumerate(points)}
-    ranges = dict.fromkeys(ids, 1.0)
     node = data.draw(st.sampled_from(ids))
+    ranges = {k: 1.0 if k != node else 9.0 for k in ids}  # every node in N_i, G_i as drawn
     result = lmst_neighbors(node, pos, ranges)
     assert result == reference_kruskal(node, pos, ranges)
     assert result == networkx_lmst(node, pos, ranges)
@@ -186,10 +187,13 @@ def test_pentagon_tie_break_by_hand():
         k: (float(np.cos(a)) + 5.0, float(np.sin(a)) - 2.0)
         for k, a in zip(order, angles, strict=True)
     }
-    # Range 1.5 m: sides (1.18 m) visible, diagonals (1.90 m) not; G_i is the 5-cycle.
+    # Ranges 1.5 m, the node's own 2 m: every corner is in its N_i, the sides (1.18 m)
+    # are visible and the diagonals (1.90 m > min of two ranges) not; G_i is the 5-cycle.
     expected = {0: {4, 2}, 4: {0}, 1: {3}, 3: {1, 2}, 2: {3, 0}}
     for node, logical in expected.items():
-        assert lmst_neighbors(node, pos, 1.5) == logical
+        assert lmst_neighbors(node, pos, {k: 2.0 if k == node else 1.5 for k in pos}) == logical
+    # With 1.5 m for the node as well, its N_i is its two sides' corners (Definition 4).
+    assert lmst_neighbors(4, pos, 1.5) == {0, 1}
 
 
 @pytest.mark.parametrize("sides", [5, 6, 7])
@@ -197,12 +201,12 @@ def test_regular_polygon_ties_for_every_labelling(sides):
     angles = 2 * np.pi * np.arange(sides) / sides
     corners = [(float(np.cos(a)), float(np.sin(a))) for a in angles]
     side = math.dist(corners[0], corners[1])
-    comm_range = 1.05 * side  # only the sides are visible
+    comm_range = 1.05 * side  # only the sides are visible (the node reaches every corner)
     for labels in itertools.islice(itertools.permutations(range(sides)), 0, None, 7):
         pos = dict(zip(labels, corners, strict=True))
-        ranges = dict.fromkeys(pos, comm_range)
         for node in pos:
-            assert lmst_neighbors(node, pos, comm_range) == reference_kruskal(node, pos, ranges)
+            ranges = {k: 2.5 if k == node else comm_range for k in pos}
+            assert lmst_neighbors(node, pos, ranges) == reference_kruskal(node, pos, ranges)
 
 
 def test_lattice_float_noise_does_not_decide_ties():
@@ -262,6 +266,22 @@ def test_topology_equals_per_node_lmst(seed, n, hetero):
         assert directed[i] == lmst_neighbors(i, pos, {j: float(ranges[j]) for j in hood})
         for j in directed[i]:
             assert math.dist(points[i], points[j]) <= min(ranges[i], ranges[j])
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=seeds, n=st.integers(1, 40), hetero=st.booleans())
+def test_the_whole_swarm_gives_the_same_lmst_as_the_neighbourhood(seed, n, hetero):
+    """positions may hold more than N_i (the whole swarm, say): G_i is still built on
+    N_i ∪ {i} (Definition 4), not on every node given (it was, and differed)."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(0.0, 5.0, (n, 2))
+    ranges = rng.uniform(0.8, 2.0, n) if hetero else np.full(n, 1.5)
+    everyone = {j: float(ranges[j]) for j in range(n)}
+    for i in range(n):
+        hood = one_hop(points, ranges, i)
+        alone = lmst_neighbors(i, {j: tuple(points[j]) for j in hood}, everyone)
+        assert lmst_neighbors(i, as_dict(points), everyone) == alone
+        assert alone == networkx_lmst(i, {j: tuple(points[j]) for j in hood}, everyone)
 
 
 @settings(max_examples=80, deadline=None)
@@ -417,10 +437,11 @@ def test_local_tree_rows_equal_lmst_neighbors(seed: int, n: int) -> None:
     xy = rng.uniform(0.0, 20.0, (n, 2))
     ranges = rng.uniform(4.0, 12.0, n)
     centre = int(rng.integers(n))
-    positions = {k: xy[k] for k in range(n)}
-    expected = lmst_neighbors(centre, positions, {k: float(ranges[k]) for k in range(n)})
-    rows, radius = local_tree_rows(xy, ranges, centre)
-    assert set(rows) == expected
+    hood = one_hop(xy, ranges, centre)  # the agent's table: its N_i
+    positions = {k: xy[k] for k in hood}
+    expected = lmst_neighbors(centre, positions, {k: float(ranges[k]) for k in hood})
+    rows, radius = local_tree_rows(xy[hood], ranges[hood], hood.index(centre))
+    assert {hood[r] for r in rows} == expected
     assert radius == transmission_radius(centre, positions, expected)
 
 
