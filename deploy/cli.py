@@ -453,7 +453,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     _writable_dir(out, "--out")
     if not args.config or not recorded.exists():
         _write_config(cfg, recorded)
-    from deploy.rundir import signals_held, write_partial_outputs  # loaded before a signal
+    from deploy.rundir import degraded_exit, signals_held, write_partial_outputs  # before a signal
 
     with claim_run_dir(out, "world"):
         try:
@@ -469,6 +469,10 @@ def cmd_world(args: argparse.Namespace) -> int:
             ended = world_end_reason(out / "events.jsonl")
             reason = ended or roles.terminated_by() or "the world failed"
             write_partial_outputs(cfg, out, reason, False, quiet=True, command="swarm world")
+    if status == 0:  # complete: with faults (an agent lost, the router gone) it says so
+        from deploy.study_exec import read_json
+
+        return degraded_exit(read_json(out / "metrics.json") or {}, "swarm world")
     return status
 
 

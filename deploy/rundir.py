@@ -48,6 +48,10 @@ def dir_problem(path: Path, flag: str) -> str | None:
     return None
 
 
+#: the exit status of a run that completed with faults (``degraded`` in metrics.json: an
+#: agent failed, the router went away): its outputs are whole, its conditions were not
+EXIT_DEGRADED = 3
+
 #: the endpoints a run's clients connect to, one per line: the embedded router's port
 #: is chosen at random, and `swarm inject` finds it here
 CONNECT_FILE = "connect.txt"
@@ -117,7 +121,10 @@ def run_status(metrics: dict[str, Any]) -> str:
             f"{metrics['transport_outages']} transport outage(s), "
             f"{metrics.get('transport_outage_s', 0.0):.1f} s"
         )
-    status = f"DEGRADED: {'; '.join(faults)}" if faults else "complete"
+    if faults:
+        status = f"DEGRADED: {'; '.join(faults)}"
+    else:
+        status = "DEGRADED (see metrics.json)" if metrics.get("degraded") else "complete"
     if metrics.get("authenticated") is False:
         status += "; INSECURE: messages were not authenticated (--insecure)"
     return status
@@ -159,8 +166,9 @@ def run_swarm(
     tls_ca: str = "",
     live_port: int = 0,
 ) -> int:
-    """`swarm run`: returns the exit status (0 ok, 1 the run failed, 128 + the signal
-    when interrupted: 130 for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP, as `swarm study`).
+    """`swarm run`: returns the exit status (0 ok, 1 the run failed, :data:`EXIT_DEGRADED`
+    a complete run that had faults, 128 + the signal when interrupted: 130 for Ctrl-C,
+    143 for SIGTERM, 129 for SIGHUP, as `swarm study`).
     ``live_port`` > 0: the world serves the Foxglove live view there (--live).
 
     ``progress(k, total_k, wall_s)``: called as the run goes (deploy.ui.RunProgress; the
@@ -178,6 +186,12 @@ def run_swarm(
     t0 = time.perf_counter()
     if not quiet:
         _say_start(cfg, out, live_port)
+    if insecure and cfg.backend != "inproc":  # loudly: under --quiet too
+        print(
+            "swarm run: authentication is OFF (--insecure): anyone on the router can speak "
+            "for any robot or the world",
+            file=sys.stderr,
+        )
     if cfg.agent.controller == "safe":
         # Compile the convex program once, here, so that no agent pays for cvxpy.
         from deploy.build import compiled_controller
@@ -247,7 +261,8 @@ def _finish(
     (SIGINT, SIGTERM, SIGHUP) then ends the figures (their second interpreter with them)
     and the command, after the summary: 128 + the signal (it used to end the command
     with no word, leaving the second interpreter drawing on its own). A process that
-    failed after the world's outputs (``shutdown_failures``): one line, 1."""
+    failed after the world's outputs (``shutdown_failures``): one line, 1; a run with
+    faults (``degraded``): one line, :data:`EXIT_DEGRADED`."""
     metrics["wall_total_s"] = wall
     metrics["real_time_factor"] = metrics["duration_s"] / wall if wall > 0 else None
     metrics.update(density_metrics(cfg))
@@ -271,7 +286,20 @@ def _finish(
             file=sys.stderr,
         )
         return 1
-    return 0
+    return degraded_exit(metrics, "swarm run")
+
+
+def degraded_exit(metrics: dict[str, Any], command: str) -> int:
+    """A complete run's exit status: 0, or :data:`EXIT_DEGRADED` with one line on stderr
+    (under ``--quiet`` too) when it had faults: a lost agent or router is never an exit
+    status 0."""
+    if not metrics.get("degraded"):
+        return 0
+    print(
+        f"{command}: {run_status(metrics)}; the outputs are complete (exit status {EXIT_DEGRADED})",
+        file=sys.stderr,
+    )
+    return EXIT_DEGRADED
 
 
 def draw_figures(out: Path, command: str) -> int | None:

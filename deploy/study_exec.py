@@ -49,6 +49,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from deploy.rundir import EXIT_DEGRADED
 from deploy.sweep import Case, StudyError, StudySpec, value_text
 
 __all__ = [
@@ -118,7 +119,7 @@ def status(manifest: dict[str, Any] | None, metrics: dict[str, Any] | None) -> s
     rc = manifest.get("returncode")
     if rc is None:
         return f"error: {_one_line(str(manifest.get('error') or 'did not run'))}"
-    if rc != 0:
+    if rc not in (0, EXIT_DEGRADED):  # a degraded run is a whole result (its column says so)
         return f"exit {rc}"
     return "ok" if metrics is not None and metrics.get("complete") is True else "incomplete"
 
@@ -188,7 +189,8 @@ def _log_reason(log: Path) -> str:
 def failure_reason(run_dir: Path, outcome: Outcome, metrics: dict[str, Any] | None) -> str:
     """Why an attempt that is not ``ok`` failed, in one line (empty when it is ok): the
     executor's error, else the run's ``incomplete_reason``, else its log's message."""
-    if outcome.returncode == 0 and metrics is not None and metrics.get("complete") is True:
+    ended = outcome.returncode in (0, EXIT_DEGRADED)
+    if ended and metrics is not None and metrics.get("complete") is True:
         return ""
     reason = outcome.error
     if not reason and metrics is not None and isinstance(metrics.get("incomplete_reason"), str):

@@ -175,6 +175,8 @@ def test_an_unreachable_router_is_a_run_that_cannot_start(
     argv = ["run", "--connect", "tcp/127.0.0.1:1", "--controller", "consensus", "--insecure"]
     err = _fails([*argv, "--no-figures", "--quiet", *SMALL, "--out", "r"], capsys, code=1)
     assert "tcp/127.0.0.1:1" in err.strip().splitlines()[-1]
+    # --insecure, loudly (SPEC §10): on the terminal, under --quiet too.
+    assert "swarm run: authentication is OFF (--insecure)" in err, err
 
 
 @pytest.mark.parametrize(

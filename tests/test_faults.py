@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deploy.rundir import EXIT_DEGRADED
 from protocol.transport import free_loopback_port
 from tests.integration_util import (
     REPO,
@@ -190,7 +191,7 @@ def _kill_agent_midway(tmp_path: Path, clock: str, policy: str, duration: float)
 def test_killed_agent_under_continue_fails_only_its_robot(tmp_path: Path, clock: str) -> None:
     run = _kill_agent_midway(tmp_path, clock, "continue", 20.0 if clock == "realtime" else 200.0)
     code, stdout, stderr = run.finish()
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     assert m["complete"] is True
     assert m["agents_failed"] == 1, m["agent_failures"]
@@ -217,7 +218,7 @@ def test_killed_agent_under_continue_fails_only_its_robot(tmp_path: Path, clock:
 def test_killed_agent_under_restart_rejoins(tmp_path: Path, clock: str) -> None:
     run = _kill_agent_midway(tmp_path, clock, "restart", 20.0 if clock == "realtime" else 200.0)
     code, _, stderr = run.finish()
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     assert m["agents_failed"] == 1 and m["agent_restarts"] >= 1, m
     assert m["collisions"] == 0
@@ -317,7 +318,7 @@ def test_an_agent_that_dies_before_the_start_does_not_hold_the_run(
         env={"LMST_SWARM_FAULT": "agent:3:start"},
     )
     code, stdout, stderr = run.finish(timeout=90.0)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     assert m["complete"] is True and m["degraded"] is True
     assert "DEGRADED" in stdout
@@ -361,7 +362,7 @@ def test_a_hung_agent_is_ended_and_its_policy_applies(tmp_path: Path, policy: st
         tmp_path / "run",
     )
     code, stdout, stderr = _hung_until_failed(run, run_id, 2, 60.0)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     assert m["degraded"] is True and "DEGRADED" in stdout
     (failure,) = m["agent_failures"]
@@ -409,7 +410,7 @@ def test_router_restart_is_survived_and_shown(tmp_path: Path, clock: str) -> Non
         wait_for(lambda: time.monotonic() - down_since > 2.0, 10.0, "2 s of outage")
         start_router()
         code, stdout, stderr = run.finish()
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     assert m["complete"] is True
     assert m["transport_outages"] >= 1
@@ -460,7 +461,7 @@ def test_an_agent_that_dies_while_the_router_is_down_fails_its_robot(
         run.wait_line(lambda line: "agent-2 exited" in line, 30.0)
         start_router()
         code, stdout, stderr = run.finish()
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     assert m["complete"] is True and m["transport_outages"] >= 1
     (failure,) = m["agent_failures"]
@@ -495,7 +496,7 @@ def test_sim_run_through_an_outage_equals_inproc(tmp_path: Path) -> None:
         wait_for(lambda: logged(world_log, "transport outage"), 30.0, "the world to see the outage")
         start_router()
         code, _, stderr = run.finish()
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     assert run.metrics["transport_outages"] >= 1
     ref = Run(["--scenario", str(sc), "--backend", "inproc"], tmp_path / "inproc")
     assert ref.finish()[0] == 0
@@ -883,7 +884,7 @@ def test_a_router_lost_for_good_under_realtime_still_completes_the_run(tmp_path:
     run, killed_at = _outage_for_good(tmp_path, "realtime", 12.0)
     code, stdout, stderr = run.finish()
     elapsed = time.monotonic() - killed_at
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     assert m["complete"] is True and m["degraded"] is True
     assert m["transport_outages"] >= 1
@@ -931,7 +932,7 @@ def test_an_agent_that_dies_while_a_kill_event_stops_its_robot(tmp_path: Path, p
     wait_for(killed, 120.0, "the kill event")
     os.kill(pid_of(f"swarm agent {run_id} 3"), signal.SIGKILL)
     code, _, stderr = run.finish()
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     lines = run.events()
     (failed,) = [e for e in lines if e["kind"] == "agent_failed"]
     assert failed["robot"] == 3 and "while a kill event had stopped its robot" in failed["reason"]
@@ -968,7 +969,7 @@ def test_an_agent_hung_at_the_end_of_the_run_is_a_failure_not_silence(tmp_path: 
     finally:
         with suppress(ProcessLookupError):
             os.kill(victim, signal.SIGCONT)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     assert m["complete"] is True and m["degraded"] is True
     assert m["agents_failed"] == 1 and m["agent_failures"][-1]["robot"] == 2, m["agent_failures"]
@@ -1010,7 +1011,7 @@ def test_the_lockstep_waits_while_a_lost_token_is_confirmed(tmp_path: Path) -> N
     sc = write_scenario(tmp_path / "ten.toml", TEN.format(duration=200.0))
     run = Run(["--scenario", str(sc), "--run-id", run_id], tmp_path / "run")
     code, _, stderr = _hung_until_failed(run, run_id, 3, 120.0)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_DEGRADED, stderr[-3000:]
     m = run.metrics
     (failure,) = m["agent_failures"]
     assert failure["robot"] == 3, failure

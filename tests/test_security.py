@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deploy.rundir import EXIT_DEGRADED
 from protocol.auth import new_swarm_key, write_key_file
 from protocol.transport import EmbeddedRouter, SyncTransport
 from tests.integration_util import six_robots, swarm
@@ -302,7 +303,7 @@ def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(
             with log_path.open("wb") as log:
                 procs.append(subprocess.Popen(r, cwd=REPO, stdout=log, stderr=log))
         try:
-            assert procs[0].wait(timeout=120) == 0, logs[0].read_text()
+            assert procs[0].wait(timeout=120) == EXIT_DEGRADED, logs[0].read_text()
             wait_for(lambda: (out / "metrics.json").exists(), 30, "the world's metrics.json")
         finally:
             for p in procs:
