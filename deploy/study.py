@@ -154,15 +154,20 @@ def spec_from_args(args: argparse.Namespace, out: Path | None = None) -> StudySp
         raise StudyError("--run-id: every case has its own run id")
     base = StudySpec()
     source = args.file
-    if source is None and not args.sweep and out is not None and (out / STUDY_FILE).is_file():
-        source = out / STUDY_FILE
+    given = [dest for dest in FLAG_DESTS if getattr(args, dest, None) is not None]
+    if source is None and not args.sweep and out is not None:
+        if (out / STUDY_FILE).is_file():
+            source = out / STUDY_FILE
+        elif getattr(args, "out", None) and args.seeds is None and not given:
+            # `--out DIR` alone continues the study in DIR: a mistyped DIR would start
+            # the default scenario's one case (30 robots, 60 s) under that name.
+            raise StudyError(
+                f"--out {out}: no study to continue there (no {STUDY_FILE}); start one "
+                "with --sweep KEY=V1,V2, --seeds N, run flags (--robots 8 ...) or --file FILE"
+            )
     if source is not None:
         base = load_study_file(source)
-    flags = {
-        FLAG_DESTS[dest]: check_value(FLAG_DESTS[dest], getattr(args, dest))
-        for dest in FLAG_DESTS
-        if getattr(args, dest, None) is not None
-    }
+    flags = {FLAG_DESTS[dest]: check_value(FLAG_DESTS[dest], getattr(args, dest)) for dest in given}
     swept: dict[str, list[Any]] = {}
     for text in args.sweep:
         key, values = parse_sweep(text)
@@ -347,7 +352,10 @@ def _execute(plan: Plan, todo: list, out: Path, quiet: bool, kept: int) -> None:
     with StudyProgress(len(plan.runs), enabled=not quiet, done=kept) as progress:
 
         def done(case: Any, status: str) -> None:
-            detail = "" if status == "ok" else f" [{status}{_reason_of(out, case)}]"
+            if status == "ok":
+                detail = _degraded_note(out, case)
+            else:
+                detail = f" [{status}{_reason_of(out, case)}]"
             progress.case_done(status == "ok", f"case {case.index} {case.label}{detail}")
 
         if spec.executor == "dask":
@@ -383,6 +391,15 @@ def _planning_progress(clock: Callable[[], float] | None = None) -> Callable[[in
     return report
 
 
+def _degraded_note(out: Path, case: Any) -> str:
+    """``" [degraded]"`` for a case that completed with faults (its run exited 3)."""
+    from deploy.rundir import EXIT_DEGRADED
+    from deploy.study_exec import MANIFEST, case_dir, read_json
+
+    manifest = read_json(case_dir(out, case.id) / MANIFEST) or {}
+    return " [degraded]" if manifest.get("returncode") == EXIT_DEGRADED else ""
+
+
 def _reason_of(out: Path, case: Any) -> str:
     """``": <why>"`` of a case that failed, from its manifest (empty if none is kept)."""
     from deploy.study_exec import MANIFEST, case_dir, read_json
@@ -396,9 +413,11 @@ def run_study(args: argparse.Namespace) -> int:
     """`swarm study`: 0 when every case is ok, 1 if some failed, 2 for an invalid
     study, 130 when interrupted, 143 when terminated (the finished cases are kept and tabulated)."""
     from deploy import study_exec
+    from deploy.roles import set_title
     from deploy.sweep import StudyError, plan_study, sizes_text, spec_to_toml
 
     out = Path(args.out) if args.out else Path("runs") / f"study-{datetime.now(UTC):%Y%m%d-%H%M%S}"
+    set_title(f"swarm study {out.name}")  # as a run's processes are titled (its cases are runs)
     try:
         if args.out is not None and not args.out.strip():
             raise StudyError("--out: an empty path (leave --out out for runs/study-<time>)")
@@ -527,10 +546,14 @@ def write_study_file(out: Path, text: str) -> Path:
 
 
 def _study_dir(out: Path) -> None:
-    """Make the study directory ``out``; a StudyError if it cannot be one."""
-    from deploy.rundir import dir_problem
+    """Make the study directory ``out``; a StudyError if it cannot be one (a run's
+    directory among them: `swarm run` refuses a study's, for the same reason)."""
+    from deploy.rundir import RUN_MARKERS, dir_problem
     from deploy.sweep import StudyError
 
+    held = [name for name in RUN_MARKERS if (out / name).exists()]
+    if held and not (out / STUDY_FILE).exists():
+        raise StudyError(f"--out {out}: holds a run ({held[0]}); a study needs its own directory")
     if (problem := dir_problem(out, "--out")) is not None:
         raise StudyError(problem)
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import itertools
 import json
 import logging
@@ -171,22 +172,37 @@ def section_keys(section: str) -> dict[str, str]:
     return {f.name: _field_kind(cls, f.name) for f in fields(cls)}
 
 
+#: the scenario's arrays of tables, whose items a key names by index (obstacles.0.radius)
+ITEM_ARRAYS = ("robots", "obstacles", "events")
+
+_WHERE_KEYS = (
+    f"{', '.join(t + '.*' for t in (*_SECTIONS, 'channel'))}, or a field of an item of "
+    f"{', '.join(f'[[{a}]]' for a in ITEM_ARRAYS)} by its index (obstacles.0.radius)"
+)
+
+
+def item_key(key: str) -> tuple[str, int, str] | None:
+    """(array, index, field) of a key like ``obstacles.0.radius``, else None."""
+    parts = key.split(".")
+    if len(parts) == 3 and parts[0] in ITEM_ARRAYS and parts[1].isdigit() and parts[2]:
+        return parts[0], int(parts[1]), parts[2]
+    return None
+
+
 def check_key(key: str) -> str:
-    """``key`` if it is a shortcut or a dotted scenario key, else a StudyError naming
-    it and what there is."""
-    if key in SHORTCUTS:
+    """``key`` if it is a shortcut, a dotted scenario key or a field of an indexed item
+    (whose field, like a value's range, is the config's to check), else a StudyError
+    naming it and what there is."""
+    if key in SHORTCUTS or item_key(key) is not None:
         return key
     section, dot, name = key.partition(".")
-    tables = (*_SECTIONS, "channel")
     if not dot:
         raise StudyError(
             f"{key}: not sweepable; choose a shortcut ({', '.join(sorted(SHORTCUTS))}) "
-            f"or a scenario key {', '.join(t + '.*' for t in tables)}"
+            f"or a scenario key: {_WHERE_KEYS}"
         )
-    if section not in tables:
-        raise StudyError(
-            f"{key}: not sweepable; scenario keys are in {', '.join(t + '.*' for t in tables)}"
-        )
+    if section not in (*_SECTIONS, "channel"):
+        raise StudyError(f"{key}: not sweepable; scenario keys are {_WHERE_KEYS}")
     known = section_keys(section)
     if name not in known:
         raise StudyError(f"{key}: no such key in [{section}]; known: {', '.join(sorted(known))}")
@@ -196,6 +212,8 @@ def check_key(key: str) -> str:
 def _kind(key: str) -> str:
     if key in SHORTCUTS:
         return SHORTCUTS[key].kind
+    if item_key(key) is not None:
+        return "any"  # an item's fields differ by kind of event: the config checks them
     section, _, name = key.partition(".")
     return section_keys(section)[name]
 
@@ -619,11 +637,11 @@ def case_config(
         if key in SHORTCUTS:
             over[SHORTCUTS[key].kw] = value
         else:
-            section, _, item = key.partition(".")
-            table = doc.setdefault(section, {})
-            if not isinstance(table, dict):
-                raise StudyError(f"{key}: the scenario's [{section}] is not a table")
-            table[item] = list(value) if isinstance(value, tuple) else value
+            _table_of(doc, key)[key.rpartition(".")[2]] = (
+                list(value) if isinstance(value, tuple) else value
+            )
+    for key in settings:
+        _check_model_key(doc, name, key)
     try:
         cfg = with_overrides(config_from_dict(doc, name=name), **over, run_id=run_id)
         return resolve(cfg)
@@ -631,6 +649,56 @@ def case_config(
         # ArithmeticError: a value the config takes but cannot place robots with
         # (world.v_init = [1, inf] overflows the sampler)
         raise StudyError(str(exc) or type(exc).__name__) from exc
+
+
+def _table_of(doc: dict[str, Any], key: str) -> dict[str, Any]:
+    """The table of the scenario document ``doc`` that ``key`` writes into: ``[world]``
+    for world.beacon_period (made if missing), the first ``[[obstacles]]`` for
+    obstacles.0.radius (which must be there)."""
+    item = item_key(key)
+    if item is None:
+        section = key.partition(".")[0]
+        table = doc.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise StudyError(f"{key}: the scenario's [{section}] is not a table")
+        return table
+    array, index, _ = item
+    items = doc.get(array)
+    n = len(items) if isinstance(items, list) else 0
+    if not (index < n and isinstance(items[index], dict)):  # type: ignore[index]
+        has = f"items {array}.0 to {array}.{n - 1}" if n else "none"
+        raise StudyError(f"{key}: no such item; the scenario's [[{array}]] has {has}")
+    return items[index]  # type: ignore[index, no-any-return]
+
+
+def _check_model_key(doc: Mapping[str, Any], name: str, key: str) -> None:
+    """A StudyError, saying how a study sets the model, for a channel key of another
+    loss model than the case's (channel.p_gb on a scenario without loss)."""
+    from world.channel import Bernoulli, DistanceLoss, GilbertElliott, NoLoss
+
+    section, _, param = key.partition(".")
+    if section != "channel" or param in ("loss", *_CHANNEL_DELAY):
+        return
+    channel = doc.get("channel")
+    model = channel.get("loss", "none") if isinstance(channel, dict) else "none"
+    models = (NoLoss, Bernoulli, GilbertElliott, DistanceLoss)
+    owners = [m for m in models if param in {f.name for f in fields(m)}]
+    if not owners or model in {m.name for m in owners} or model not in {m.name for m in models}:
+        return  # a key of no model, or one the case's model has: the config's to judge
+    owner = owners[0]
+    others = [
+        f"channel.{f.name}=…"
+        for f in fields(owner)
+        if f.name != param and f.default is dataclasses.MISSING and f.name not in channel
+    ]
+    raise StudyError(
+        f"{key}: a key of loss model {owner.name!r}, and the channel of scenario {name!r} "
+        f"is {model!r}: sweep it on a scenario whose [channel] has loss = "
+        f'"{owner.name}" (--scenario FILE), or set that model in every case too: '
+        f"--sweep channel.loss={owner.name}"
+        + "".join(f" --sweep {o}" for o in others)
+        + " (docs/studies.md)"
+    )
 
 
 def sizes_text(sizes: Mapping[str, int]) -> str:

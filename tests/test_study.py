@@ -77,7 +77,7 @@ def test_dotted_keys_and_shortcuts_parse() -> None:
     ("spec", "match"),
     [
         ("world.beacon_perod=1", r"world.beacon_perod: no such key in \[world\]; known: .*beacon"),
-        ("wrold.robots=3", "wrold.robots: not sweepable; scenario keys are in world"),
+        ("wrold.robots=3", "wrold.robots: not sweepable; scenario keys are world"),
         ("channel.q=0.1", r"channel.q: no such key in \[channel\]"),
         ("speed=1", "speed: not sweepable"),
         ("world.beacon_period=abc", "world.beacon_period: expected a number, got 'abc'"),
@@ -163,11 +163,35 @@ def test_an_invalid_case_names_the_key_and_the_case() -> None:
         StudyError, match=r"case world.beacon_period=0.25, seed=0: world.beacon_period"
     ):
         plan_study(spec)
-    with pytest.raises(StudyError, match=r"p_gb: unknown key for loss model 'none'") as info:
+    # A key of another loss model than the scenario's: how a study sets the model.
+    with pytest.raises(StudyError, match=r"channel.p_gb: a key of loss model 'gilbert_elliott'"):
         plan_study(StudySpec(scenario="paper", sweep={"channel.p_gb": [0.1]}))
-    assert """(a key of 'gilbert_elliott': set loss = "gilbert_elliott" too)""" in str(info.value)
+    with pytest.raises(StudyError) as info:
+        plan_study(StudySpec(scenario="paper", sweep={"channel.p_gb": [0.1]}))
+    assert "--sweep channel.loss=gilbert_elliott --sweep channel.p_bg=…" in str(info.value)
+    set_model = {"channel.loss": "gilbert_elliott", "channel.p_bg": 0.3}
+    plan = plan_study(StudySpec(scenario="paper", fixed=set_model, sweep={"channel.p_gb": [0.1]}))
+    assert plan.cases[0].config.channel["p_gb"] == 0.1
     with pytest.raises(StudyError, match=r"p_xy: unknown key for loss model 'none'$"):
         plan_study(StudySpec(scenario="paper", sweep={"channel.p_xy": [0.1]}))
+
+
+def test_a_field_of_an_obstacle_or_an_event_is_swept_by_its_index() -> None:
+    plan = plan_study(StudySpec(scenario="obstacles", sweep={"obstacles.1.radius": [0.4, 0.9]}))
+    assert [c.config.obstacles[1].radius for c in plan.cases] == [0.4, 0.9]
+    doc, _ = scenario_document("obstacles")
+    assert [c.config.obstacles[0].radius for c in plan.cases] == [doc["obstacles"][0]["radius"]] * 2
+    events = plan_study(StudySpec(scenario="lossy", sweep={"events.0.t_start": [1.0, 2.5]}))
+    assert [c.config.events[0]["t_start"] for c in events.cases] == [1.0, 2.5]
+    assert parse_sweep("obstacles.0.radius=0.5,0.8") == ("obstacles.0.radius", [0.5, 0.8])
+    with pytest.raises(StudyError, match=r"obstacles.7.radius: no such item; .* obstacles.0 to "):
+        plan_study(StudySpec(scenario="obstacles", sweep={"obstacles.7.radius": [0.5]}))
+    with pytest.raises(StudyError, match=r"obstacles.0.radius: no such item; .* has none"):
+        plan_study(StudySpec(scenario="paper", sweep={"obstacles.0.radius": [0.5]}))
+    with pytest.raises(StudyError, match=r"unknown key\(s\) \['radiuss'\]"):
+        plan_study(StudySpec(scenario="obstacles", sweep={"obstacles.0.radiuss": [0.5]}))
+    with pytest.raises(StudyError, match=r"name: not sweepable"):
+        parse_sweep("name=a,b")
 
 
 def test_the_plan_is_the_product_with_seeds_last() -> None:
@@ -930,3 +954,24 @@ def test_a_lost_scheduler_fails_the_cases_in_one_line_each(tmp_path: Path) -> No
     assert all("\n" not in r["status"] for r in rows)
     assert "2 of 2 case(s) failed" in stderr
     assert rows[0]["status"] in (out / "report.md").read_text()
+
+
+def test_a_study_directory_that_is_not_one_is_named_before_anything_runs(
+    tmp_path: Path,
+) -> None:
+    """`--out DIR` alone continues the study in DIR: a mistyped DIR is an error (it ran
+    the default scenario's 30-robot case under that name); and a run's directory is not
+    a study's (the study's files went in among the run's)."""
+    typo = tmp_path / "nosuchstudy"
+    res = run_cli(["study", "--out", str(typo)], timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert f"--out {typo}: no study to continue there" in res.stderr, res.stderr
+    assert not typo.exists()
+    run = tmp_path / "a-run"
+    run.mkdir()
+    (run / "metrics.json").write_text("{}")
+    sweep = ["--sweep", "seed=0", "--backend", "inproc", "--duration", "1"]
+    res = run_cli(["study", *sweep, "--out", str(run)], timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert "holds a run (metrics.json); a study needs its own" in res.stderr, res.stderr
+    assert sorted(p.name for p in run.iterdir()) == ["metrics.json"]
