@@ -7,7 +7,10 @@ gap between bodies, node degree; deploy.figures.make_compare_figures) into ``--o
 (default: ``./compare``). On a terminal the table is a rich table whose rows that
 differ between the runs are highlighted (wall-clock timings, which always differ, are
 dimmed instead) and whose unsafe counts are red; elsewhere it is plain text, a ``*``
-in front of each row that differs.
+in front of each row that differs. Long labels and values (a scenario's events, a list
+of the config) are wrapped to a column of :data:`CELL_WIDTH` characters and cut after
+:data:`CELL_LINES` lines, with a note naming the rows cut: their whole text stays in
+each run's config.json and metrics.json.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +27,13 @@ from typing import Any
 from protocol.files import read_text_file
 
 __all__ = ["RunSummary", "add_compare_parser", "cmd_compare", "compare_rows", "load_run"]
+
+#: The widest value column (characters): longer texts wrap onto more lines.
+CELL_WIDTH = 40
+#: The widest label column: the longest metric title (50) with its indent.
+LABEL_WIDTH = 52
+#: The most lines a label or value takes; the last ends in "…" if the text goes on.
+CELL_LINES = 4
 
 
 @dataclass(frozen=True)
@@ -152,48 +163,101 @@ def compare_rows(runs: Sequence[RunSummary]) -> list[Row]:
     return rows
 
 
+def _wrap(text: str, width: int) -> list[str]:
+    """``text`` in lines of at most ``width`` characters, broken at spaces where it can."""
+    return [text] if len(text) <= width else textwrap.wrap(text, width, break_on_hyphens=False)
+
+
+def _lines(text: str, width: int) -> list[str]:
+    """:func:`_wrap`, at most :data:`CELL_LINES` lines, the last ending in "…" if the
+    text goes on."""
+    lines = _wrap(text, width)
+    if len(lines) > CELL_LINES:
+        lines = lines[:CELL_LINES]
+        lines[-1] = lines[-1][: width - 1] + "…"
+    return lines
+
+
+def _cut(rows: Sequence[Row]) -> list[str]:
+    """The keys of the rows whose label or a value does not fit in :data:`CELL_LINES`."""
+    return [
+        row.key
+        for row in rows
+        if len(_wrap(("  " if row.indent else "") + row.label, LABEL_WIDTH)) > CELL_LINES
+        or any(len(_wrap(text, CELL_WIDTH)) > CELL_LINES for text in row.texts)
+    ]
+
+
+def _cut_note(rows: Sequence[Row]) -> str | None:
+    keys = _cut(rows)
+    if not keys:
+        return None
+    return (
+        f"… cut after {CELL_LINES} lines: {', '.join(keys)} "
+        "(the whole text is in each run's config.json and metrics.json)"
+    )
+
+
 def plain_table(names: Sequence[str], rows: Sequence[Row]) -> str:
-    """The comparison as aligned text; ``*`` marks the rows that differ."""
-    labels = [("  " if r.indent else "") + r.label for r in rows]
-    width = max(len(s) for s in [*labels, "metric"])
-    cols = [max(len(n), *(len(r.texts[j]) for r in rows)) for j, n in enumerate(names)]
+    """The comparison as aligned text; ``*`` marks the rows that differ. A long label
+    or value wraps onto the next lines of its row (left-aligned there)."""
+    labels = [_lines(("  " if r.indent else "") + r.label, LABEL_WIDTH) for r in rows]
+    cells = [[_lines(t, CELL_WIDTH) for t in r.texts] for r in rows]
+    width = max(len(s) for s in [*(s for lab in labels for s in lab), "metric"])
+    cols = [max(len(n), *(len(s) for row in cells for s in row[j])) for j, n in enumerate(names)]
     heads = "".join(f"  {n:>{w}}" for n, w in zip(names, cols, strict=True))
     lines = ["  " + "metric".ljust(width) + heads]
-    for label, row in zip(labels, rows, strict=True):
-        mark = "*" if row.differs else " "
-        cells = "".join(f"  {t:>{w}}" for t, w in zip(row.texts, cols, strict=True))
-        lines.append(f"{mark} {label:<{width}}{cells}")
-    return "\n".join(lines)
+    for label, texts, row in zip(labels, cells, rows, strict=True):
+        for i in range(max(len(label), *(len(t) for t in texts))):
+            mark = "*" if row.differs and i == 0 else " "
+            head = label[i] if i < len(label) else ""
+            parts = [
+                f"  {t[i] if i < len(t) else '':{'>' if len(t) == 1 else '<'}{w}}"
+                for t, w in zip(texts, cols, strict=True)
+            ]
+            lines.append(f"{mark} {head:<{width}}{''.join(parts)}".rstrip())
+    note = _cut_note(rows)
+    return "\n".join([*lines, note] if note else lines)
 
 
 def rich_table(names: Sequence[str], rows: Sequence[Row]) -> Any:
     """The comparison as a rich table: rows that differ highlighted, unsafe counts red,
-    wall-clock timings dimmed."""
+    wall-clock timings dimmed; long labels and values wrapped as in :func:`plain_table`."""
     from rich import box
     from rich.table import Table
     from rich.text import Text
 
     from deploy.ui import status_text, value_style
 
-    table = Table(box=box.SIMPLE_HEAD, show_edge=False, title="swarm compare", title_justify="left")
-    table.add_column("metric")
+    table = Table(
+        box=box.SIMPLE_HEAD,
+        show_edge=False,
+        title="swarm compare",
+        title_justify="left",
+        caption=_cut_note(rows),
+        caption_justify="left",
+    )
+    table.add_column("metric", max_width=LABEL_WIDTH)
     for name in names:
-        table.add_column(name, justify="right")
+        table.add_column(name, justify="right", max_width=max(len(name), CELL_WIDTH))
     for row in rows:
-        label = Text(("  " if row.indent else "") + row.label)
+        label = Text("\n".join(_lines(("  " if row.indent else "") + row.label, LABEL_WIDTH)))
         if row.wall_clock:
             label.stylize("dim")
         elif row.differs:
             label.stylize("bold yellow")
         cells = []
         for text, value in zip(row.texts, row.values, strict=True):
+            shown = _lines(text, CELL_WIDTH)
             if row.key == "run":
-                cells.append(status_text(text))
+                cells.append(status_text("\n".join(shown)))
                 continue
             style = value_style(row.key, value)
             if not style and row.differs:
                 style = "bold"
-            cells.append(Text(text, style=style or ("dim" if row.wall_clock else "")))
+            justify = "right" if len(shown) == 1 else "left"
+            style = style or ("dim" if row.wall_clock else "")
+            cells.append(Text("\n".join(shown), style=style, justify=justify))
         table.add_row(label, *cells)
     return table
 

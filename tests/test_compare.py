@@ -142,3 +142,38 @@ def test_every_setting_the_runs_differ_in_gets_a_row(tmp_path: Path) -> None:
     for key in ("run_id", "world.robots", "world.seed", "channel.loss"):
         assert key not in rows, key
     assert not any("pos" in text for row in rows.values() for text in row.texts)  # placements
+
+
+def test_long_values_wrap_and_the_table_stays_narrow(tmp_path: Path) -> None:
+    """A scenario's events (a list, shown as JSON) and a long status wrap onto lines of
+    at most CELL_WIDTH characters, cut after CELL_LINES with a note naming the row; the
+    table is no wider than its columns allow, on a terminal too."""
+    events = [
+        {"type": "blackout", "t_start": 10.0 + i, "t_end": 15.0 + i, "region": [22.0] * 4}
+        for i in range(6)
+    ]
+    status = "INCOMPLETE: the world stopped at 11.2 s of 20 s (see logs/world.log)"
+    cfgs = ({"name": "paper", "events": []}, {"name": "lossy", "events": events})
+    metrics = ({"complete": True}, {"complete": False, "incomplete_reason": status[12:]})
+    runs = [
+        compare.RunSummary(tmp_path / n, n, m, c)
+        for n, m, c in zip(("a", "b"), metrics, cfgs, strict=True)
+    ]
+    rows = compare.compare_rows(runs)
+    table = compare.plain_table(["a", "b"], rows).splitlines()
+    label_width, cell_width, cell_lines = 52, 40, 4  # compare.LABEL_WIDTH, CELL_WIDTH, CELL_LINES
+    widest = 2 + label_width + 2 * (2 + cell_width)
+    assert max(len(line) for line in table) <= widest, max(table, key=len)
+    at = next(i for i, line in enumerate(table) if line.startswith("* events "))
+    shown = table[at : at + cell_lines]
+    assert [line[:3] for line in shown] == ["* e"] + ["   "] * (cell_lines - 1)
+    assert shown[-1].endswith("…") and not table[at + cell_lines].startswith("   ")
+    assert "cut after" in table[-1] and "events" in table[-1] and "config.json" in table[-1]
+    first, second = table[1:3]  # the status wraps onto two lines, all of it shown
+    assert first.startswith("* run ") and second.startswith(" " * 40)
+    assert f"{first.split('  ')[-1]} {second.strip()}" == status
+    console = Console(file=StringIO(), width=200, color_system=None)
+    console.print(compare.rich_table(["a", "b"], rows))
+    text = console.file.getvalue()  # type: ignore[attr-defined]
+    assert max(len(line.rstrip()) for line in text.splitlines()) <= widest + 8
+    assert "cut after" in text
