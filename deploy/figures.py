@@ -1247,9 +1247,15 @@ def _reported(run: _Run, samples: Mapping[str, float]) -> tuple[dict[str, str], 
     return texts, source
 
 
-def _loss_fig(run: _Run, path: Path) -> Path:
-    fig = new_figure(10.0, 7.0)
-    ax_rate, ax_loss = fig.subplots(2, 1, sharex=True)
+def _beacon_bins(run: _Run) -> dict[str, Any]:
+    """The beacon counters summed in time bins, for loss.png.
+
+    Returns ``width`` (s), ``centres`` (B,) s, ``covered`` (B,) s and ``in``, ``del``,
+    ``lost`` (B,) counts, for the bins that cover any time. A bin's rate is its count over
+    the time it covers, and it sits at the middle of that time: a partial last bin is
+    normalised by what it covers rather than left out, so a run with constant traffic
+    is flat to its end and the last second still shows what happened in it.
+    """
     duration = float(run.t[-1] - run.t[0])
     width = max(1.0, duration / 200.0)
     edges = run.t[0] + width * np.arange(math.floor(duration / width) + 2)
@@ -1259,12 +1265,24 @@ def _loss_fig(run: _Run, path: Path) -> Path:
         name: np.bincount(bin_of, weights=arr, minlength=n_bins)
         for name, arr in (("in", run.in_range), ("del", run.delivered), ("lost", run.lost))
     }
-    # Per-sample counters cover the interval since the previous sample: divide each bin by
-    # the time its samples stand for (the last bin may be short).
-    covered = np.bincount(bin_of, weights=_sample_durations(run.t), minlength=n_bins)
+    spans = _counter_durations(run)
+    covered = np.bincount(bin_of, weights=spans, minlength=n_bins)
+    middle = np.bincount(bin_of, weights=spans * (run.t + spans / 2.0), minlength=n_bins)
     keep = covered > 0
-    covered, centres = covered[keep], (edges[:-1] + width / 2.0)[keep]
-    sums = {name: arr[keep] for name, arr in sums.items()}
+    return {
+        "width": width,
+        "centres": middle[keep] / covered[keep],
+        "covered": covered[keep],
+        **{name: arr[keep] for name, arr in sums.items()},
+    }
+
+
+def _loss_fig(run: _Run, path: Path) -> Path:
+    fig = new_figure(10.0, 7.0)
+    ax_rate, ax_loss = fig.subplots(2, 1, sharex=True)
+    bins = _beacon_bins(run)
+    width, centres, covered = bins["width"], bins["centres"], bins["covered"]
+    sums = {name: bins[name] for name in ("in", "del", "lost")}
     for name, label, colour in (
         ("in", "in range", "0.3"),
         ("del", "delivered", "tab:green"),
@@ -1408,6 +1426,22 @@ def _symlog_ticks(ax: Axes, lo: float, hi: float, linthresh: float) -> None:
     ax.yaxis.set_minor_locator(NullLocator())
     ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
     ax.set_ylim(bottom, max(hi, linthresh) * 1.3)
+
+
+def _counter_durations(run: _Run) -> np.ndarray:
+    """Time the beacon counters of each sample stand for, (K,) s.
+
+    Sample k counts the beacons sent at its tick, so it covers [t_k, t_(k+1)). The last
+    sample of a finished run is the state after the last step: it carries no beacons and
+    covers nothing. The last of a partial run is a tick and covers one step; it is one
+    if it carries beacons or if metrics.json's duration_s runs past it.
+    """
+    t = run.t
+    step = float(t[-1] - t[-2]) if t.shape[0] > 1 else 1.0
+    end = run.metrics.get("duration_s")
+    ran_on = isinstance(end, int | float) and math.isfinite(end) and end > t[-1]
+    counted = bool(run.in_range[-1] or run.delivered[-1] or run.lost[-1])
+    return np.append(np.diff(t), step if counted or ran_on else 0.0)
 
 
 def _sample_durations(t: np.ndarray) -> np.ndarray:
@@ -1592,8 +1626,17 @@ def make_run_figures(
     # A second interpreter, not a fork: the launcher still has zenoh's threads, and a
     # fork copies none of them but every lock they may hold.
     there = [name for name in _FIGURES if name in _SECOND]
+    title = f"swarm figures {_run_id(run_dir)}"  # titled as the run's processes are
     worker = subprocess.Popen(
-        [sys.executable, "-c", _WORKER, str(run_dir), json.dumps([there, times]), str(os.getpid())],
+        [
+            sys.executable,
+            "-c",
+            _WORKER,
+            str(run_dir),
+            json.dumps([there, times]),
+            str(os.getpid()),
+            title,
+        ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -1613,6 +1656,15 @@ def make_run_figures(
     return [drawn.get(name, run_dir / "figures" / f"{name}.png") for name in _FIGURES]
 
 
+def _run_id(run_dir: Path) -> str:
+    """The run id of ``run_dir`` (its config.json's), else the directory's name."""
+    try:
+        run_id = json.loads((run_dir / "config.json").read_text()).get("run_id")
+    except (OSError, ValueError, AttributeError):
+        run_id = None
+    return run_id if isinstance(run_id, str) and run_id else run_dir.name
+
+
 #: the second interpreter's program; it dies with the process that started it (a
 #: SIGKILLed `swarm run` left it drawing, an orphan)
 _WORKER = (
@@ -1621,6 +1673,8 @@ _WORKER = (
     "    ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG\n"
     "    if os.getppid() != int(sys.argv[3]):\n"
     "        sys.exit('the command that started it is gone')\n"
+    "import setproctitle\n"
+    "setproctitle.setproctitle(sys.argv[4])\n"
     "from pathlib import Path\n"
     "from deploy.figures import _draw\n"
     "names, times = json.loads(sys.argv[2])\n"

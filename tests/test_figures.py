@@ -251,6 +251,39 @@ def test_dead_robots_single_snapshot_and_no_leak(tmp_path: Path) -> None:
     assert not [o for o in gc.get_objects() if isinstance(o, Figure)]
 
 
+@pytest.mark.parametrize(("ticks", "final"), [(200, True), (205, False)])
+def test_beacon_rate_is_flat_to_the_end(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, ticks: int, final: bool
+) -> None:
+    """24 beacons a tick at 0.1 s is 240 per second to the last point: the final sample
+    of a finished run (the state after the last step) carries none and covers no time,
+    and the half-covered last second of a partial run is divided by the half it covers
+    (and drawn at its middle)."""
+    arrays = write_synthetic_run(tmp_path, n=8, k=ticks + int(final), obstacles=False)
+    per_tick = np.full(ticks + int(final), 24, dtype=np.int64)
+    if final:
+        per_tick[-1] = 0
+    arrays.update(beacons_in_range=per_tick, beacons_delivered=per_tick, beacons_lost=0 * per_tick)
+    np.savez(tmp_path / "trajectory.npz", **arrays)
+    end = 0.1 * ticks
+    (tmp_path / "metrics.json").write_text(json.dumps({"duration_s": end}))
+    drawn: dict[str, np.ndarray] = {}
+    save = figures.save_figure
+
+    def keep_rates(fig, path: Path) -> Path:  # the data behind the top panel, then save
+        for line in fig.axes[0].lines:
+            drawn[line.get_label()] = np.asarray(line.get_data(), dtype=float)
+        return save(fig, path)
+
+    monkeypatch.setattr(figures, "save_figure", keep_rates)
+    figures._loss_fig(figures._load(tmp_path), tmp_path / "loss.png")
+    assert set(drawn) == {"in range", "delivered", "lost"}
+    for label, (t, rate) in drawn.items():
+        expected = 0.0 if label == "lost" else 240.0
+        np.testing.assert_allclose(rate, expected, atol=1e-9, err_msg=label)
+        assert t[-1] < end, label  # at the middle of the time the last bin covers
+
+
 def test_one_sample_one_robot_run(tmp_path: Path) -> None:
     arrays = write_synthetic_run(tmp_path, n=1, k=1, obstacles=False)
     assert arrays["logical_edges"].shape == (0, 3)

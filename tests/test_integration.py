@@ -375,8 +375,10 @@ def test_a_stop_signal_while_the_figures_are_drawn_ends_them_with_a_word(
         env={**os.environ, "LMST_SWARM_TEST_TAG": tag},
     )
 
-    def drawing() -> list[int]:
-        return [pid for pid, cmd in run_processes(tag, run_id) if "import _draw" in cmd]
+    def drawing() -> list[int]:  # titled as the run's processes are (SPEC §3)
+        return [
+            p for p, cmd in run_processes(tag, run_id) if cmd.split()[:2] == ["swarm", "figures"]
+        ]
 
     try:
         wait_for(drawing, 180.0, "the figures' second interpreter")
