@@ -431,11 +431,18 @@ def _open_client(
         return zenoh.open(config)
     except zenoh.ZError as exc:
         # A router that refuses the credentials or the TLS handshake looks the same to
-        # zenoh as one that does not answer: say which credentials were tried.
+        # zenoh as one that does not answer. Most often none answers (the run is over and
+        # its connect.txt stale): say that first, credentials only as the second cause.
         user = access.credentials.user if access and access.credentials else None
-        how = f" as user {user!r}" if user else " without credentials"
+        gone = "no router answered there (is the run still going? its connect.txt may be stale)"
+        if user:
+            why = f"{gone}, or the router refused user {user!r}"
+            how = f" as user {user!r}"
+        else:
+            why = f"{gone}, or the router wants credentials and none were given"
+            how = ""
         raise TransportError(
-            f"could not connect to {', '.join(endpoints)}{how} within {timeout_s:g} s"
+            f"could not connect to {', '.join(endpoints)}{how} within {timeout_s:g} s: {why}"
             + _tls_hint(endpoints, access)
         ) from exc
 

@@ -684,7 +684,7 @@ def test_swarm_router_cli_with_tls_auth_and_acl(tmp_path: Path) -> None:
         world = ClientAccess.from_files(str(tmp_path / "u" / "world.cred"), str(ca))
         with SyncTransport.open(ep, access=world):
             pass
-        with pytest.raises(TransportError, match="without credentials"):
+        with pytest.raises(TransportError, match="credentials and none were given"):
             SyncTransport.open(ep, timeout_s=1.0, access=ClientAccess(tls=tls))
     finally:
         proc.terminate()
@@ -834,7 +834,7 @@ def test_swarm_run_secure_end_to_end(tmp_path: Path) -> None:
             if line.startswith("progress:"):
                 break
         assert endpoint is not None, "".join(lines)
-        with pytest.raises(TransportError, match="without credentials"):
+        with pytest.raises(TransportError, match="credentials and none were given"):
             SyncTransport.open([endpoint], timeout_s=1.0)
         operator = ClientAccess.from_files(str(out / "keys" / "operator.cred"))
         k = f"swarm/{run_id}"

@@ -623,6 +623,28 @@ async def test_connecting_to_a_port_without_router_fails_fast() -> None:
     assert time.monotonic() - started < 0.5 + 1.5
 
 
+def test_a_router_that_is_gone_is_not_called_a_credentials_problem() -> None:
+    """No router at the endpoint (a finished run's stale connect.txt): the error says
+    none answered and asks whether the run is still going; credentials come second, by
+    the user's name only when some were given."""
+    from protocol.access import ClientAccess, Credentials
+
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    with pytest.raises(TransportError) as bare:
+        SyncTransport.open([endpoint], timeout_s=0.5)
+    message = str(bare.value)
+    assert "without credentials" not in message
+    gone = message.index("no router answered there")
+    assert "still going" in message and "connect.txt may be stale" in message
+    assert message.index("none were given") > gone  # the second possibility
+    operator = ClientAccess(Credentials("operator", "p" * 12))
+    with pytest.raises(TransportError) as given:
+        SyncTransport.open([endpoint], timeout_s=0.5, access=operator)
+    message = str(given.value)
+    assert "as user 'operator'" in message and "none were given" not in message
+    assert message.index("refused user 'operator'") > message.index("no router answered")
+
+
 @pytest.mark.asyncio
 async def test_close_is_bounded_idempotent_and_final(router: EmbeddedRouter) -> None:
     transport = await Transport.open([router.endpoint])
