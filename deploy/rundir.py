@@ -184,14 +184,7 @@ def run_swarm(
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(cfg.to_json())
     t0 = time.perf_counter()
-    if not quiet:
-        _say_start(cfg, out, live_port)
-    if insecure and cfg.backend != "inproc":  # loudly: under --quiet too
-        print(
-            "swarm run: authentication is OFF (--insecure): anyone on the router can speak "
-            "for any robot or the world",
-            file=sys.stderr,
-        )
+    _say_start(cfg, out, live_port, quiet, insecure)
     if cfg.agent.controller == "safe":
         # Compile the convex program once, here, so that no agent pays for cvxpy.
         from deploy.build import compiled_controller
@@ -235,8 +228,17 @@ def run_swarm(
     return _finish(cfg, out, metrics, time.perf_counter() - t0, figures, quiet)
 
 
-def _say_start(cfg: SwarmConfig, out: Path, live_port: int) -> None:
-    """The run's first lines on stderr: what runs, where it goes, its live view."""
+def _say_start(cfg: SwarmConfig, out: Path, live_port: int, quiet: bool, insecure: bool) -> None:
+    """The run's first lines on stderr: what runs, where it goes, its live view; and,
+    under --quiet too, that nothing is authenticated (SPEC §10: --insecure, loudly)."""
+    if insecure and cfg.backend != "inproc":
+        print(
+            "swarm run: authentication is OFF (--insecure): anyone on the router can speak "
+            "for any robot or the world",
+            file=sys.stderr,
+        )
+    if quiet:
+        return
     print(
         f"swarm run {cfg.run_id}: {len(cfg.robots)} robots, {cfg.world.duration:g} s, "
         f"{cfg.clock} clock, {cfg.backend} backend, controller {cfg.agent.controller} "
