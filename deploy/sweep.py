@@ -189,20 +189,21 @@ def item_key(key: str) -> tuple[str, int, str] | None:
     return None
 
 
-def check_key(key: str) -> str:
+def check_key(key: str, use: str = "sweep") -> str:
     """``key`` if it is a shortcut, a dotted scenario key or a field of an indexed item
     (whose field, like a value's range, is the config's to check), else a StudyError
-    naming it and what there is."""
+    naming it and what there is; ``use``: ``"sweep"`` or ``"set"``, what it is for."""
     if key in SHORTCUTS or item_key(key) is not None:
         return key
     section, dot, name = key.partition(".")
+    nope = "not sweepable" if use == "sweep" else "not a key a study can set"
     if not dot:
         raise StudyError(
-            f"{key}: not sweepable; choose a shortcut ({', '.join(sorted(SHORTCUTS))}) "
+            f"{key}: {nope}; choose a shortcut ({', '.join(sorted(SHORTCUTS))}) "
             f"or a scenario key: {_WHERE_KEYS}"
         )
     if section not in (*_SECTIONS, "channel"):
-        raise StudyError(f"{key}: not sweepable; scenario keys are {_WHERE_KEYS}")
+        raise StudyError(f"{key}: {nope}; scenario keys are {_WHERE_KEYS}")
     known = section_keys(section)
     if name not in known:
         raise StudyError(f"{key}: no such key in [{section}]; known: {', '.join(sorted(known))}")
@@ -489,7 +490,7 @@ def _flatten(table: Mapping[str, Any], where: str, *, lists: bool, prefix: str =
             continue
         if name in out:
             raise StudyError(f"[{where}] {name}: given twice (a quoted dotted key and a table)")
-        check_key(name)
+        check_key(name, "sweep" if lists else "set")
         if lists:
             if not isinstance(value, list) or not value:
                 raise StudyError(f"[{where}] {name}: expected a non-empty list of values")

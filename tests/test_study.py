@@ -176,6 +176,15 @@ def test_an_invalid_case_names_the_key_and_the_case() -> None:
         plan_study(StudySpec(scenario="paper", sweep={"channel.p_xy": [0.1]}))
 
 
+def test_a_bad_key_under_set_is_not_called_unsweepable(tmp_path: Path) -> None:
+    (tmp_path / "s.toml").write_text("[set]\nrobot = 4\n")
+    with pytest.raises(StudyError, match=r"robot: not a key a study can set; choose a shortcut"):
+        load_study_file(tmp_path / "s.toml")
+    (tmp_path / "s.toml").write_text("[sweep]\nrobot = [4]\n")
+    with pytest.raises(StudyError, match=r"robot: not sweepable"):
+        load_study_file(tmp_path / "s.toml")
+
+
 def test_a_field_of_an_obstacle_or_an_event_is_swept_by_its_index() -> None:
     plan = plan_study(StudySpec(scenario="obstacles", sweep={"obstacles.1.radius": [0.4, 0.9]}))
     assert [c.config.obstacles[1].radius for c in plan.cases] == [0.4, 0.9]
