@@ -194,8 +194,7 @@ def run_swarm(
         if cfg.backend == "inproc":
             if zygote is not None:
                 zygote.stop()  # not needed after all (the scenario chose inproc)
-            with _signals_interrupt():
-                metrics = _run_inproc(cfg, out, progress)
+            metrics = _interruptible_inproc(cfg, out, progress)
         else:
             key = None if insecure else (swarm_key or _new_swarm_key(out))
             metrics = asyncio.run(
@@ -469,6 +468,25 @@ def _signals_interrupt(fired: _Held | None = None) -> Iterator[None]:
     finally:
         for sig, handler in before.items():
             signal.signal(sig, handler)
+
+
+def _interruptible_inproc(
+    cfg: SwarmConfig, out: Path, progress: Callable[..., None] | None
+) -> dict[str, Any]:
+    """:func:`_run_inproc`, a stop signal raising Interrupted. Raised inside a compiled
+    extension (the solver's, an import's), Interrupted can come out as another exception
+    (seen in CI: exit 1 instead of 143): whatever escapes once a stop signal came is the
+    signal."""
+    from deploy.supervisor import Interrupted
+
+    fired = _Held()
+    with _signals_interrupt(fired):
+        try:
+            return _run_inproc(cfg, out, progress)
+        except Exception as exc:
+            if fired.signum is None or isinstance(exc, Interrupted):
+                raise
+            raise Interrupted(fired.signum) from exc
 
 
 def _run_inproc(

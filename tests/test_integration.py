@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deploy.rundir import EXIT_DEGRADED
 from tests.integration_util import (
     DETERMINISTIC_KEYS,
     SMALL,
@@ -332,9 +333,9 @@ def test_interrupt_stops_everything_cleanly(tmp_path: Path, sig: str, backend: s
     proc = start_run_until_progress(scenario, tmp_path / "run", tag, ("--backend", backend))
     assert proc.stderr is not None
     proc.send_signal(getattr(signal, sig))
-    rest = proc.stderr.read()
-    assert proc.wait(timeout=60) == 128 + getattr(signal, sig)
-    proc.stderr.close()
+    with proc.stderr:
+        rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 128 + getattr(signal, sig), rest[-3000:]
     assert f"interrupted by {sig}" in rest
     assert run_processes(tag, run_id_for(tag)) == []
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
@@ -455,7 +456,7 @@ def test_every_process_carries_its_title(tmp_path: Path) -> None:
 
 def test_restart_policy_reforks_a_crashed_agent(tmp_path: Path) -> None:
     """`--on-agent-failure restart`: the crashed agent's exit is published, a fresh
-    process takes its place (its own log), and the run ends normally."""
+    process takes its place (its own log), and the run completes, degraded (exit 3)."""
     import queue
 
     from protocol import keys
@@ -487,7 +488,7 @@ def test_restart_policy_reforks_a_crashed_agent(tmp_path: Path) -> None:
             tmp_path / "run",
             env={"LMST_SWARM_FAULT": "agent:2:tick:10", "LMST_SWARM_TEST_TAG": tag},
         )
-    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.returncode == EXIT_DEGRADED, res.stderr[-3000:]  # it had an agent failure
     logs = tmp_path / "run" / "logs"
     assert (logs / "agent-2.restart1.log").is_file(), sorted(p.name for p in logs.iterdir())
     assert not (logs / "agent-2.restart2.log").exists()  # at most --max-restarts

@@ -335,6 +335,40 @@ def test_a_stop_signal_that_an_import_turned_into_another_error_still_stops_the_
         draw_figures(tmp_path, "swarm run")
 
 
+def test_a_stop_signal_that_an_extension_turned_into_another_error_stops_an_inproc_run(
+    recorded: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SIGTERM during an in-process run, raised inside a compiled extension that hands
+    back another exception (seen in CI: status 1 instead of 143): it is the signal."""
+    import os
+    import signal
+    import time
+
+    import deploy.rundir
+    from deploy.supervisor import Interrupted
+
+    def running(*_args: object) -> dict:
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5.0)  # the handler raises before this ends
+        except Interrupted:
+            raise RuntimeError("panicked in the solver") from None
+        return {}
+
+    monkeypatch.setattr(deploy.rundir, "_run_inproc", running)
+    with pytest.raises(Interrupted) as stopped:
+        deploy.rundir._interruptible_inproc(_config(recorded), tmp_path, None)
+    assert stopped.value.signum == signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+
+    def broken(*_args: object) -> dict:
+        raise RuntimeError("a real error")  # no signal: not hidden
+
+    monkeypatch.setattr(deploy.rundir, "_run_inproc", broken)
+    with pytest.raises(RuntimeError, match="a real error"):
+        deploy.rundir._interruptible_inproc(_config(recorded), tmp_path, None)
+
+
 def test_json_infinity_and_nan_in_events_are_skipped(recorded: Path, tmp_path: Path) -> None:
     """json reads NaN and Infinity: a damaged events.jsonl with them had the replay
     raise OverflowError (int(Infinity)) out of the salvage and `swarm report`, or write
