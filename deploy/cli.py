@@ -650,10 +650,18 @@ def _router_access(args: argparse.Namespace) -> Any:
 
 
 def _parse_listen(listen: str) -> tuple[str, str, int]:
+    """(scheme, host, port) of ``--listen``, checked as an endpoint is (a host that is
+    no address was a traceback at the router's open); a UsageError if malformed."""
+    from protocol.transport import parse_endpoints
+
     proto, _, hostport = listen.partition("/")
     host, _, port = hostport.rpartition(":")
     if proto not in ("tcp", "tls") or not host or not port.isdigit():
         raise UsageError(f"--listen {listen!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
+    try:
+        parse_endpoints(listen)
+    except ValueError as exc:
+        raise UsageError(f"--listen {listen}: {str(exc).removeprefix('connect: ')}") from None
     return proto, host, int(port)
 
 
@@ -664,7 +672,14 @@ def cmd_router(args: argparse.Namespace) -> int:
     from protocol.transport import EmbeddedRouter, TransportError
 
     scheme, host, port = _parse_listen(args.listen)
-    connect = args.connect.split(",") if args.connect else ()
+    connect = _endpoints(args.connect) if args.connect else ()
+    given = [flag for flag in ("tls_cert", "tls_key", "tls_ca") if getattr(args, flag)]
+    if given and scheme != "tls" and not any(ep.startswith("tls/") for ep in connect):
+        flags = ", ".join("--" + flag.replace("_", "-") for flag in given)
+        raise UsageError(
+            f"{flags}: for tls/ endpoints, and neither --listen {args.listen} nor --connect "
+            "has one (the router would serve plain TCP): --listen tls/HOST:PORT"
+        )
     try:
         access = _router_access(args)
         if args.show_acl:

@@ -381,6 +381,12 @@ def test_users_refuses_overlapping_agents(capsys: pytest.CaptureFixture[str]) ->
         (["agent", "--connect", CONNECT, "--insecure", *SMALL, "--ids", "2-4"], "no such robot"),
         (["router", "--listen", "garbage"], "--listen"),
         (["router", "--listen", "udp/127.0.0.1:7447"], "--listen"),
+        (["router", "--listen", "tcp/999.0.0.1:17447"], "999.0.0.1 is not an IPv4 address"),
+        (["router", "--connect", "tcp/999.0.0.1:1"], "999.0.0.1 is not an IPv4 address"),
+        (
+            ["router", "--listen", "tcp/127.0.0.1:0", "--tls-cert", "c.pem", "--tls-key", "k.pem"],
+            "--tls-cert, --tls-key: for tls/ endpoints, and neither --listen tcp/127.0.0.1:0",
+        ),
         (["report", "/nonexistent-run"], "/nonexistent-run"),
         (["inject", "--run-id", "x", "--insecure", "--connect", "garbage", "kill", "1"], "garbage"),
         (
