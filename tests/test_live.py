@@ -265,10 +265,13 @@ def test_recording_live_view_publishes_every_channel(tmp_path: Path) -> None:
     assert_refused(port)
 
 
-def test_a_client_that_joins_late_gets_the_configuration(tmp_path: Path) -> None:
+def test_a_client_that_joins_late_gets_the_configuration(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     """/swarm/config is recorded once at t = 0, before any client; a client subscribing
     after 20 ticks still gets it, each of two clients does, and recording.mcap holds the
-    configuration once, on one channel."""
+    configuration once, on one channel. foxglove-sdk's warning about the twin's topic is
+    not in the log (it was in every live run's world.log)."""
     cfg = resolve(config_from_dict(copy.deepcopy(DOC)))
     setup = setup_from_config(cfg)
     port = free_port()
@@ -289,7 +292,11 @@ def test_a_client_that_joins_late_gets_the_configuration(tmp_path: Path) -> None
             while got is None and time.monotonic() < deadline:
                 got = _next_frame(client)
             assert got is not None, "no configuration for a late client"
-            assert got[1] == 0 and json.loads(got[2]) == {"config_json": cfg.to_json()}
+            # at the live clock's time (the last tick's), not t = 0: a client already
+            # there gets it again (foxglove-sdk cannot address one), and its clock must
+            # not jump back
+            assert got[1] == round(0.1 * 19 * 1e9), got[1]
+            assert json.loads(got[2]) == {"config_json": cfg.to_json()}
     finally:
         rec.close()
         for client in clients:
@@ -299,6 +306,8 @@ def test_a_client_that_joins_late_gets_the_configuration(tmp_path: Path) -> None
         configs = [m for _, ch, m in reader.iter_messages() if ch.topic == TOPICS["config"]]
         channels = [c for c in reader.get_summary().channels.values()]
     assert [json.loads(m.data) for m in configs] == [{"config_json": cfg.to_json()}]
+    assert configs[0].log_time == 0
+    assert "already exists" not in caplog.text, caplog.text
     assert [c.topic for c in channels].count(TOPICS["config"]) == 1
     assert all(not c.metadata for c in channels), [c.metadata for c in channels]
 

@@ -81,7 +81,7 @@ import math
 import struct
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -1380,7 +1380,9 @@ class Recording:
         self._server: Any = None
         if live_port:
             try:
-                self._server = _start_live(ctx, live_port, self.path.parent.name, config_json)
+                self._server = _start_live(
+                    ctx, live_port, self.path.parent.name, config_json, self._now_ns
+                )
             except RuntimeError as exc:  # foxglove's FoxgloveError: the port is taken, ...
                 self._writer.close()
                 raise OSError(f"live view on {LIVE_HOST}:{live_port}: {exc}") from exc
@@ -1492,6 +1494,10 @@ class Recording:
                         return
 
     # --- the end -------------------------------------------------------------------
+    def _now_ns(self) -> int:
+        """The simulated time of the last tick recorded, ns (the live view's clock)."""
+        return _ns(self._last_t)
+
     def close(self, summary: dict[str, Any] | None = None) -> None:
         """Write ``summary`` (the world's metrics.json dict, when the run completed),
         close the file (its summary section and footer) and stop the live view.
@@ -1585,20 +1591,35 @@ def _not_live_only(channel: Any) -> bool:
     return channel.metadata.get("lmst_swarm") != _LIVE_ONLY["lmst_swarm"]
 
 
-def _start_live(ctx: foxglove.Context, port: int, name: str, config_json: str) -> Any:
+class _NotTheTwin(logging.Filter):
+    """foxglove-sdk warns that the live view's /swarm/config twin shares its topic with
+    the recorded channel: that is the design (:func:`_start_live`), not a mistake."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return f"topic {TOPICS['config']} already exists" not in record.getMessage()
+
+
+def _start_live(
+    ctx: foxglove.Context, port: int, name: str, config_json: str, now_ns: Callable[[], int]
+) -> Any:
     """foxglove-sdk's WebSocket server on 127.0.0.1:``port`` for the channels of ``ctx``;
-    its clock (the Time capability) is the simulated time of the last tick. What its
-    clients make it log is rate limited (:class:`RateLimited`).
+    its clock (the Time capability) is the simulated time of the last tick (``now_ns``).
+    What its clients make it log is rate limited (:class:`RateLimited`).
 
     /swarm/config is logged once, at t = 0, before a client is likely to be there: the
     server serves its own /swarm/config channel instead (not recorded), on which the
-    configuration is logged again each time a client subscribes to it."""
+    configuration is logged again, at the current time, each time a client subscribes
+    to it. foxglove-sdk sends it to every subscriber (it cannot address one client):
+    at the current time, a client already there sees it again, not its clock jump back."""
     from foxglove.websocket import Capability, ServerListener  # only for a live view
 
     for logger_name in _CLIENT_DRIVEN_LOGGERS:
         logger = logging.getLogger(logger_name)
         if not any(isinstance(f, RateLimited) for f in logger.filters):
             logger.addFilter(RateLimited())
+    context_log = logging.getLogger("foxglove.context")
+    if not any(isinstance(f, _NotTheTwin) for f in context_log.filters):
+        context_log.addFilter(_NotTheTwin())
     config = foxglove.Channel(
         TOPICS["config"], schema=_CONFIG_SCHEMA, metadata=_LIVE_ONLY, context=ctx
     )
@@ -1607,7 +1628,7 @@ def _start_live(ctx: foxglove.Context, port: int, name: str, config_json: str) -
     class _ConfigOnSubscribe(ServerListener):  # type: ignore[misc]
         def on_subscribe(self, client: Any, channel: Any) -> None:
             if channel.id == config.id():
-                config.log(payload, log_time=0)
+                config.log(payload, log_time=now_ns())
 
     def serves(channel: Any) -> bool:  # the recorded /swarm/config is the live one's twin
         return channel.topic != TOPICS["config"] or not _not_live_only(channel)
