@@ -265,15 +265,12 @@ def test_malformed_and_foreign_envelopes_are_each_counted_and_logged_without_a_t
         assert "Traceback" not in log.read_text(), log
 
 
-@pytest.mark.integration
-@pytest.mark.parametrize("clock", ["sim", "realtime"])
-def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(
-    tmp_path: Path, clock: str
-) -> None:
-    """A real router, a world with swarm key A, robot 0's agent with robot keys of A and
-    robot 1's with robot keys derived from another swarm key B. Robot 1's agent is
-    present (liveliness carries no MAC) but can verify nothing, so it never answers: it
-    is failed after its missed deadlines, and the reason says what to check."""
+def _world_and_two_agents(
+    tmp_path: Path, clock: str, world_key: list[str], agent_keys: list[list[str]]
+) -> dict:
+    """A real router, a standalone world (``world_key``: its --swarm-key FILE or
+    --insecure) and the agents of robots 0 and 1 (theirs), --deadline 0.5: the world's
+    metrics.json once it exits with status 3 (a robot failed)."""
     import json
     import subprocess
     import sys
@@ -281,21 +278,18 @@ def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(
     from tests.integration_util import REPO, wait_for
 
     cli = [sys.executable, "-m", "deploy.cli"]
-    for name in ("a.key", "b.key"):
-        assert subprocess.run([*cli, "keygen", str(tmp_path / name)], cwd=REPO).returncode == 0
-    for name, source, ids in (("r0.keys", "a.key", "0"), ("r1.keys", "b.key", "1")):
-        made = [*cli, "keygen", "--from", str(tmp_path / source), "--ids", ids]
-        assert subprocess.run([*made, str(tmp_path / name)], cwd=REPO).returncode == 0
     duration = "1" if clock == "sim" else "6"
     run = ["--run-id", "wrongkeys", "--robots", "2", "--duration", duration, "--seed", "1"]
     out = tmp_path / "run"
     with EmbeddedRouter() as router:
-        common = ["--connect", router.endpoint, *run, "--clock", clock, "--swarm-key"]
-        world_args = [str(tmp_path / "a.key"), "--deadline", "0.5", "--out", str(out)]
+        common = ["--connect", router.endpoint, *run, "--clock", clock]
+        world_args = [*world_key, "--deadline", "0.5", "--out", str(out)]
         roles = [
             [*cli, "world", *common, *world_args],
-            [*cli, "agent", *common, str(tmp_path / "r0.keys"), "--ids", "0"],
-            [*cli, "agent", *common, str(tmp_path / "r1.keys"), "--ids", "1"],
+            *(
+                [*cli, "agent", *common, *keys, "--ids", str(i)]
+                for i, keys in enumerate(agent_keys)
+            ),
         ]
         logs = [tmp_path / f"role-{i}.log" for i in range(len(roles))]
         procs = []
@@ -310,7 +304,39 @@ def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(
                 if p.poll() is None:
                     p.kill()
                 p.wait(timeout=30)
-    metrics = json.loads((out / "metrics.json").read_text())
+    return json.loads((out / "metrics.json").read_text())
+
+
+def _keygen(tmp_path: Path, name: str, source: str = "", ids: str = "") -> list[str]:
+    """``swarm keygen`` of ``name`` (robot keys of ``source`` for ``ids``, if given):
+    the --swarm-key flag that uses it."""
+    import subprocess
+    import sys
+
+    from tests.integration_util import REPO
+
+    made = [sys.executable, "-m", "deploy.cli", "keygen"]
+    made += ["--from", str(tmp_path / source), "--ids", ids] if source else []
+    assert subprocess.run([*made, str(tmp_path / name)], cwd=REPO).returncode == 0
+    return ["--swarm-key", str(tmp_path / name)]
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("clock", ["sim", "realtime"])
+def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(
+    tmp_path: Path, clock: str
+) -> None:
+    """A real router, a world with swarm key A, robot 0's agent with robot keys of A and
+    robot 1's with robot keys derived from another swarm key B. Robot 1's agent is
+    present (liveliness carries no MAC) but can verify nothing, so it never answers: it
+    is failed after its missed deadlines, and the reason says what to check."""
+    world_key = _keygen(tmp_path, "a.key")
+    _keygen(tmp_path, "b.key")
+    agents = [
+        _keygen(tmp_path, "r0.keys", "a.key", "0"),
+        _keygen(tmp_path, "r1.keys", "b.key", "1"),
+    ]
+    metrics = _world_and_two_agents(tmp_path, clock, world_key, agents)
     (failure,) = metrics["agent_failures"]
     assert failure["robot"] == 1, failure
     if clock == "sim":
@@ -319,3 +345,16 @@ def test_an_agent_with_another_swarms_robot_keys_is_failed_with_a_hint(
         assert "sent no command for 0.5 s (the deadline, wall clock)" in failure["reason"]
         assert metrics["degraded"] is True and failure["t"] < 2.0, failure
     assert "another swarm key" in failure["reason"], failure
+
+
+@pytest.mark.integration
+def test_an_authenticated_agent_of_an_insecure_world_is_failed_with_a_hint(
+    tmp_path: Path,
+) -> None:
+    """A world started --insecure and robot 1's agent with robot keys: the world reads
+    none of its sealed messages, and the reason said only "hung? a deadline too short?"."""
+    agents = [["--insecure"], _keygen(tmp_path, "r1.keys")]
+    metrics = _world_and_two_agents(tmp_path, "sim", ["--insecure"], agents)
+    (failure,) = metrics["agent_failures"]
+    assert failure["robot"] == 1, failure
+    assert "authenticated (a swarm key) while this world runs --insecure" in failure["reason"]

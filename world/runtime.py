@@ -909,7 +909,9 @@ class WorldRuntime:
         short = f"a deadline of {self.deadline_s:g} s too short for a step"
         if self.keyring is None:
             return (
-                f"; its agent, though present, never sent a command (hung from the start? {short}?)"
+                "; its agent, though present, never sent a command (hung from the start? its "
+                "messages authenticated (a swarm key) while this world runs --insecure? "
+                f"{short}?)"
             )
         # Its token is up (tokens carry no MAC) but nothing it sent verified, or it could
         # not verify the world's states: the usual cause is an agent host given robot
