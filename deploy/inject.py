@@ -222,6 +222,24 @@ def _from_run_dir(args: argparse.Namespace) -> None:
         args.credentials = str(cred)
 
 
+def _check_operator(access: Any) -> None:
+    """A ValueError when the credentials are another process's under the swarm's naming
+    (an agent's, the world's): a router with --acl lets only the operator publish
+    ctl/inject, and the injection waited out its timeout for an acknowledgement. A user
+    the naming does not know is left to the router."""
+    from protocol.access import OPERATOR, principal_of
+
+    if access is None or access.credentials is None:
+        return
+    user = access.credentials.user
+    principal = principal_of(user)
+    if principal is not None and principal.kind != OPERATOR:
+        raise ValueError(
+            f"--credentials: user {user!r} is not the operator's (user {OPERATOR!r}, "
+            "keys/operator.cred of the run): its router would refuse the injection"
+        )
+
+
 def _ended(args: argparse.Namespace) -> Path | None:
     """The metrics.json of the run directory if the run has ended, else None. A run
     writes it last (its world, or the launcher for a run that failed), and a new run into
@@ -416,6 +434,7 @@ def cmd_inject(args: argparse.Namespace) -> int:
         from protocol.access import ClientAccess
 
         access = ClientAccess.from_files(args.credentials or "", args.tls_ca or "")
+        _check_operator(access)
     except ValueError as exc:  # AccessError and AuthError too
         print(f"swarm inject: {exc}", file=sys.stderr)
         return 2

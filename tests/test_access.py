@@ -844,8 +844,9 @@ def test_swarm_run_secure_end_to_end(tmp_path: Path) -> None:
                 op.publish(f"{k}/{key}", b"garbage")
             op.wait_matching(f"{k}/ctl/inject")
             op.publish(f"{k}/ctl/inject", b"garbage")
-        # `swarm inject` with the run directory's operator credentials is applied; with
-        # an agent's (its put on ctl/inject denied by the router) it is not, in one line.
+        # `swarm inject` with the run directory's operator credentials is applied; an
+        # agent's (whose put on ctl/inject the router denies) are refused at once, in one
+        # line (it waited out the timeout for an acknowledgement).
         from tests.integration_util import run_cli
 
         inject = ["inject", "--run-id", run_id, "--run-dir", str(out), "--timeout", "3"]
@@ -853,10 +854,9 @@ def test_swarm_run_secure_end_to_end(tmp_path: Path) -> None:
         assert res.returncode == 0 and "applied at tick" in res.stdout, res
         agent_cred = str(out / "keys" / "agent-0.cred")
         res = run_cli([*inject, "--credentials", agent_cred, "loss", "0.05"], timeout=60)
-        assert res.returncode == 1, res
-        assert res.stderr.startswith(f"swarm inject: run {run_id!r}"), res.stderr
-        assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr, res.stderr
-        assert "may not publish ctl/inject" in res.stderr, res.stderr  # what to check
+        assert res.returncode == 2, res
+        assert res.stderr.startswith("swarm inject: --credentials: user 'agent-0'"), res.stderr
+        assert res.stderr.count("\n") == 1 and "is not the operator's" in res.stderr, res.stderr
         drained = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
         drained.start()
         assert proc.wait(timeout=240) == 0, "".join(lines)

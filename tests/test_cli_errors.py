@@ -230,6 +230,20 @@ def test_credentials_of_another_process_are_refused_before_anything_starts(
     assert words in _fails(argv, capsys)
 
 
+@pytest.mark.parametrize("user", ["agent-0", "world"])
+def test_inject_with_credentials_that_are_not_the_operators_is_refused_at_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], user: str
+) -> None:
+    """A router with --acl lets only the operator publish ctl/inject: another process's
+    credentials waited out the timeout, then said no acknowledgement came."""
+    from protocol.access import Credentials, write_credentials
+
+    cred = write_credentials(tmp_path / "c.cred", Credentials.generate(user))
+    argv = ["inject", "--run-id", "x", "--insecure", "--connect", CONNECT]
+    err = _fails([*argv, "--credentials", str(cred), "kill", "1"], capsys)
+    assert f"--credentials: user {user!r} is not the operator's (user 'operator'" in err, err
+
+
 @pytest.mark.parametrize("run_id", ["tf-dot.x", "x" * 65, "a b"])
 def test_a_run_id_is_taken_as_given_or_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], run_id: str
