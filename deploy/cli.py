@@ -180,8 +180,18 @@ def _live_port_taken(port: int, command: str) -> bool:
     return False
 
 
+def _not_both_key_and_insecure(args: argparse.Namespace) -> None:
+    """A UsageError for --swarm-key FILE with --insecure: the key was ignored."""
+    if args.insecure and args.swarm_key:
+        raise UsageError(
+            f"--swarm-key {args.swarm_key} and --insecure: an unauthenticated run uses no "
+            "key; give one or the other"
+        )
+
+
 def _key_path(args: argparse.Namespace) -> str:
     """The key file of a single role, or "" for --insecure (a clear error if neither)."""
+    _not_both_key_and_insecure(args)
     if args.insecure:
         return ""
     if not args.swarm_key:
@@ -368,7 +378,10 @@ def cmd_run(args: argparse.Namespace, zygote: Zygote | None = None) -> int:
         )
     if args.live and cfg.backend == "inproc":
         raise UsageError("--live is served by the world process: not with --backend inproc")
-    if args.swarm_key and not args.insecure:
+    if args.secure and cfg.backend == "inproc":
+        raise UsageError("--secure is the embedded router's: not with --backend inproc (none)")
+    _not_both_key_and_insecure(args)
+    if args.swarm_key:
         _swarm_key_file(args.swarm_key)
     _tls_ca(args.tls_ca)
     if _live_port_taken(args.live, "run"):

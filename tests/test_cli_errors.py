@@ -396,6 +396,12 @@ def test_users_refuses_overlapping_agents(capsys: pytest.CaptureFixture[str]) ->
         (["router", "--listen", "garbage"], "--listen"),
         (["router", "--listen", "udp/127.0.0.1:7447"], "--listen"),
         (["router", "--listen", "tcp/999.0.0.1:17447"], "999.0.0.1 is not an IPv4 address"),
+        ([*RUN, "--insecure", "--swarm-key", "k.key"], "--swarm-key k.key and --insecure"),
+        ([*RUN, "--secure"], "--secure is the embedded router's: not with --backend inproc"),
+        (
+            ["world", "--connect", CONNECT, "--insecure", "--swarm-key", "k.key", *SMALL],
+            "--swarm-key k.key and --insecure",
+        ),
         (["router", "--connect", "tcp/999.0.0.1:1"], "999.0.0.1 is not an IPv4 address"),
         (
             ["router", "--listen", "tcp/127.0.0.1:0", "--tls-cert", "c.pem", "--tls-key", "k.pem"],
