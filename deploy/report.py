@@ -582,9 +582,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"swarm report: {exc}", file=sys.stderr)
         return 1
-    reason = str(metrics.get("incomplete_reason", "")).splitlines()  # may end in log lines
-    state = "complete" if metrics["complete"] else f"INCOMPLETE ({reason[0] if reason else '?'})"
+    from deploy.rundir import run_status  # the summary's status line: one definition
     from deploy.ui import say
+
+    state = run_status(metrics)
 
     say(
         f"swarm report {run_dir}: {state}; {metrics.get('ticks')} ticks, "

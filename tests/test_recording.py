@@ -366,13 +366,14 @@ def test_swarm_report_says_what_it_did_not_recover(
     args = parser.parse_args(["report", str(cut), "--no-figures"])
     assert args.func(args) == 0
     head, missing = capsys.readouterr().out.splitlines()
-    assert "INCOMPLETE (recording ends at t = " in head
+    assert "INCOMPLETE: recording ends at t = " in head
     assert missing.startswith("  not recovered: ") and "bad_messages" in missing
     m = json.loads((cut / "metrics.json").read_text())
     (cut / "metrics.json").write_text(json.dumps({**m, "incomplete_reason": reason}))
     assert args.func(args) == 0
     head = capsys.readouterr().out.splitlines()[0]
-    assert "INCOMPLETE (world died: status -9; last lines of world.log:)" in head, head
+    # one line, as the run's summary says it (the log's lines were cut to "world.log:)")
+    assert "INCOMPLETE: world died: status -9 (see world.log); " in head, head
 
 
 def test_cut_recordings_read_up_to_the_cut(run: Run, tmp_path: Path) -> None:
