@@ -444,6 +444,8 @@ def _check_pem(path: Path, name: str) -> None:
             raise AccessError(f"{what}: an encrypted key; zenoh reads only unencrypted ones")
         wanted = "a private key" if name == "key" else "a certificate"
         raise AccessError(f"{what}: not a PEM file with {wanted} in it")
+    if name == "key":  # as the swarm's keys and credentials are (certificates are public)
+        _warn_if_open(path, "TLS key")
 
 
 @dataclass(frozen=True)

@@ -541,6 +541,18 @@ def test_tls_files_that_are_not_pem_are_refused_by_name(
     TlsFiles(ca=str(files["ca"]), cert=str(files["cert"]), key=str(files["key"]))  # good ones
 
 
+def test_a_tls_key_open_to_others_is_used_with_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """As a swarm key, credentials or users file open to others are (it said nothing)."""
+    ca, cert, key = _self_signed(tmp_path)
+    TlsFiles(ca=str(ca), cert=str(cert), key=str(key))
+    assert "open to others" not in caplog.text  # mode 0600, and certificates are public
+    os.chmod(key, 0o644)
+    TlsFiles(ca=str(ca), cert=str(cert), key=str(key))
+    assert f"TLS key {key} is open to others (mode 0644)" in caplog.text, caplog.text
+
+
 @pytest.mark.integration
 def test_swarm_router_and_roles_refuse_bad_tls_files_in_one_line(tmp_path: Path) -> None:
     from tests.integration_util import run_cli
