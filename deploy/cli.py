@@ -609,6 +609,9 @@ def cmd_users(args: argparse.Namespace) -> int:
         names = [WORLD, OPERATOR, *(agent_user(ids) for ids in groups)]
         names += [f"router-{name}" for name in args.routers]
         names += [LAUNCHER] if args.launcher else []
+        if twice := sorted({n for n in names if names.count(n) > 1}):
+            # before DIR is made: a refused command left it behind, empty
+            raise AccessError(f"users: {', '.join(twice)} given twice (a --router NAME twice?)")
         if (out / "users").exists() and not args.force:
             raise AccessError(f"{out / 'users'} exists (--force to overwrite)")
         creds = [Credentials.generate(name) for name in names]

@@ -340,6 +340,10 @@ def test_users_checks_every_target_before_writing_any(
     assert "operator.cred" in err
     assert sorted(p.name for p in (tmp_path / "access").iterdir()) == ["operator.cred"]
     assert "empty" in _fails(["users", "", "--agents", "0-3"], capsys)
+    # a user twice is refused before the directory is made (it was left behind, empty)
+    argv = ["users", str(tmp_path / "new"), "--agents", "0-3", "--router", "m", "--router", "m"]
+    assert "router-m given twice" in _fails(argv, capsys)
+    assert not (tmp_path / "new").exists()
 
 
 def test_keygen_refuses_what_is_not_a_regular_file(
