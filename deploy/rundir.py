@@ -194,7 +194,8 @@ def run_swarm(
         if cfg.backend == "inproc":
             if zygote is not None:
                 zygote.stop()  # not needed after all (the scenario chose inproc)
-            metrics = _interruptible_inproc(cfg, out, progress)
+            with _signals_interrupt():
+                metrics = _run_inproc(cfg, out, progress)
         else:
             key = None if insecure else (swarm_key or _new_swarm_key(out))
             metrics = asyncio.run(
@@ -308,23 +309,20 @@ def draw_figures(out: Path, command: str) -> int | None:
     drawn, or a stop signal came (returned; the drawing and its second interpreter are
     ended, and ``swarm report`` draws them later)."""
     from deploy.figures import IDLE_JOBS, make_run_figures
+    from deploy.supervisor import Interrupted
 
-    fired = _Held()
     try:
-        with _signals_interrupt(fired):
+        with _signals_interrupt():
             make_run_figures(out, jobs=IDLE_JOBS)
-    except Exception as exc:  # Interrupted, or what an import it hit made of it
-        if fired.signum is None:
-            if not isinstance(exc, ValueError | OSError):
-                raise
-            print(f"{command}: figures not written: {exc}", file=sys.stderr)
-            return None
+    except Interrupted as exc:
         print(
-            f"{command}: interrupted by {signal.Signals(fired.signum).name} while drawing "
-            f"the figures; the run's outputs are written (`swarm report {out}` draws them)",
+            f"{command}: {exc} while drawing the figures; the run's outputs are written "
+            f"(`swarm report {out}` draws them)",
             file=sys.stderr,
         )
-        return fired.signum
+        return exc.signum
+    except (ValueError, OSError) as exc:
+        print(f"{command}: figures not written: {exc}", file=sys.stderr)
     return None
 
 
@@ -448,45 +446,33 @@ def signals_held() -> Iterator[_Held]:
 
 
 @contextlib.contextmanager
-def _signals_interrupt(fired: _Held | None = None) -> Iterator[None]:
+def _signals_interrupt() -> Iterator[None]:
     """Within: SIGINT, SIGTERM and SIGHUP raise :class:`deploy.launcher.Interrupted` in this
     (the main) thread, so that an in-process run stopped by either is salvaged as the
-    distributed one is (its launcher turns them into Interrupted too). ``fired`` notes
-    the signal too: raised inside a C extension's import, Interrupted comes out as
-    another exception (``ImportError: initialization failed``)."""
+    distributed one is (its launcher turns them into Interrupted too). Raised inside a
+    compiled extension (an import's, the solver's), Interrupted can come out as another
+    exception (``ImportError: initialization failed``; CI saw status 1 instead of 143):
+    whatever escapes the block once a stop signal came is that signal."""
     from deploy.roles import STOP_SIGNALS
     from deploy.supervisor import Interrupted
 
+    fired = _Held()
+
     def stop(signum: int, _frame: object) -> None:
-        if fired is not None and fired.signum is None:
+        if fired.signum is None:
             fired.signum = signum
         raise Interrupted(signum)
 
     before = {sig: signal.signal(sig, stop) for sig in STOP_SIGNALS}
     try:
         yield
+    except Exception as exc:
+        if fired.signum is None or isinstance(exc, Interrupted):
+            raise
+        raise Interrupted(fired.signum) from exc
     finally:
         for sig, handler in before.items():
             signal.signal(sig, handler)
-
-
-def _interruptible_inproc(
-    cfg: SwarmConfig, out: Path, progress: Callable[..., None] | None
-) -> dict[str, Any]:
-    """:func:`_run_inproc`, a stop signal raising Interrupted. Raised inside a compiled
-    extension (the solver's, an import's), Interrupted can come out as another exception
-    (seen in CI: exit 1 instead of 143): whatever escapes once a stop signal came is the
-    signal."""
-    from deploy.supervisor import Interrupted
-
-    fired = _Held()
-    with _signals_interrupt(fired):
-        try:
-            return _run_inproc(cfg, out, progress)
-        except Exception as exc:
-            if fired.signum is None or isinstance(exc, Interrupted):
-                raise
-            raise Interrupted(fired.signum) from exc
 
 
 def _run_inproc(

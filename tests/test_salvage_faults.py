@@ -335,6 +335,14 @@ def test_a_stop_signal_that_an_import_turned_into_another_error_still_stops_the_
         draw_figures(tmp_path, "swarm run")
 
 
+def _run_inproc_interruptibly(cfg: SwarmConfig, out: Path) -> dict:
+    """The in-process run as `swarm run` runs it: under deploy.rundir's stop signals."""
+    import deploy.rundir
+
+    with deploy.rundir._signals_interrupt():
+        return deploy.rundir._run_inproc(cfg, out, None)
+
+
 def test_a_stop_signal_that_an_extension_turned_into_another_error_stops_an_inproc_run(
     recorded: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -357,7 +365,7 @@ def test_a_stop_signal_that_an_extension_turned_into_another_error_stops_an_inpr
 
     monkeypatch.setattr(deploy.rundir, "_run_inproc", running)
     with pytest.raises(Interrupted) as stopped:
-        deploy.rundir._interruptible_inproc(_config(recorded), tmp_path, None)
+        _run_inproc_interruptibly(_config(recorded), tmp_path)
     assert stopped.value.signum == signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
 
@@ -366,7 +374,7 @@ def test_a_stop_signal_that_an_extension_turned_into_another_error_stops_an_inpr
 
     monkeypatch.setattr(deploy.rundir, "_run_inproc", broken)
     with pytest.raises(RuntimeError, match="a real error"):
-        deploy.rundir._interruptible_inproc(_config(recorded), tmp_path, None)
+        _run_inproc_interruptibly(_config(recorded), tmp_path)
 
 
 def test_json_infinity_and_nan_in_events_are_skipped(recorded: Path, tmp_path: Path) -> None:
