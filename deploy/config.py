@@ -33,8 +33,6 @@ CLOCKS = ("sim", "realtime")
 FAILURE_POLICIES = ("continue", "restart", "fail")
 BACKENDS = ("zenoh", "inproc")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-#: the index that world.events' messages begin with: "[i] (kind): ..." once "events" is off
-_EVENT_AT = re.compile(r"^\[(\d+)\]")
 #: what a scenario name keeps (the CLI maps "." to "_" when it builds the run id)
 _NAME_UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
 #: the longest scenario name: the default run id "<name>-<date>-<time>-<pid>" fits in 64
@@ -877,13 +875,10 @@ def _check_events(
     except ValueError as exc:
         raise ConfigError(f"[channel]: {exc}") from exc
     try:
-        parse_events(list(events), n_robots=n_robots, channel=base)
+        parse_events(list(events), n_robots=n_robots, channel=base, numbers=numbers)
     except ValueError as exc:
         # parse_events says "events[i] (kind): ..." or "events: ...": the scenario's [[events]]
-        text = str(exc).removeprefix("events")
-        if numbers:
-            text = _EVENT_AT.sub(lambda m: f"[{numbers[int(m[1])]}]", text, count=1)
-        raise ConfigError(f"[[events]]{text}") from exc
+        raise ConfigError(f"[[events]]{str(exc).removeprefix('events')}") from exc
 
 
 def events_within(cfg: SwarmConfig, n_robots: int) -> SwarmConfig:

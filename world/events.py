@@ -443,10 +443,11 @@ def parse_events(
     tables: Sequence[Mapping[str, Any]],
     n_robots: int | None = None,
     channel: ChannelConfig | None = None,
+    numbers: Sequence[int] = (),
 ) -> EventSchedule:
     """EventSchedule from a list of event tables (:func:`resolve_events`); ValueError says
     "events[i] (type): field: ..." or "events: ..." for a schedule that cannot be."""
-    events = resolve_events(tables, n_robots, channel)
+    events = resolve_events(tables, n_robots, channel, numbers)
     try:
         return EventSchedule(events, n_robots=n_robots)
     except ValueError as exc:
@@ -457,9 +458,11 @@ def resolve_events(
     tables: Sequence[Mapping[str, Any]],
     n_robots: int | None = None,
     channel: ChannelConfig | None = None,
+    numbers: Sequence[int] = (),
 ) -> list[Event]:
     """The events of a list of event tables, in table order; ValueError says
-    "events[i] (type): field: ...".
+    "events[i] (type): field: ...", ``i`` the table's index, or ``numbers[i]`` if given
+    (its index in a scenario file that had more events).
 
     With `n_robots`, every robot id an event names (kill, restart, a blackout's robots, a
     partition's groups) must be below it: "events[2] (partition): names robot 100, but
@@ -471,24 +474,28 @@ def resolve_events(
         raise ValueError("events: expected a list of tables")
     events: list[Event | None] = []
     changes: list[tuple[float, int]] = []  # (t, index) of the channel changes
+
+    def at(i: int) -> int:
+        return numbers[i] if numbers else i
+
     for i, table in enumerate(tables):
         if _kind(table) == ChannelChange.type and "channel" in table:
             # Everything but its channel now; the channel once the changes before it are known.
-            t = _event_or_error(i, {**table, "channel": {}}, None).time
+            t = _event_or_error(at(i), {**table, "channel": {}}, None).time
             changes.append((t, i))
             events.append(None)
             continue
-        event = _event_or_error(i, table, None)
+        event = _event_or_error(at(i), table, None)
         beyond = [r for r in _robots_of(event) if n_robots is not None and r >= n_robots]
         if beyond and n_robots is not None:
             raise ValueError(
-                f"events[{i}] ({_kind(table)}): names robot {beyond[0]}, but the run has "
+                f"events[{at(i)}] ({_kind(table)}): names robot {beyond[0]}, but the run has "
                 f"{n_robots} robots (0-{n_robots - 1})"
             )
         events.append(event)
     in_force = channel
     for _t, i in sorted(changes):
-        change = _event_or_error(i, tables[i], in_force)
+        change = _event_or_error(at(i), tables[i], in_force)
         in_force = change.config
         events[i] = change
     return [e for e in events if e is not None]
