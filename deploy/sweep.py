@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import dataclasses
 import itertools
 import json
 import logging
@@ -675,28 +674,21 @@ def _table_of(doc: dict[str, Any], key: str) -> dict[str, Any]:
 def _check_model_key(doc: Mapping[str, Any], name: str, key: str) -> None:
     """A StudyError, saying how a study sets the model, for a channel key of another
     loss model than the case's (channel.p_gb on a scenario without loss)."""
-    from world.channel import Bernoulli, DistanceLoss, GilbertElliott, NoLoss
+    from world.channel import loss_model_of, required_keys
 
     section, _, param = key.partition(".")
-    if section != "channel" or param in ("loss", *_CHANNEL_DELAY):
-        return
+    owner = loss_model_of(param) if section == "channel" else None
     channel = doc.get("channel")
-    model = channel.get("loss", "none") if isinstance(channel, dict) else "none"
-    models = (NoLoss, Bernoulli, GilbertElliott, DistanceLoss)
-    owners = [m for m in models if param in {f.name for f in fields(m)}]
-    if not owners or model in {m.name for m in owners} or model not in {m.name for m in models}:
+    channel = channel if isinstance(channel, dict) else {}
+    model = channel.get("loss", "none")
+    if owner is None or model == owner or required_keys(model) is None:
         return  # a key of no model, or one the case's model has: the config's to judge
-    owner = owners[0]
-    others = [
-        f"channel.{f.name}=…"
-        for f in fields(owner)
-        if f.name != param and f.default is dataclasses.MISSING and f.name not in channel
-    ]
+    needs = required_keys(owner) or ()
+    others = [f"channel.{k}=…" for k in needs if k != param and k not in channel]
     raise StudyError(
-        f"{key}: a key of loss model {owner.name!r}, and the channel of scenario {name!r} "
-        f"is {model!r}: sweep it on a scenario whose [channel] has loss = "
-        f'"{owner.name}" (--scenario FILE), or set that model in every case too: '
-        f"--sweep channel.loss={owner.name}"
+        f"{key}: a key of loss model {owner!r}, and the channel of scenario {name!r} "
+        f'is {model!r}: sweep it on a scenario whose [channel] has loss = "{owner}" '
+        f"(--scenario FILE), or set that model in every case too: --sweep channel.loss={owner}"
         + "".join(f" --sweep {o}" for o in others)
         + " (docs/studies.md)"
     )

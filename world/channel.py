@@ -175,6 +175,20 @@ _OPTIONAL: dict[str, tuple[str, ...]] = {
     "distance": ("exponent",),
 }
 _DELAY_KEYS = ("delay_s", "jitter_s")
+#: every key a [channel] table may hold, whatever its model
+_EVERY_KEY = frozenset(
+    {"loss", *_DELAY_KEYS, *(k for m in _LOSS_MODELS for k in _REQUIRED[m] + _OPTIONAL[m])}
+)
+
+
+def loss_model_of(key: str) -> str | None:
+    """The loss model whose parameter ``key`` is (``p_gb``: ``gilbert_elliott``), else None."""
+    return next((m for m in sorted(_LOSS_MODELS) if key in _REQUIRED[m] + _OPTIONAL[m]), None)
+
+
+def required_keys(model: object) -> tuple[str, ...] | None:
+    """The parameters loss model ``model`` needs (None: no such model)."""
+    return _REQUIRED.get(model) if isinstance(model, str) else None
 
 
 @dataclass(frozen=True)
@@ -226,16 +240,14 @@ class ChannelConfig:
         allowed = {"loss", *_DELAY_KEYS, *_REQUIRED[name], *_OPTIONAL[name]}
         unknown = sorted(str(k) for k in d if k not in allowed)
         if unknown:
-            every = {"loss", *_DELAY_KEYS, *(k for m in _LOSS_MODELS for k in _REQUIRED[m])}
-            every |= {k for m in _LOSS_MODELS for k in _OPTIONAL[m]}
             # A key no model has comes first: a typo of "loss" ("los") leaves the model
             # "none", and the parameters meant for it are unknown too, but not the news.
-            key = next((k for k in unknown if k not in every), unknown[0])
-            owners = [m for m in sorted(_LOSS_MODELS) if key in _REQUIRED[m] + _OPTIONAL[m]]
-            if owners:
-                hint = f' (a key of {owners[0]!r}: set loss = "{owners[0]}" too)'
+            key = next((k for k in unknown if k not in _EVERY_KEY), unknown[0])
+            owner = loss_model_of(key)
+            if owner is not None:
+                hint = f' (a key of {owner!r}: set loss = "{owner}" too)'
             else:
-                near = difflib.get_close_matches(key, sorted(every), n=1)
+                near = difflib.get_close_matches(key, sorted(_EVERY_KEY), n=1)
                 hint = f" (did you mean {near[0]!r}?)" if near else ""
             raise ValueError(f"{key}: unknown key for loss model {name!r}{hint}")
         for key in _REQUIRED[name]:
