@@ -216,29 +216,12 @@ def _checked_role(spec: RoleSpec) -> RoleSpec:
 
 
 def _check_user(spec: RoleSpec, user: str) -> None:
-    """A UsageError when the credentials' user is another process's under the swarm's
-    naming (protocol.access.principal_of): a router with --acl would let the role do
-    nothing it must (agent-0-2's credentials for robots 3-4 made the world wait for
-    robots "not present", with no word of the credentials). A user the naming does
-    not know is left to the router."""
-    from protocol.access import principal_of
+    """A UsageError when the credentials' user is another process's (protocol.access
+    wrong_user)."""
+    from protocol.access import wrong_user
 
-    principal = principal_of(user)
-    if principal is None:
-        return
-    what = f"--credentials: user {user!r}"
-    if spec.role == "world" and principal.kind != "world":
-        raise UsageError(f"{what} is not the world's (user 'world'): its router would refuse it")
-    if spec.role == "agent":
-        if principal.kind != "agent":
-            raise UsageError(f"{what} is not an agent process's (agent-<ids>)")
-        if not set(spec.ids) <= set(principal.ids):
-            raise UsageError(
-                f"{what} acts for robots {roles.compact_ids(principal.ids)} only, not for "
-                f"{roles.compact_ids(sorted(set(spec.ids) - set(principal.ids)))} of --ids "
-                f"{roles.compact_ids(spec.ids)} (the credentials of `swarm users ... --agents "
-                f"{roles.compact_ids(spec.ids)}`)"
-            )
+    if (problem := wrong_user(user, spec.role, spec.ids)) is not None:
+        raise UsageError(problem)
 
 
 def _swarm_key_file(path: str) -> None:

@@ -223,21 +223,13 @@ def _from_run_dir(args: argparse.Namespace) -> None:
 
 
 def _check_operator(access: Any) -> None:
-    """A ValueError when the credentials are another process's under the swarm's naming
-    (an agent's, the world's): a router with --acl lets only the operator publish
-    ctl/inject, and the injection waited out its timeout for an acknowledgement. A user
-    the naming does not know is left to the router."""
-    from protocol.access import OPERATOR, principal_of
+    """A ValueError when the credentials are another process's (an agent's, the
+    world's): a router with --acl lets only the operator publish ctl/inject."""
+    from protocol.access import OPERATOR, wrong_user
 
-    if access is None or access.credentials is None:
-        return
-    user = access.credentials.user
-    principal = principal_of(user)
-    if principal is not None and principal.kind != OPERATOR:
-        raise ValueError(
-            f"--credentials: user {user!r} is not the operator's (user {OPERATOR!r}, "
-            "keys/operator.cred of the run): its router would refuse the injection"
-        )
+    user = access.credentials.user if access is not None and access.credentials else None
+    if user is not None and (problem := wrong_user(user, OPERATOR)) is not None:
+        raise ValueError(problem)
 
 
 def _ended(args: argparse.Namespace) -> Path | None:

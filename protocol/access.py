@@ -415,6 +415,32 @@ def acl_config(
 # -------------------------------------------------------------------------------- TLS
 
 
+def wrong_user(user: str, role: str, ids: Sequence[int] = ()) -> str | None:
+    """Why ``user``'s credentials are another process's under the swarm's naming
+    (:func:`principal_of`) for a ``role`` (``world``, ``agent`` of robots ``ids``,
+    ``operator``: `swarm inject`), or None. A router with --acl would let such a process
+    do nothing it must (agent-0-2's credentials for robots 3-4 made the world wait for
+    robots "not present"; an agent's for `swarm inject` waited out its timeout). A user
+    the naming does not know is left to the router."""
+    principal = principal_of(user)
+    if principal is None:
+        return None
+    what = f"--credentials: user {user!r}"
+    if role in (WORLD, OPERATOR) and principal.kind != role:
+        return f"{what} is not the {role}'s (user {role!r}): its router would refuse it"
+    if role == "agent":
+        if principal.kind != "agent":
+            return f"{what} is not an agent process's (agent-<ids>)"
+        if not set(ids) <= set(principal.ids):
+            return (
+                f"{what} acts for robots {compact_ids(principal.ids)} only, not for "
+                f"{compact_ids(sorted(set(ids) - set(principal.ids)))} of --ids "
+                f"{compact_ids(ids)} (the credentials of `swarm users ... --agents "
+                f"{compact_ids(ids)}`)"
+            )
+    return None
+
+
 #: what a PEM file of each kind must hold: zenoh (rustls) reads certificates and
 #: unencrypted private keys (PKCS#8, PKCS#1 RSA, SEC1 EC) and ignores anything else
 _PEM_BEGIN: Final = {
