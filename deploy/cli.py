@@ -449,7 +449,12 @@ def cmd_world(args: argparse.Namespace) -> int:
     _writable_dir(out, "--out")
     if not args.config or not recorded.exists():
         _write_config(cfg, recorded)
-    from deploy.rundir import degraded_exit, signals_held, write_partial_outputs  # before a signal
+    from deploy.rundir import (  # loaded before a signal
+        degraded_exit,
+        read_json,
+        signals_held,
+        write_partial_outputs,
+    )
 
     with claim_run_dir(out, "world"):
         try:
@@ -466,8 +471,6 @@ def cmd_world(args: argparse.Namespace) -> int:
             reason = ended or roles.terminated_by() or "the world failed"
             write_partial_outputs(cfg, out, reason, False, quiet=True, command="swarm world")
     if status == 0:  # complete: with faults (an agent lost, the router gone) it says so
-        from deploy.study_exec import read_json
-
         return degraded_exit(read_json(out / "metrics.json") or {}, "swarm world")
     return status
 

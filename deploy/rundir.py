@@ -52,6 +52,16 @@ def dir_problem(path: Path, flag: str) -> str | None:
 #: agent failed, the router went away): its outputs are whole, its conditions were not
 EXIT_DEGRADED = 3
 
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    """A JSON object from ``path``; None if it is missing or not a JSON object."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
 #: the endpoints a run's clients connect to, one per line: the embedded router's port
 #: is chosen at random, and `swarm inject` finds it here
 CONNECT_FILE = "connect.txt"

@@ -352,10 +352,7 @@ def _execute(plan: Plan, todo: list, out: Path, quiet: bool, kept: int) -> None:
     with StudyProgress(len(plan.runs), enabled=not quiet, done=kept) as progress:
 
         def done(case: Any, status: str) -> None:
-            if status == "ok":
-                detail = _degraded_note(out, case)
-            else:
-                detail = f" [{status}{_reason_of(out, case)}]"
+            detail = _detail(out, case, status)
             progress.case_done(status == "ok", f"case {case.index} {case.label}{detail}")
 
         if spec.executor == "dask":
@@ -391,22 +388,19 @@ def _planning_progress(clock: Callable[[], float] | None = None) -> Callable[[in
     return report
 
 
-def _degraded_note(out: Path, case: Any) -> str:
-    """``" [degraded]"`` for a case that completed with faults (its run exited 3)."""
+def _detail(out: Path, case: Any, status: str) -> str:
+    """What the progress line adds to a case, from its manifest: ``" [degraded]"`` for
+    one that completed with faults (its run exited 3), ``" [status: why]"`` for one that
+    failed."""
     from deploy.rundir import EXIT_DEGRADED
     from deploy.study_exec import MANIFEST, case_dir, read_json
 
     manifest = read_json(case_dir(out, case.id) / MANIFEST) or {}
-    return " [degraded]" if manifest.get("returncode") == EXIT_DEGRADED else ""
-
-
-def _reason_of(out: Path, case: Any) -> str:
-    """``": <why>"`` of a case that failed, from its manifest (empty if none is kept)."""
-    from deploy.study_exec import MANIFEST, case_dir, read_json
-
-    manifest = read_json(case_dir(out, case.id) / MANIFEST) or {}
+    if status == "ok":
+        return " [degraded]" if manifest.get("returncode") == EXIT_DEGRADED else ""
     reason = manifest.get("reason")
-    return f": {reason}" if reason and reason not in str(manifest.get("status")) else ""
+    why = f": {reason}" if reason and reason not in str(manifest.get("status")) else ""
+    return f" [{status}{why}]"
 
 
 def run_study(args: argparse.Namespace) -> int:

@@ -49,7 +49,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from deploy.rundir import EXIT_DEGRADED
+from deploy.rundir import EXIT_DEGRADED, read_json
 from deploy.sweep import Case, StudyError, StudySpec, value_text
 
 __all__ = [
@@ -99,17 +99,13 @@ class Outcome:
     error: str = ""
 
 
+#: the exit statuses of a case that ran to its end: a degraded run (3) is a whole result,
+#: its `degraded` column says so
+_RAN_TO_ITS_END = (0, EXIT_DEGRADED)
+
+
 def case_dir(out: Path, case_id: str) -> Path:
     return out / CASES / case_id
-
-
-def read_json(path: Path) -> dict[str, Any] | None:
-    """A JSON object from ``path``; None if it is missing or not a JSON object."""
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return value if isinstance(value, dict) else None
 
 
 def status(manifest: dict[str, Any] | None, metrics: dict[str, Any] | None) -> str:
@@ -119,7 +115,7 @@ def status(manifest: dict[str, Any] | None, metrics: dict[str, Any] | None) -> s
     rc = manifest.get("returncode")
     if rc is None:
         return f"error: {_one_line(str(manifest.get('error') or 'did not run'))}"
-    if rc not in (0, EXIT_DEGRADED):  # a degraded run is a whole result (its column says so)
+    if rc not in _RAN_TO_ITS_END:
         return f"exit {rc}"
     return "ok" if metrics is not None and metrics.get("complete") is True else "incomplete"
 
@@ -189,7 +185,7 @@ def _log_reason(log: Path) -> str:
 def failure_reason(run_dir: Path, outcome: Outcome, metrics: dict[str, Any] | None) -> str:
     """Why an attempt that is not ``ok`` failed, in one line (empty when it is ok): the
     executor's error, else the run's ``incomplete_reason``, else its log's message."""
-    ended = outcome.returncode in (0, EXIT_DEGRADED)
+    ended = outcome.returncode in _RAN_TO_ITS_END
     if ended and metrics is not None and metrics.get("complete") is True:
         return ""
     reason = outcome.error
